@@ -1,0 +1,119 @@
+"""The one `Settings` object of panoloc.
+
+Every setting is read from a `PANOLOC_<NAME>` environment variable or a `.env` file in the
+working directory (`DATABASE_URL` is accepted without the prefix too). Code reaches settings
+through `get_settings()` (the API through the `SettingsDep` dependency, so tests can override
+it); nothing reads the environment anywhere else.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import AliasChoices, Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(
+        env_prefix="PANOLOC_", env_file=".env", extra="ignore", populate_by_name=True
+    )
+
+    # --- storage -------------------------------------------------------------------------
+    data_dir: Path = Field(Path("./data"), description="Holds the DB, images, descriptors and index.")
+    database_url: str | None = Field(
+        None,
+        validation_alias=AliasChoices("PANOLOC_DATABASE_URL", "DATABASE_URL", "database_url"),
+        description="SQLAlchemy URL; default: SQLite file `<data_dir>/panoloc.db`.",
+    )
+    sqlite_busy_timeout_ms: int = Field(30_000, ge=0)
+
+    # --- security and limits --------------------------------------------------------------
+    api_key: SecretStr | None = Field(None, description="If set, write endpoints need X-API-Key.")
+    query_api_key: SecretStr | None = Field(
+        None, description="If set, POST /query needs X-API-Key equal to it (or to api_key)."
+    )
+    max_upload_bytes: int = Field(50 * 1024 * 1024, gt=0, description="Largest accepted upload.")
+    max_panorama_pixels: int = Field(
+        8192 * 4096, gt=0, description="Largest panorama, width*height, checked from the header."
+    )
+    max_query_pixels: int = Field(
+        6000 * 6000, gt=0, description="Largest query photo, width*height, checked from the header."
+    )
+    aspect_tolerance: float = Field(0.02, ge=0, description="Allowed deviation from 2:1.")
+
+    # --- model ----------------------------------------------------------------------------
+    backbone: str = Field("efficientnet-lite0", description="Registered backbone name.")
+    backbone_weights: Path | None = Field(
+        None, description="Weights file; required for vgg16/resnet50, optional for lite0."
+    )
+    device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
+    pooling: Literal["gem", "mac", "rmac"] = "gem"
+    gem_p: float = Field(3.0, gt=0)
+
+    # --- panorama feature map and windows --------------------------------------------------
+    pano_height_px: int = Field(512, ge=64, description="Panoramas are resized to H x 2H.")
+    band_lat_deg: float = Field(
+        55.0, gt=0, le=90, description="CNN runs on the band within ±this latitude."
+    )
+    window_fovs_deg: list[float] = Field([60.0, 90.0, 120.0], description="Window widths as FOVs.")
+    window_stride_cells: int = Field(1, ge=1)
+    window_wrap: bool = Field(True, description="Windows cross the ±180° seam.")
+
+    # --- ranking -------------------------------------------------------------------------
+    whitening: bool = Field(False, description="PCA-whiten descriptors (learned from the DB).")
+    whitening_dim: int = Field(256, ge=8)
+    index_factory: str = Field("Flat", description="FAISS factory string, e.g. IVF1024,PQ32.")
+    index_nprobe: int = Field(16, ge=1)
+    default_query_fov_deg: float = Field(90.0, gt=0, lt=180)
+    spatial_rescoring: bool = Field(False, description="Re-score top candidates by correlation.")
+    heading_verify: bool = Field(True, description="Verify top headings by rendered views.")
+    heading_verify_results: int = Field(1, ge=0, description="How many top results to verify.")
+    rerank_k: int = Field(10, ge=1, description="Candidates considered by re-ranking stages.")
+    rerank_blend: float = Field(
+        0.0, ge=0, le=1, description="0 = window score only, 1 = rendered-view score only."
+    )
+    position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
+
+    # --- worker and index freshness -------------------------------------------------------
+    worker_lease_s: float = Field(60.0, gt=0)
+    worker_poll_s: float = Field(0.5, gt=0)
+    worker_max_attempts: int = Field(3, ge=1)
+    index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
+
+    log_level: str = "INFO"
+
+    @field_validator("window_fovs_deg")
+    @classmethod
+    def _fovs_in_range(cls, value: list[float]) -> list[float]:
+        if not value or any(not 0 < f < 360 for f in value):
+            raise ValueError("window_fovs_deg must be a non-empty list of FOVs in (0, 360)")
+        return sorted(value)
+
+    # Derived paths: one data directory holds everything.
+    @property
+    def sqlalchemy_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'panoloc.db').as_posix()}"
+
+    @property
+    def images_dir(self) -> Path:
+        return self.data_dir / "images"
+
+    @property
+    def descriptors_dir(self) -> Path:
+        return self.data_dir / "descriptors"
+
+    @property
+    def index_dir(self) -> Path:
+        return self.data_dir / "index"
+
+    @property
+    def uploads_tmp_dir(self) -> Path:
+        return self.data_dir / "tmp"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,72 @@
+"""Every domain exception of panoloc, under one root.
+
+Each carries a message a person can act on (what is wrong and how to fix it). The HTTP layer
+maps them to status codes in ONE place (`app/main.py`, `http_status_for`); nothing else in the
+code base knows about HTTP codes. The vision core raises these too: they import nothing.
+"""
+
+from __future__ import annotations
+
+
+class PanolocError(Exception):
+    """Root of all panoloc errors."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+class BadRequestError(PanolocError):
+    """The request is malformed in a way not covered by a more specific class (400)."""
+
+
+class InvalidInputError(PanolocError):
+    """A field is present but has a bad value: out of range, wrong aspect ratio, ... (422)."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+class UnsupportedMediaError(PanolocError):
+    """The upload is not a decodable JPEG/PNG/WebP image (415)."""
+
+
+class PayloadTooLargeError(PanolocError):
+    """The upload exceeds a byte or pixel limit (413)."""
+
+    def __init__(self, message: str, limit: int | None = None, actual: int | None = None):
+        super().__init__(message)
+        self.limit = limit
+        self.actual = actual
+
+
+class NotFoundError(PanolocError):
+    """The addressed resource does not exist (404)."""
+
+
+class ConflictError(PanolocError):
+    """The request conflicts with the current state of a resource (409)."""
+
+
+class AuthenticationError(PanolocError):
+    """No API key was sent where one is required (401)."""
+
+
+class PermissionDeniedError(PanolocError):
+    """An API key was sent but it is wrong (403)."""
+
+
+class ServiceUnavailableError(PanolocError):
+    """The service cannot answer now (model or index not loaded, DB unreachable) (503)."""
+
+
+class ConfigurationError(PanolocError):
+    """A setting is wrong or points at something missing, e.g. a weights file.
+
+    The message names the setting (environment variable) to change.
+    """
+
+
+class StorageError(PanolocError):
+    """Writing to the data directory failed (disk full, unwritable directory)."""
