@@ -1,0 +1,135 @@
+"""Builds the vision pipeline objects from `Settings`, once per process.
+
+The API, the worker and the evaluation tool all get their backbone, pooling and configs
+from here, so a panorama indexed by the worker and a query described by the API are always
+made by the same model. The `fingerprint` records everything that changes the descriptors;
+stored descriptors carry it and the index refuses to mix fingerprints.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import threading
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from app.core.config import Settings
+from app.vision.backbones import Backbone, create_backbone
+from app.vision.localize import RankOptions
+from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama
+from app.vision.pooling import Pooling, create_pooling
+from app.vision.query import QueryFeatures, describe_query
+from app.vision.windows import WindowConfig
+
+logger = logging.getLogger(__name__)
+
+
+def _weights_identity(settings: Settings) -> str:
+    """A cheap identity of the weights file (name, size, mtime); 'bundled' when none is set."""
+    path = settings.backbone_weights
+    if path is None:
+        return "bundled"
+    try:
+        stat = path.stat()
+    except OSError:
+        return str(path)  # the backbone raises the clear ConfigurationError on load
+    return f"{path.name}:{stat.st_size}:{int(stat.st_mtime)}"
+
+
+def backbone_conf_from_settings(settings: Settings) -> dict[str, Any]:
+    return {"weights_path": str(settings.backbone_weights)} if settings.backbone_weights else {}
+
+
+def pooling_conf_from_settings(settings: Settings) -> dict[str, Any]:
+    return {"p": settings.gem_p} if settings.pooling == "gem" else {}
+
+
+def rank_options_from_settings(settings: Settings) -> RankOptions:
+    return RankOptions(
+        spatial_rescoring=settings.spatial_rescoring,
+        heading_verify=settings.heading_verify,
+        heading_verify_results=settings.heading_verify_results,
+        rerank_k=settings.rerank_k,
+        rerank_blend=settings.rerank_blend,
+    )
+
+
+@dataclass
+class VisionModel:
+    """Everything needed to turn panoramas and queries into comparable descriptors."""
+
+    backbone: Backbone
+    pooling: Pooling
+    pano_config: PanoramaConfig
+    window_config: WindowConfig
+    rank_options: RankOptions
+    fingerprint: dict[str, Any]
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> "VisionModel":
+        backbone = create_backbone(
+            settings.backbone, backbone_conf_from_settings(settings), device=settings.device
+        )
+        pooling = create_pooling(settings.pooling, pooling_conf_from_settings(settings))
+        pano_config = PanoramaConfig(
+            height_px=settings.pano_height_px, band_lat_deg=settings.band_lat_deg
+        )
+        window_config = WindowConfig(
+            fovs_deg=tuple(settings.window_fovs_deg),
+            stride_cells=settings.window_stride_cells,
+            wrap=settings.window_wrap,
+        )
+        fingerprint = {
+            "backbone": settings.backbone,
+            "backbone_conf": {k: v for k, v in backbone.conf.items() if k != "weights_path"},
+            "weights": _weights_identity(settings),
+            "pooling": settings.pooling,
+            "pooling_conf": pooling_conf_from_settings(settings),
+            "pano_config": asdict(pano_config),
+            "window_config": asdict(window_config),
+        }
+        logger.info("vision model %s on %s", settings.backbone, settings.device)
+        return cls(
+            backbone=backbone,
+            pooling=pooling,
+            pano_config=pano_config,
+            window_config=window_config,
+            rank_options=rank_options_from_settings(settings),
+            fingerprint=fingerprint,
+        )
+
+    @property
+    def name(self) -> str:
+        return self.fingerprint["backbone"]
+
+    @property
+    def fingerprint_hash(self) -> str:
+        blob = json.dumps(self.fingerprint, sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    @property
+    def pano_width_px(self) -> int:
+        return 2 * self.pano_config.height_px
+
+    def extract_panorama(self, image: np.ndarray) -> PanoramaFeatures:
+        """Equirectangular RGB -> feature band + sliding-window descriptors (one CNN pass)."""
+        # One forward pass at a time per process: torch already uses every core for one.
+        with self._lock, torch.inference_mode():
+            return extract_panorama(
+                image, self.backbone, self.pooling, self.pano_config, self.window_config
+            )
+
+    def describe_query(
+        self, image: np.ndarray, fov_deg: float, fov_source: str = "request"
+    ) -> QueryFeatures:
+        """Perspective RGB photo -> its descriptor at the panoramas' pixels per degree."""
+        with self._lock, torch.inference_mode():
+            return describe_query(
+                image, self.backbone, self.pooling, fov_deg, self.pano_width_px, fov_source=fov_source
+            )
