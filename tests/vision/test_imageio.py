@@ -1,0 +1,214 @@
+"""Decoding uploads: formats, limits, corrupt files, modes, EXIF orientation and FOV."""
+
+from __future__ import annotations
+
+import io
+import math
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
+from app.vision.imageio import (
+    ALPHA_BACKGROUND,
+    decode_image,
+    encode_jpeg,
+    probe_image,
+)
+
+BIG = 10**9
+
+
+def _gradient(width: int = 64, height: int = 48) -> np.ndarray:
+    y, x = np.mgrid[0:height, 0:width]
+    return np.stack(
+        [x * 255 // (width - 1), y * 255 // (height - 1), np.full_like(x, 128)], axis=2
+    ).astype(np.uint8)
+
+
+def _save(img: Image.Image, fmt: str, **kwargs) -> bytes:
+    buf = io.BytesIO()
+    img.save(buf, format=fmt, **kwargs)
+    return buf.getvalue()
+
+
+def _png_chunk(kind: bytes, payload: bytes) -> bytes:
+    return (
+        struct.pack(">I", len(payload))
+        + kind
+        + payload
+        + struct.pack(">I", zlib.crc32(kind + payload) & 0xFFFFFFFF)
+    )
+
+
+def _png_claiming(width: int, height: int) -> bytes:
+    """A few-byte PNG whose IHDR claims ``width x height`` 8-bit RGB (the data is bogus)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 16))
+        + _png_chunk(b"IEND", b"")
+    )
+
+
+def _exif_jpeg(rgb: np.ndarray, base: dict | None = None, sub: dict | None = None) -> bytes:
+    exif = Image.Exif()
+    for tag, value in (base or {}).items():
+        exif[tag] = value
+    if sub:
+        ifd = exif.get_ifd(0x8769)
+        ifd.update(sub)
+    return _save(Image.fromarray(rgb), "JPEG", quality=95, exif=exif.tobytes())
+
+
+# --- formats and refusals ------------------------------------------------------------------
+
+
+def test_probe_reads_header_of_each_supported_format():
+    rgb = _gradient()
+    for fmt in ("JPEG", "PNG", "WEBP"):
+        info = probe_image(_save(Image.fromarray(rgb), fmt))
+        assert (info.width, info.height, info.format) == (64, 48, fmt)
+
+
+@pytest.mark.parametrize(
+    "data, needle",
+    [
+        (b"", "empty"),
+        (b"this is text, named photo.jpg", "not a readable image"),
+        (_save(Image.new("RGB", (8, 8)), "GIF"), "GIF is not supported"),
+        (_save(Image.new("RGB", (8, 8)), "BMP"), "BMP is not supported"),
+    ],
+)
+def test_non_images_are_unsupported_media(data, needle):
+    with pytest.raises(UnsupportedMediaError, match=needle):
+        probe_image(data)
+    with pytest.raises(UnsupportedMediaError, match=needle):
+        decode_image(data, max_pixels=BIG)
+
+
+def test_truncated_jpeg_could_not_be_decoded():
+    data = _save(Image.fromarray(_gradient(256, 256)), "JPEG")
+    with pytest.raises(UnsupportedMediaError, match="could not be decoded"):
+        decode_image(data[: len(data) // 2], max_pixels=BIG)
+
+
+def test_header_claiming_40000x20000_is_refused_without_decoding():
+    data = _png_claiming(40000, 20000)
+    assert len(data) < 100
+    info = probe_image(data)
+    assert (info.width, info.height) == (40000, 20000)
+    with pytest.raises(PayloadTooLargeError) as err:
+        decode_image(data, max_pixels=8192 * 4096, limit_setting="PANOLOC_MAX_PANORAMA_PIXELS")
+    assert "PANOLOC_MAX_PANORAMA_PIXELS" in err.value.message
+    assert str(8192 * 4096) in err.value.message
+    assert err.value.limit == 8192 * 4096 and err.value.actual == 800_000_000
+
+
+def test_limit_is_inclusive_and_names_the_query_setting_by_default():
+    data = _save(Image.fromarray(_gradient(64, 48)), "PNG")
+    assert decode_image(data, max_pixels=64 * 48).rgb.shape == (48, 64, 3)
+    with pytest.raises(PayloadTooLargeError, match="PANOLOC_MAX_QUERY_PIXELS"):
+        decode_image(data, max_pixels=64 * 48 - 1)
+
+
+def test_gigapixel_header_is_refused_by_the_hard_ceiling():
+    with pytest.raises(PayloadTooLargeError):
+        probe_image(_png_claiming(60000, 30000))
+
+
+# --- modes -----------------------------------------------------------------------------------
+
+
+def test_rgb_jpeg_round_trip_with_encode_jpeg():
+    rgb = _gradient()
+    out = decode_image(encode_jpeg(rgb, quality=95), max_pixels=BIG)
+    assert out.format == "JPEG" and out.rgb.dtype == np.uint8 and out.rgb.shape == rgb.shape
+    assert (out.width, out.height) == (64, 48)
+    assert np.abs(out.rgb.astype(int) - rgb).mean() < 3
+
+
+def test_encode_jpeg_rejects_non_rgb():
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        encode_jpeg(np.zeros((4, 4), np.uint8))
+
+
+def test_16bit_png_is_scaled_not_clipped():
+    grey16 = (np.arange(64 * 16, dtype=np.uint16).reshape(16, 64) * 64).astype(np.uint16)
+    img = Image.fromarray(grey16)  # mode I;16
+    assert img.mode.startswith("I;16")
+    out = decode_image(_save(img, "PNG"), max_pixels=BIG)
+    expected = np.rint(grey16 / 257.0).astype(np.uint8)
+    assert out.rgb.shape == (16, 64, 3)
+    np.testing.assert_array_equal(out.rgb[:, :, 0], expected)
+    np.testing.assert_array_equal(out.rgb[:, :, 1], out.rgb[:, :, 2])
+    assert out.rgb.max() > 200  # PIL's convert would clip nearly everything to 255
+
+
+def test_cmyk_jpeg_becomes_rgb():
+    cmyk = Image.new("CMYK", (32, 16), (0, 255, 255, 0))  # pure red in CMYK
+    out = decode_image(_save(cmyk, "JPEG", quality=95), max_pixels=BIG)
+    assert out.rgb.shape == (16, 32, 3)
+    r, g, b = out.rgb[8, 16].astype(int)
+    assert r > 200 and g < 60 and b < 60
+
+
+def test_rgba_png_is_composited_on_the_background():
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[:, :4] = (10, 20, 30, 255)  # opaque left half
+    rgba[:, 4:] = (200, 0, 0, 0)  # transparent right half
+    out = decode_image(_save(Image.fromarray(rgba), "PNG"), max_pixels=BIG)
+    assert tuple(out.rgb[0, 0]) == (10, 20, 30)
+    assert tuple(out.rgb[0, 7]) == ALPHA_BACKGROUND
+
+
+@pytest.mark.parametrize("mode", ["L", "LA", "P", "1"])
+def test_grey_palette_and_bilevel_become_rgb(mode):
+    img = Image.fromarray(_gradient()).convert(mode)
+    out = decode_image(_save(img, "PNG"), max_pixels=BIG)
+    assert out.rgb.shape == (48, 64, 3) and out.rgb.dtype == np.uint8
+
+
+# --- EXIF orientation and FOV -----------------------------------------------------------------
+
+
+def test_exif_orientation_6_rotates_to_upright():
+    rgb = np.zeros((40, 80, 3), np.uint8)  # stored landscape, 80 wide
+    rgb[:, :20] = (255, 0, 0)  # red on the stored left edge
+    out = decode_image(_exif_jpeg(rgb, base={0x0112: 6}), max_pixels=BIG)
+    # Orientation 6: rotate 90° clockwise to view -> portrait; the stored left edge is on top.
+    assert (out.width, out.height) == (40, 80)
+    assert out.rgb[5, 20, 0] > 200 and out.rgb[75, 20, 0] < 60
+
+
+def test_exif_fov_from_35mm_equivalent_landscape_and_portrait():
+    rgb = np.zeros((40, 60, 3), np.uint8)  # 3:2 landscape
+    out = decode_image(_exif_jpeg(rgb, sub={0xA405: 28}), max_pixels=BIG)
+    assert out.exif_fov_deg == pytest.approx(math.degrees(2 * math.atan(18 / 28)), abs=0.05)
+    # Same photo stored rotated (orientation 6): upright it is portrait, so the 24 mm side.
+    out = decode_image(_exif_jpeg(rgb, base={0x0112: 6}, sub={0xA405: 28}), max_pixels=BIG)
+    assert out.exif_fov_deg == pytest.approx(math.degrees(2 * math.atan(12 / 28)), abs=0.05)
+
+
+def test_exif_fov_from_focal_length_and_focal_plane_resolution():
+    rgb = np.zeros((30, 40, 3), np.uint8)
+    # 40 px over a sensor of 40/8 = 5 mm (8 px/mm, unit 4 = mm), focal length 2.5 mm: 90°.
+    sub = {0x920A: 2.5, 0xA20E: 8.0, 0xA20F: 8.0, 0xA210: 4}
+    out = decode_image(_exif_jpeg(rgb, sub=sub), max_pixels=BIG)
+    assert out.exif_fov_deg == pytest.approx(90.0, abs=0.01)
+    # Inch units: 40 px at 203.2 px/inch = 5 mm.
+    sub = {0x920A: 2.5, 0xA20E: 203.2, 0xA20F: 203.2, 0xA210: 2}
+    out = decode_image(_exif_jpeg(rgb, sub=sub), max_pixels=BIG)
+    assert out.exif_fov_deg == pytest.approx(90.0, abs=0.01)
+
+
+def test_no_or_incomplete_exif_gives_no_fov():
+    rgb = np.zeros((30, 40, 3), np.uint8)
+    assert decode_image(encode_jpeg(rgb), max_pixels=BIG).exif_fov_deg is None
+    # A focal length alone says nothing about the angle.
+    out = decode_image(_exif_jpeg(rgb, sub={0x920A: 4.2}), max_pixels=BIG)
+    assert out.exif_fov_deg is None
