@@ -3,11 +3,22 @@ caller's conf) and the registry that resolves a backbone by name."""
 
 from __future__ import annotations
 
+import logging
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import nn
+
+from app.exceptions import ConfigurationError
+
+logger = logging.getLogger(__name__)
+
+#: The environment variable that sets a backbone's weights file (``Settings.backbone_weights``).
+WEIGHTS_SETTING = "PANOLOC_BACKBONE_WEIGHTS"
 
 
 class Backbone(nn.Module):
@@ -28,6 +39,12 @@ class Backbone(nn.Module):
     input_std: tuple[float, float, float] = (1.0, 1.0, 1.0)
     #: "rgb" or "bgr": channel order the weights expect.
     channel_order: str = "rgb"
+    #: From a cnnimageretrieval-pytorch checkpoint (else None): its ``meta`` dict, its learned
+    #: GeM exponent (``pool.p``) and its learned whitening ``{"weight": D x K, "bias": D}``
+    #: (``whiten.*``, applied as ``weight @ descriptor + bias``), for the service to use.
+    checkpoint_meta: dict[str, Any] | None = None
+    learned_gem_p: float | None = None
+    checkpoint_whitening: dict[str, np.ndarray] | None = None
 
     def __init__(self, conf: dict[str, Any] | None = None):
         super().__init__()
@@ -104,3 +121,147 @@ def create_backbone(name: str, conf: dict[str, Any] | None = None, device: str =
             f"unknown backbone {name!r}; valid names: {', '.join(sorted(BACKBONES))}"
         ) from None
     return cls(conf).to(device).eval()
+
+
+# --- weights files ---------------------------------------------------------------------------
+
+
+def require_weights_path(conf: dict[str, Any], backbone_name: str) -> Path:
+    """``conf["weights_path"]`` as a Path; a ConfigurationError when it is not set."""
+    path = conf.get("weights_path")
+    if path is None or str(path) == "":
+        raise ConfigurationError(
+            f"backbone {backbone_name!r} has no bundled weights: set {WEIGHTS_SETTING} to a "
+            "checkpoint file (torchvision or cnnimageretrieval-pytorch layout)"
+        )
+    return Path(path)
+
+
+def load_checkpoint(path: str | Path) -> Any:
+    """``torch.load`` a weights file on the CPU; a ConfigurationError naming the file and
+    ``PANOLOC_BACKBONE_WEIGHTS`` when it is missing or unreadable.
+
+    Tensors-only files load with ``weights_only=True``. cnnimageretrieval-pytorch checkpoints
+    may keep numpy arrays (learned whitening) in ``meta``, which that safe loader refuses; such
+    a file is then loaded with the full unpickler: it is the operator's own configured file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigurationError(
+            f"backbone weights file {str(path)!r} does not exist; set {WEIGHTS_SETTING} to an "
+            "existing checkpoint file"
+        )
+    try:
+        try:
+            return torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError:
+            logger.warning(
+                "weights file %s holds non-tensor objects; loading it with the full unpickler",
+                path,
+            )
+            return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # any failure to read or unpickle is a configuration problem
+        raise ConfigurationError(
+            f"backbone weights file {str(path)!r} is not a readable torch checkpoint "
+            f"({type(exc).__name__}: {exc}); set {WEIGHTS_SETTING} to a valid file"
+        ) from exc
+
+
+def split_checkpoint(obj: Any, path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """A loaded checkpoint -> ``(state_dict, meta)``.
+
+    Accepts a plain state dict (torchvision layout), a cnnimageretrieval-pytorch checkpoint
+    (``{"state_dict": ..., "meta": {...}}``) or ``{"model": state_dict}``. A ``module.`` prefix
+    (nn.DataParallel) is stripped.
+    """
+    meta: dict[str, Any] = {}
+    if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
+        meta = dict(obj.get("meta") or {})
+        obj = obj["state_dict"]
+    elif isinstance(obj, Mapping) and "model" in obj and isinstance(obj["model"], Mapping):
+        obj = obj["model"]
+    if not isinstance(obj, Mapping) or not all(torch.is_tensor(v) for v in obj.values()):
+        raise ConfigurationError(
+            f"backbone weights file {str(path)!r} does not hold a state dict of tensors; "
+            f"set {WEIGHTS_SETTING} to a torchvision or cnnimageretrieval-pytorch checkpoint"
+        )
+    state = {k.removeprefix("module."): v for k, v in obj.items()}
+    return state, meta
+
+
+def load_state_dict_checked(
+    module: nn.Module, state_dict: Mapping[str, torch.Tensor], path: str | Path | None
+) -> None:
+    """``module.load_state_dict(state_dict, strict=True)``; a mismatch (keys or shapes)
+    becomes a ConfigurationError that lists the missing and unexpected keys."""
+    source = "bundled weights" if path is None else f"weights file {str(path)!r}"
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(own))
+    wrong_shape = sorted(
+        f"{k}: file {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in set(own) & set(state_dict)
+        if tuple(own[k].shape) != tuple(state_dict[k].shape)
+    )
+    if missing or unexpected or wrong_shape:
+        def listing(keys: list[str]) -> str:
+            head = ", ".join(keys[:12])
+            return f"{len(keys)} [{head}{', ...' if len(keys) > 12 else ''}]"
+
+        problems = [
+            f"{label} {listing(keys)}"
+            for label, keys in (("missing keys", missing), ("unexpected keys", unexpected),
+                                ("shape mismatches", wrong_shape))
+            if keys
+        ]
+        raise ConfigurationError(
+            f"{source} does not fit {type(module).__name__}: {'; '.join(problems)}; "
+            f"set {WEIGHTS_SETTING} to a checkpoint of this architecture"
+        )
+    module.load_state_dict(state_dict, strict=True)
+
+
+IMAGENET_MEAN_255 = (0.485 * 255, 0.456 * 255, 0.406 * 255)
+IMAGENET_STD_255 = (0.229 * 255, 0.224 * 255, 0.225 * 255)
+# Parameter prefixes of cnnimageretrieval-pytorch's ImageRetrievalNet besides ``features``.
+_RETRIEVAL_EXTRA_PREFIXES = ("whiten.", "lwhiten.", "pool.", "rpool.")
+
+
+def take_retrieval_extras(
+    backbone: Backbone, state: dict[str, torch.Tensor], meta: dict[str, Any]
+) -> dict[str, torch.Tensor]:
+    """Keep the non-backbone parts of a cnnimageretrieval-pytorch checkpoint on ``backbone``
+    and return the state dict without them.
+
+    Sets ``checkpoint_meta`` (when ``meta`` is not empty), ``learned_gem_p`` (``pool.p``, one
+    value), ``checkpoint_whitening`` (``whiten.weight``/``whiten.bias`` as numpy) and, when
+    ``meta`` has ``mean``/``std`` (on 0..1 in that code base), ``input_mean``/``input_std``.
+    """
+    extras = {k: v for k, v in state.items() if k.startswith(_RETRIEVAL_EXTRA_PREFIXES)}
+    state = {k: v for k, v in state.items() if k not in extras}
+    if meta:
+        backbone.checkpoint_meta = meta
+        for attr, key in (("input_mean", "mean"), ("input_std", "std")):
+            values = meta.get(key)
+            if values is not None:
+                vals = [float(v) for v in values]
+                if len(vals) != 3:
+                    raise ConfigurationError(
+                        f"checkpoint meta {key!r} must have 3 values, got {vals}; "
+                        f"set {WEIGHTS_SETTING} to a valid checkpoint"
+                    )
+                scale = 255.0 if max(vals) <= 1.0 else 1.0  # cirtorch stores them for 0..1
+                setattr(backbone, attr, tuple(v * scale for v in vals))
+    p = extras.get("pool.p")
+    if p is not None and p.numel() == 1:
+        backbone.learned_gem_p = float(p.item())
+    if "whiten.weight" in extras:
+        weight = extras["whiten.weight"].float().numpy()
+        bias = extras.get("whiten.bias")
+        backbone.checkpoint_whitening = {
+            "weight": weight,
+            "bias": bias.float().numpy() if bias is not None else np.zeros(len(weight), np.float32),
+        }
+    if extras:
+        logger.info("checkpoint extras kept on %s: %s", backbone.name, sorted(extras))
+    return state
