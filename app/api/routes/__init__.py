@@ -1,0 +1,10 @@
+"""All routers, gathered once (``app.main`` includes ``api_router``)."""
+
+from fastapi import APIRouter
+
+from app.api.routes import health, panoramas, query
+
+api_router = APIRouter()
+api_router.include_router(panoramas.router)
+api_router.include_router(query.router)
+api_router.include_router(health.router)

@@ -1,0 +1,139 @@
+"""FastAPI dependencies: settings, DB session, the loaded model and index, API-key checks.
+
+Everything the app loads at start lives on ``app.state`` (set by the lifespan in
+`app.main`); these aliases hand it to routes. `get_settings_dep` is the one override point
+for tests (``app.dependency_overrides[get_settings_dep] = ...``); `create_app(settings)` sets
+it too.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Iterator
+from typing import Annotated, Any
+
+from fastapi import Depends, Header, Request
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
+
+from app.core.config import Settings, get_settings
+from app.exceptions import (
+    AuthenticationError,
+    PermissionDeniedError,
+    ServiceUnavailableError,
+)
+
+
+def get_settings_dep(request: Request) -> Settings:
+    settings = getattr(request.app.state, "settings", None)
+    return settings if settings is not None else get_settings()
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+
+
+def _state(request: Request, name: str, what: str) -> Any:
+    value = getattr(request.app.state, name, None)
+    if value is None:
+        raise ServiceUnavailableError(
+            f"the {what} is not loaded yet (or failed to load; see the server log and GET /readyz)"
+        )
+    return value
+
+
+def get_engine_dep(request: Request) -> Engine:
+    return _state(request, "engine", "database engine")
+
+
+EngineDep = Annotated[Engine, Depends(get_engine_dep)]
+
+
+def get_session(engine: EngineDep) -> Iterator[Session]:
+    """One session per request. Services commit their own writes; whatever is left
+    uncommitted when the request ends (an error) is rolled back by close()."""
+    session = Session(bind=engine, expire_on_commit=False)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_index(request: Request):
+    return _state(request, "index", "search index")
+
+
+def get_model(request: Request):
+    return _state(request, "model", "vision model")
+
+
+def get_image_store(request: Request):
+    return _state(request, "image_store", "image store")
+
+
+def get_descriptor_store(request: Request):
+    return _state(request, "descriptor_store", "descriptor store")
+
+
+def get_view_cache(request: Request):
+    return _state(request, "view_cache", "view cache")
+
+
+IndexDep = Annotated[Any, Depends(get_index)]  # app.index.store.PanoramaIndex
+ModelDep = Annotated[Any, Depends(get_model)]  # app.services.model.VisionModel
+ImageStoreDep = Annotated[Any, Depends(get_image_store)]  # app.storage.ImageStore
+DescriptorStoreDep = Annotated[Any, Depends(get_descriptor_store)]
+ViewCacheDep = Annotated[Any, Depends(get_view_cache)]  # app.services.views.PanoramaCache
+
+
+# --- API keys --------------------------------------------------------------------------------
+
+
+def _key_matches(sent: str, expected: str) -> bool:
+    # Constant time: the comparison must not reveal how many leading characters were right.
+    return hmac.compare_digest(sent.encode("utf-8"), expected.encode("utf-8"))
+
+
+def _check_key(sent: str | None, accepted: list[str], purpose: str) -> None:
+    if not sent:
+        raise AuthenticationError(
+            f"this endpoint needs an API key ({purpose}): send it in the X-API-Key header"
+        )
+    # Compare against every accepted key (no early exit that would reveal which matched).
+    matches = [_key_matches(sent, key) for key in accepted]
+    if not any(matches):
+        raise PermissionDeniedError("the X-API-Key sent is not valid for this endpoint")
+
+
+def require_write_key(
+    settings: SettingsDep,
+    x_api_key: Annotated[
+        str | None, Header(description="Required when PANOLOC_API_KEY is set.")
+    ] = None,
+) -> None:
+    """Write endpoints: X-API-Key must equal ``settings.api_key`` when one is configured."""
+    if settings.api_key is None:
+        return
+    _check_key(x_api_key, [settings.api_key.get_secret_value()], "PANOLOC_API_KEY")
+
+
+def require_query_key(
+    settings: SettingsDep,
+    x_api_key: Annotated[
+        str | None, Header(description="Required when PANOLOC_QUERY_API_KEY is set.")
+    ] = None,
+) -> None:
+    """POST /query: protected only when ``settings.query_api_key`` is set; the write key is
+    accepted too (whoever may write may also query)."""
+    if settings.query_api_key is None:
+        return
+    accepted = [settings.query_api_key.get_secret_value()]
+    if settings.api_key is not None:
+        accepted.append(settings.api_key.get_secret_value())
+    _check_key(x_api_key, accepted, "PANOLOC_QUERY_API_KEY")
+
+
+WriteKeyDep = Depends(require_write_key)
+QueryKeyDep = Depends(require_query_key)

@@ -1,0 +1,194 @@
+"""``/panoramas``: upload, status, list, delete, rendered views. Thin: validate, call one
+service function, return a schema."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile, status
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from app.api.deps import (
+    DescriptorStoreDep,
+    ImageStoreDep,
+    IndexDep,
+    SessionDep,
+    SettingsDep,
+    ViewCacheDep,
+    WriteKeyDep,
+)
+from app.exceptions import InvalidInputError
+from app.schemas import (
+    ErrorPublic,
+    PanoramaCreatedPublic,
+    PanoramaListPublic,
+    PanoramaPublic,
+)
+from app.services import ingest, views
+
+router = APIRouter(prefix="/panoramas", tags=["panoramas"])
+
+_ERRORS = {
+    401: {"model": ErrorPublic, "description": "X-API-Key missing (PANOLOC_API_KEY is set)"},
+    403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
+}
+PanoramaId = Annotated[int, Path(ge=1, description="Panorama id")]
+
+
+def panorama_public(panorama) -> PanoramaPublic:
+    out = PanoramaPublic.model_validate(panorama)
+    out.view_url = views.view_url(panorama.id, panorama.heading_deg or 0.0, 90.0)
+    return out
+
+
+def parse_captured_at(value: str | None) -> dt.date | None:
+    """ISO date (``2021-06-04``) or datetime (``2021-06-04T10:30:00Z``) -> its date."""
+    if value is None or value.strip() == "":
+        return None
+    text = value.strip()
+    try:
+        return dt.date.fromisoformat(text)
+    except ValueError:
+        pass
+    try:
+        return dt.datetime.fromisoformat(text.replace("Z", "+00:00")).date()
+    except ValueError:
+        raise InvalidInputError(
+            f"captured_at must be an ISO date or datetime (e.g. 2021-06-04), got {value!r}",
+            field="captured_at",
+        ) from None
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=PanoramaCreatedPublic,
+    dependencies=[WriteKeyDep],
+    summary="Upload an equirectangular panorama",
+    responses={
+        200: {"model": PanoramaCreatedPublic, "description": "Same image uploaded before"},
+        **_ERRORS,
+        413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
+        415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image"},
+        422: {"model": ErrorPublic, "description": "Bad field, or the image is not 2:1"},
+    },
+)
+async def upload_panorama(
+    settings: SettingsDep,
+    session: SessionDep,
+    image_store: ImageStoreDep,
+    image: Annotated[UploadFile, File(description="Equirectangular JPEG/PNG/WebP, 2:1")],
+    lat: Annotated[float, Form(ge=-90, le=90, description="Latitude, WGS84 degrees")],
+    lon: Annotated[float, Form(ge=-180, le=180, description="Longitude, WGS84 degrees")],
+    heading_deg: Annotated[
+        float | None,
+        Form(allow_inf_nan=False,
+             description="Compass heading of the centre column (0 = north, clockwise)"),
+    ] = None,
+    captured_at: Annotated[
+        str | None, Form(description="ISO date or datetime of capture", examples=["2021-06-04"])
+    ] = None,
+    external_id: Annotated[
+        str | None, Form(max_length=200, description="Your own id for this panorama")
+    ] = None,
+):
+    """Stores the image (content-addressed by SHA-256) and queues it for descriptor
+    extraction: **202** with the status URL to poll. The same image uploaded again returns
+    the existing panorama with **200** and `already_existed: true` (header
+    `X-Panoloc-Existing: true`)."""
+    captured = parse_captured_at(captured_at)
+    staged = await ingest.stage_upload(image.read, settings)
+    panorama, created = await run_in_threadpool(
+        ingest.accept_panorama, session, settings, image_store, staged,
+        lat=lat, lon=lon, heading_deg=heading_deg, captured_at=captured,
+        external_id=external_id or None,
+    )
+    body = PanoramaCreatedPublic(
+        id=panorama.id, status=panorama.status, status_url=f"/panoramas/{panorama.id}",
+        already_existed=not created, sha256=panorama.sha256,
+    )
+    return JSONResponse(
+        body.model_dump(mode="json"),
+        status_code=status.HTTP_202_ACCEPTED if created else status.HTTP_200_OK,
+        headers={"Location": body.status_url,
+                 "X-Panoloc-Existing": "false" if created else "true"},
+    )
+
+
+@router.get("", response_model=PanoramaListPublic, summary="List panoramas (newest first)")
+def list_panoramas(
+    session: SessionDep,
+    status_filter: Annotated[
+        Literal["queued", "processing", "ready", "failed"] | None,
+        Query(alias="status", description="Only panoramas in this state"),
+    ] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> PanoramaListPublic:
+    items, total = ingest.list_panoramas(session, status_filter, limit, offset)
+    return PanoramaListPublic(
+        items=[panorama_public(p) for p in items], total=total, limit=limit, offset=offset
+    )
+
+
+@router.get(
+    "/{panorama_id}",
+    response_model=PanoramaPublic,
+    summary="A panorama and its processing status",
+    responses={404: {"model": ErrorPublic, "description": "No such panorama"}},
+)
+def get_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic:
+    return panorama_public(ingest.get_panorama(session, panorama_id))
+
+
+@router.delete(
+    "/{panorama_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    dependencies=[WriteKeyDep],
+    summary="Delete a panorama (index, DB row, files)",
+    responses={**_ERRORS, 404: {"model": ErrorPublic, "description": "No such panorama"}},
+)
+def delete_panorama(
+    session: SessionDep,
+    index: IndexDep,
+    image_store: ImageStoreDep,
+    descriptor_store: DescriptorStoreDep,
+    cache: ViewCacheDep,
+    panorama_id: PanoramaId,
+) -> Response:
+    """Gone from search results at once. A panorama that a worker is processing right now is
+    deleted too; the worker's result is then discarded."""
+    image_path = ingest.get_panorama(session, panorama_id).image_path
+    ingest.delete_panorama(session, panorama_id, index, image_store, descriptor_store)
+    cache.drop(image_path)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{panorama_id}/view",
+    response_class=Response,
+    summary="A perspective JPEG view rendered from the panorama",
+    responses={
+        200: {"content": {"image/jpeg": {}}, "description": "JPEG, 4:3"},
+        404: {"model": ErrorPublic, "description": "No such panorama"},
+    },
+)
+def get_view(
+    session: SessionDep,
+    cache: ViewCacheDep,
+    panorama_id: PanoramaId,
+    heading_deg: Annotated[
+        float, Query(allow_inf_nan=False, description="Compass heading to look at")
+    ] = 0.0,
+    fov_deg: Annotated[float, Query(ge=10, le=170, description="Horizontal FOV")] = 90.0,
+    pitch_deg: Annotated[float, Query(ge=-90, le=90, description="Up is positive")] = 0.0,
+    width: Annotated[int, Query(ge=16, le=2048, description="Width in pixels (4:3)")] = 640,
+) -> Response:
+    jpeg = views.render_view(
+        session, cache, panorama_id, heading_deg=heading_deg, fov_deg=fov_deg,
+        pitch_deg=pitch_deg, width_px=width,
+    )
+    return Response(jpeg, media_type="image/jpeg",
+                    headers={"Cache-Control": "public, max-age=3600"})

@@ -1,0 +1,204 @@
+"""Response (and form) schemas of the HTTP API: one ``*Public`` family per resource.
+
+Field names are part of the public contract (issue 3); fields may be added, never renamed.
+"""
+
+from __future__ import annotations
+
+from datetime import date, datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+PanoramaStatusName = Literal["queued", "processing", "ready", "failed"]
+
+
+class PanoramaCreatedPublic(BaseModel):
+    """Answer of ``POST /panoramas``: 202 for a new panorama, 200 for a known image."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 17,
+                    "status": "queued",
+                    "status_url": "/panoramas/17",
+                    "already_existed": False,
+                    "sha256": "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08",
+                }
+            ]
+        }
+    )
+
+    id: int
+    status: PanoramaStatusName
+    status_url: str = Field(description="Poll this URL until status is ready or failed.")
+    already_existed: bool = Field(
+        False, description="True when the same image (SHA-256) was uploaded before."
+    )
+    sha256: str
+
+
+class PanoramaPublic(BaseModel):
+    """One panorama and its processing state."""
+
+    model_config = ConfigDict(
+        from_attributes=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 17,
+                    "status": "ready",
+                    "error": None,
+                    "lat": 52.37403,
+                    "lon": 4.88969,
+                    "heading_deg": 92.5,
+                    "captured_at": "2021-06-04",
+                    "external_id": "street-0042",
+                    "created_at": "2024-05-01T10:00:00Z",
+                    "updated_at": "2024-05-01T10:00:03Z",
+                    "sha256": "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08",
+                    "width_px": 4096,
+                    "height_px": 2048,
+                    "attempts": 1,
+                    "view_url": "/panoramas/17/view?heading_deg=92.5&fov_deg=90",
+                }
+            ]
+        },
+    )
+
+    id: int
+    status: PanoramaStatusName
+    error: str | None = Field(None, description="Why processing failed (status failed).")
+    lat: float
+    lon: float
+    heading_deg: float | None = Field(
+        None, description="Compass heading of the panorama's centre column, [0, 360)."
+    )
+    captured_at: date | None = Field(None, description="Day of capture.")
+    external_id: str | None = None
+    created_at: datetime | None = None
+    updated_at: datetime | None = None
+    sha256: str | None = None
+    width_px: int | None = None
+    height_px: int | None = None
+    attempts: int | None = None
+    view_url: str | None = Field(None, description="A perspective view at the centre heading.")
+
+
+class PanoramaListPublic(BaseModel):
+    """A page of panoramas, newest first."""
+
+    items: list[PanoramaPublic]
+    total: int = Field(description="Number of panoramas matching the filter (all pages).")
+    limit: int
+    offset: int
+
+
+class QueryResultPublic(BaseModel):
+    """One position (a group of panoramas within ``position_merge_m``), best first."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "panorama_id": 17,
+                    "lat": 52.37403,
+                    "lon": 4.88969,
+                    "score": 0.812,
+                    "heading_deg": 131.2,
+                    "fov_deg": 90.0,
+                    "confidence": 0.094,
+                    "view_url": "/panoramas/17/view?heading_deg=131.2&fov_deg=90.0",
+                    "yaw_deg": 38.7,
+                    "member_panorama_ids": [17, 23],
+                    "distance_m": None,
+                }
+            ]
+        }
+    )
+
+    panorama_id: int = Field(description="The best panorama of this position.")
+    lat: float
+    lon: float
+    score: float = Field(description="Similarity of the best window (cosine, higher is better).")
+    heading_deg: float = Field(description="Compass heading of the match, [0, 360), 0 = north.")
+    fov_deg: float = Field(description="Horizontal FOV of the matching window.")
+    confidence: float = Field(
+        description="Margin between the best heading's score and the best one >= 30 deg away."
+    )
+    view_url: str = Field(description="JPEG of the panorama seen at this heading and FOV.")
+    yaw_deg: float = Field(description="Heading relative to the panorama's centre column.")
+    member_panorama_ids: list[int] = Field(
+        description="All panoramas of this position (best first), e.g. captures of other years."
+    )
+    distance_m: float | None = Field(
+        None, description="Distance from the GPS prior, when one was given."
+    )
+
+
+class QueryTimingsPublic(BaseModel):
+    """Milliseconds per stage; extra stages (e.g. heading verification) may appear."""
+
+    model_config = ConfigDict(extra="allow")
+
+    decode: float
+    cnn: float
+    search: float
+    total: float
+
+
+class QueryResponsePublic(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "results": [QueryResultPublic.model_config["json_schema_extra"]["examples"][0]],
+                    "timings_ms": {"decode": 6.1, "cnn": 38.0, "search": 1.2, "total": 52.3},
+                    "model": "efficientnet-lite0+gem",
+                    "fov_deg": 90.0,
+                    "fov_source": "default",
+                    "n_panoramas": 49,
+                }
+            ]
+        }
+    )
+
+    results: list[QueryResultPublic]
+    timings_ms: QueryTimingsPublic
+    model: str = Field(description="Backbone and pooling that made the descriptors.")
+    fov_deg: float = Field(description="Horizontal FOV assumed for the query photo.")
+    fov_source: Literal["request", "exif", "default"]
+    n_panoramas: int = Field(description="Panoramas in the index when the query ran.")
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ReadinessPublic(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "status": "ready",
+                    "checks": {"database": "ok", "model": "ok", "index": "ok"},
+                }
+            ]
+        }
+    )
+
+    status: Literal["ready", "not ready"]
+    checks: dict[str, str] = Field(description='Each part: "ok" or what is wrong.')
+
+
+class ErrorPublic(BaseModel):
+    """Every error response."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"detail": "lat must be between -90 and 90, got 123.0"}]
+        }
+    )
+
+    detail: str
