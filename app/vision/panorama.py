@@ -1,0 +1,149 @@
+"""A panorama's feature band, computed with ONE backbone pass, and its sliding windows.
+
+1. Resize the equirectangular image to ``height_px x 2 height_px`` (``cv2.INTER_AREA``): the
+   full feature map would be ``H/s x 2H/s`` cells for a backbone of stride ``s``.
+2. Keep only the rows within ±``band_lat_deg`` of the equator, rounded OUT to whole cells and
+   symmetric about the equator: queries look at the horizon, so the sky and ground rows far
+   from it never fall inside a window, and the CNN does not need to see them.
+3. Make the band seamless: pad it circularly by ``seam_pad_cells * s`` pixels on the left and
+   right (the columns across the ±180° seam), run the CNN once, and crop the map back to
+   ``W' = 2H/s`` columns. Convolutions near the seam then see the real neighbours instead of
+   zero padding, so windows that wrap across the seam score like any other.
+4. Pool the windows of every FOV (``app.vision.windows.compute_windows``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from app.exceptions import ConfigurationError, InvalidInputError
+from app.vision.backbones.base import Backbone
+from app.vision.pooling import Pooling
+from app.vision.windows import WindowConfig, WindowSet, compute_windows
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PanoramaConfig:
+    """How a panorama's feature band is computed (see the module docstring)."""
+
+    #: Panoramas are resized to ``height_px x 2 height_px``; a multiple of the backbone stride.
+    height_px: int = 512
+    #: The CNN runs on the rows within ±this latitude (degrees), rounded out to whole cells.
+    band_lat_deg: float = 55.0
+    #: Circular padding left and right before the CNN, in cells of the backbone's stride.
+    seam_pad_cells: int = 2
+
+    def __post_init__(self) -> None:
+        if self.height_px < 1:
+            raise ValueError(f"height_px must be >= 1, got {self.height_px}")
+        if not 0 < self.band_lat_deg <= 90:
+            raise ValueError(f"band_lat_deg must be in (0, 90], got {self.band_lat_deg}")
+        if self.seam_pad_cells < 0:
+            raise ValueError(f"seam_pad_cells must be >= 0, got {self.seam_pad_cells}")
+
+
+@dataclass
+class PanoramaFeatures:
+    """What is stored per panorama.
+
+    ``band`` (``K x Hb x W'`` float32) holds rows ``[band_top_cell, band_top_cell + Hb)`` of
+    the full ``map_height_cells x map_width_cells`` feature map of the ``height_px x width_px``
+    resized panorama.
+    """
+
+    band: np.ndarray
+    band_top_cell: int
+    map_height_cells: int
+    map_width_cells: int
+    windows: WindowSet
+    width_px: int
+    height_px: int
+
+
+def check_equirectangular(width: int, height: int, tolerance: float = 0.02) -> None:
+    """Raise ``InvalidInputError`` unless ``width / height`` is 2 within ``tolerance`` (relative)."""
+    if width < 2 or height < 1:
+        raise InvalidInputError(f"image of {width}x{height} pixels is too small", field="image")
+    ratio = width / height
+    if abs(ratio / 2.0 - 1.0) > tolerance:
+        raise InvalidInputError(
+            f"an equirectangular panorama is twice as wide as it is tall; this one is "
+            f"{width}x{height} (ratio {ratio:.3f}, allowed 2 ± {2 * tolerance:.3f})",
+            field="image",
+        )
+
+
+def band_rows_cells(map_height_cells: int, band_lat_deg: float) -> tuple[int, int]:
+    """Full-map rows ``[top, bottom)`` covering latitudes ±``band_lat_deg``, rounded out.
+
+    Row ``r`` spans latitudes ``90 - [r, r + 1) * 180 / map_height_cells``; the band is
+    symmetric about the equator (``bottom = map_height_cells - top``).
+    """
+    if map_height_cells < 1:
+        raise ValueError(f"map_height_cells must be >= 1, got {map_height_cells}")
+    top = math.floor((90.0 - band_lat_deg) / 180.0 * map_height_cells + 1e-9)
+    top = min(max(top, 0), (map_height_cells - 1) // 2)
+    return top, map_height_cells - top
+
+
+def resize_panorama(image: np.ndarray, height_px: int) -> np.ndarray:
+    """``H x W x 3`` -> ``height_px x 2 height_px x 3`` (INTER_AREA; a no-op at that size)."""
+    if image.shape[:2] == (height_px, 2 * height_px):
+        return image
+    return cv2.resize(image, (2 * height_px, height_px), interpolation=cv2.INTER_AREA)
+
+
+def extract_panorama(
+    image: np.ndarray,
+    backbone: Backbone,
+    pooling: Pooling,
+    pano_config: PanoramaConfig | None = None,
+    window_config: WindowConfig | None = None,
+) -> PanoramaFeatures:
+    """Feature band (one CNN pass) and windows of an ``H x W x 3`` uint8 RGB panorama."""
+    pano_config = pano_config or PanoramaConfig()
+    window_config = window_config or WindowConfig()
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise InvalidInputError(f"expected an H x W x 3 RGB image, got shape {image.shape}")
+    check_equirectangular(image.shape[1], image.shape[0])
+    stride = int(backbone.output_stride)
+    height_px = pano_config.height_px
+    if height_px % stride:
+        raise ConfigurationError(
+            f"panorama height {height_px} px is not a multiple of the {backbone.name} stride "
+            f"{stride}; set PANOLOC_PANO_HEIGHT_PX to a multiple of {stride}"
+        )
+    width_px = 2 * height_px
+    map_h, map_w = height_px // stride, width_px // stride
+
+    resized = resize_panorama(image, height_px)
+    top, bottom = band_rows_cells(map_h, pano_config.band_lat_deg)
+    band_img = resized[top * stride : bottom * stride]  # Hb*s x W x 3
+    pad_cells = min(pano_config.seam_pad_cells, map_w)
+    pad_px = pad_cells * stride
+    if pad_px:
+        # Circular padding: the seam's real neighbours instead of the CNN's zeros.
+        band_img = np.concatenate([band_img[:, -pad_px:], band_img, band_img[:, :pad_px]], axis=1)
+    fmap = backbone.feature_map(np.ascontiguousarray(band_img))  # K x Hb x (W' + 2 pad)
+    expected = (bottom - top, map_w + 2 * pad_cells)
+    if fmap.shape[1:] != expected:
+        raise RuntimeError(f"backbone {backbone.name} gave a {fmap.shape[1:]} map, expected {expected}")
+    band = np.ascontiguousarray(fmap[:, :, pad_cells : pad_cells + map_w], dtype=np.float32)
+    windows = compute_windows(band, top, map_h, pooling, window_config)
+    return PanoramaFeatures(
+        band=band,
+        band_top_cell=top,
+        map_height_cells=map_h,
+        map_width_cells=map_w,
+        windows=windows,
+        width_px=width_px,
+        height_px=height_px,
+    )
