@@ -335,3 +335,15 @@ def test_tiny_discriminates_images():
 
     query = gem(base[:, :256])
     assert query @ gem(base[:, 64:320]) > query @ gem(other[:, 64:320])
+
+
+def test_cirtorch_checkpoint_with_numpy_whitening_in_meta(tmp_path):
+    """Such files (meta["Lw"] holds numpy arrays) are refused by the tensors-only loader."""
+    features = {k: v for k, v in torchvision_vgg16_state().items() if k.startswith("features.")}
+    ckpt = cirtorch_checkpoint(features, 512, "vgg16")
+    ckpt["meta"]["Lw"] = {"retrieval-SfM-120k": {"ss": {"m": np.zeros((512, 1)), "P": np.eye(512)}}}
+    path = tmp_path / "vgg16_lw.pth"
+    torch.save(ckpt, path)
+    model = create_backbone("vgg16", {"weights_path": path})
+    assert model.checkpoint_meta["Lw"]["retrieval-SfM-120k"]["ss"]["P"].shape == (512, 512)
+    assert model.learned_gem_p == pytest.approx(2.7)
