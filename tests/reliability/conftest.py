@@ -1,0 +1,50 @@
+"""Fixtures of the reliability tests (helpers live in `tests/reliability/support.py`)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.reliability.support import open_client, settings_kwargs
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path) -> Path:
+    # Nested, so that a path-like filename escaping it would still land inside tmp_path.
+    path = tmp_path / "srv" / "panoloc" / "data"
+    path.mkdir(parents=True)
+    return path
+
+
+@pytest.fixture
+def make_settings(data_dir: Path) -> Callable[..., object]:
+    from app.core.config import Settings
+
+    def make(**overrides):
+        return Settings(**settings_kwargs(data_dir, **overrides))
+
+    return make
+
+
+@pytest.fixture
+def settings(make_settings):
+    return make_settings()
+
+
+@pytest.fixture(autouse=True)
+def _fresh_engines():
+    """Engines are cached per URL per process: dispose them so tmp databases close."""
+    yield
+    try:
+        from app.core.db import dispose_engines
+    except ImportError:  # pragma: no cover - storage not there yet
+        return
+    dispose_engines()
+
+
+@pytest.fixture
+def client(settings) -> Iterator:
+    with open_client(settings) as test_client:
+        yield test_client
