@@ -1,0 +1,123 @@
+"""Content-addressed images and atomic descriptor files."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+
+import numpy as np
+import pytest
+
+from app.exceptions import StorageError
+from app.storage import DescriptorStore, ImageStore
+from app.vision.panorama import PanoramaFeatures
+from app.vision.windows import WindowSet
+from tests.conftest import make_test_settings
+
+
+def fake_features(n_windows: int = 12, dim: int = 16, seed: int = 0) -> PanoramaFeatures:
+    rng = np.random.default_rng(seed)
+    desc = rng.normal(size=(n_windows, dim)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    windows = WindowSet(
+        descriptors=desc,
+        yaw_deg=np.linspace(-180, 180, n_windows, endpoint=False),
+        fov_deg=np.full(n_windows, 90.0),
+        width_cells=np.full(n_windows, 2),
+        start_cell=np.arange(n_windows),
+    )
+    return PanoramaFeatures(
+        band=rng.normal(size=(dim, 3, 8)).astype(np.float32), band_top_cell=1,
+        map_height_cells=4, map_width_cells=8, windows=windows, width_px=256, height_px=128,
+    )
+
+
+@pytest.fixture
+def settings(tmp_path):
+    return make_test_settings(tmp_path / "data")
+
+
+def test_images_are_content_addressed_and_deduplicated(settings):
+    store = ImageStore(settings)
+    data = b"\x89PNG fake image bytes" * 1000
+    sha, rel = store.save_stream(io.BytesIO(data), ".PNG")
+    assert sha == hashlib.sha256(data).hexdigest()
+    assert rel == f"images/{sha[:2]}/{sha}.png"
+    assert store.path(rel).read_bytes() == data
+    assert store.save_stream(data, "png") == (sha, rel)  # bytes, same content: same file
+    src = settings.data_dir / "src.bin"
+    src.write_bytes(data)
+    assert store.save_stream(src, "png") == (sha, rel)  # a path too
+    assert os.listdir(settings.uploads_tmp_dir) == []  # no temporary file left behind
+    store.delete(rel)
+    assert not store.path(rel).exists()
+    store.delete(rel)  # missing is fine
+
+
+def test_image_paths_cannot_escape_the_data_dir(settings):
+    with pytest.raises(StorageError):
+        ImageStore(settings).path("../../etc/passwd")
+
+
+def test_descriptors_round_trip(settings):
+    store = DescriptorStore(settings)
+    features = fake_features()
+    fingerprint = {"backbone": "tiny-test", "pooling": "gem", "pooling_conf": {"p": 3.0}}
+    rel = store.save(7, features, fingerprint)
+    assert rel == "descriptors/7.npz" and store.exists(7)
+    loaded = store.load(7)
+    np.testing.assert_array_equal(loaded.windows.descriptors, features.windows.descriptors)
+    np.testing.assert_allclose(loaded.windows.yaw_deg, features.windows.yaw_deg, atol=1e-4)
+    np.testing.assert_array_equal(loaded.windows.start_cell, features.windows.start_cell)
+    np.testing.assert_allclose(loaded.band, features.band, atol=2e-3)  # float16 on disk
+    assert loaded.band.dtype == np.float32
+    assert loaded.meta == {"band_top_cell": 1, "map_height_cells": 4, "map_width_cells": 8,
+                           "width_px": 256, "height_px": 128}
+    assert loaded.fingerprint == fingerprint
+    assert loaded.to_features().map_width_cells == 8
+    store.delete(7)
+    with pytest.raises(StorageError, match="missing"):
+        store.load(7)
+
+
+def test_half_precision_descriptors(settings):
+    store = DescriptorStore(settings, half_precision=True)
+    features = fake_features()
+    store.save(1, features, {})
+    loaded = store.load(1)
+    assert loaded.windows.descriptors.dtype == np.float32
+    np.testing.assert_allclose(loaded.windows.descriptors, features.windows.descriptors, atol=1e-3)
+
+
+def test_corrupt_descriptor_file_is_a_storage_error(settings):
+    store = DescriptorStore(settings)
+    store.save(3, fake_features(), {})
+    store.path(3).write_bytes(b"not a zip")
+    with pytest.raises(StorageError, match="corrupt"):
+        store.load(3)
+
+
+def test_unwritable_data_dir_is_a_clear_storage_error_and_leaves_nothing(settings):
+    store = DescriptorStore(settings)
+    store.save(1, fake_features(), {})
+    before = store.path(1).read_bytes()
+    # A file where the tmp directory should be: fails even for root (unlike chmod).
+    os.rmdir(settings.uploads_tmp_dir)
+    settings.uploads_tmp_dir.write_bytes(b"")
+    with pytest.raises(StorageError, match="writable"):
+        store.save(1, fake_features(seed=5), {})
+    assert store.path(1).read_bytes() == before  # the old file is intact
+
+
+def test_disk_full_is_a_storage_error(settings, monkeypatch):
+    store = DescriptorStore(settings)
+
+    def full(*_args, **_kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    with pytest.raises(StorageError, match="No space left"):
+        store.save(2, fake_features(), {})
+    assert not store.exists(2)
+    assert os.listdir(settings.uploads_tmp_dir) == []
