@@ -1,0 +1,213 @@
+"""A query photo -> ranked POSITIONS with headings.
+
+Flow: decode (header-checked) -> choose the FOV (request > EXIF > default) -> describe the
+query with the vision model -> FAISS search over all windows for enough distinct panoramas
+(restricted to the GPS prior when given) -> the vision core's ranking (`app.vision.localize`:
+best window per panorama, optional spatial re-scoring / rendered re-ranking, heading
+refinement) -> group panoramas closer than ``position_merge_m`` into one position, scored
+by its best panorama.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.core.config import Settings
+from app.exceptions import StorageError
+from app.models import Panorama, PanoramaStatus
+from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
+from app.services.views import PanoramaCache, view_url
+from app.vision.imageio import decode_image
+from app.vision.localize import Candidate, RankedCandidate, rank_candidates
+from app.vision.query import choose_fov
+
+logger = logging.getLogger(__name__)
+
+EARTH_RADIUS_M = 6_371_008.8
+#: How many times the candidate list is widened when grouping merged too many of them.
+MAX_WIDENINGS = 3
+
+
+@dataclass(frozen=True)
+class GpsPrior:
+    lat: float
+    lon: float
+    radius_m: float
+
+
+def haversine_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    """Great-circle distance in metres (WGS84 mean radius)."""
+    p1, p2 = math.radians(lat1), math.radians(lat2)
+    dp, dl = p2 - p1, math.radians(lon2 - lon1)
+    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(a)))
+
+
+def ids_within(session: Session, prior: GpsPrior) -> set[int]:
+    """Ready panoramas within ``prior.radius_m`` of the prior (bounding box in SQL, then
+    haversine)."""
+    dlat = math.degrees(prior.radius_m / EARTH_RADIUS_M)
+    query = select(Panorama.id, Panorama.lat, Panorama.lon).where(
+        Panorama.status == PanoramaStatus.READY.value,
+        Panorama.lat >= prior.lat - dlat,
+        Panorama.lat <= prior.lat + dlat,
+    )
+    cos_lat = math.cos(math.radians(prior.lat))
+    if cos_lat > 1e-6:
+        dlon = math.degrees(prior.radius_m / (EARTH_RADIUS_M * cos_lat))
+        if dlon < 180:
+            lo, hi = prior.lon - dlon, prior.lon + dlon
+            # A box crossing the antimeridian is left unrestricted in longitude (rare; the
+            # haversine below is exact anyway).
+            if lo >= -180 and hi <= 180:
+                query = query.where(Panorama.lon >= lo, Panorama.lon <= hi)
+    return {
+        int(pid)
+        for pid, lat, lon in session.execute(query).all()
+        if haversine_m(prior.lat, prior.lon, lat, lon) <= prior.radius_m
+    }
+
+
+@dataclass
+class _Position:
+    best: RankedCandidate
+    panorama: Panorama
+    members: list[int]
+
+
+def group_positions(ranked: list[RankedCandidate], rows: dict[int, Panorama], merge_m: float) -> list[_Position]:
+    """Best-first ranked panoramas -> best-first positions: a panorama within ``merge_m`` of
+    an earlier (better) position's best panorama joins it."""
+    positions: list[_Position] = []
+    for result in ranked:
+        row = rows.get(int(result.key))
+        if row is None:  # deleted while we searched
+            continue
+        for position in positions:
+            if haversine_m(position.panorama.lat, position.panorama.lon, row.lat, row.lon) < merge_m:
+                position.members.append(row.id)
+                break
+        else:
+            positions.append(_Position(best=result, panorama=row, members=[row.id]))
+    return positions
+
+
+def locate(
+    session: Session,
+    settings: Settings,
+    model,
+    index,
+    cache: PanoramaCache,
+    image_path: Path,
+    *,
+    top_n: int,
+    fov_deg: float | None = None,
+    prior: GpsPrior | None = None,
+) -> QueryResponsePublic:
+    """Answer ``POST /query`` for the staged upload at ``image_path``."""
+    started = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name: str, since: float) -> float:
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + (now - since) * 1000.0
+        return now
+
+    t = time.perf_counter()
+    decoded = decode_image(image_path.read_bytes(), settings.max_query_pixels,
+                           "PANOLOC_MAX_QUERY_PIXELS")
+    fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
+    t = lap("decode", t)
+    query = model.describe_query(decoded.rgb, fov, fov_source)
+    t = lap("cnn", t)
+
+    allowed = ids_within(session, prior) if prior is not None else None
+    positions: list[_Position] = []
+    if index.n_panoramas and (allowed is None or allowed):
+        n_candidates = max(top_n * 3, model.rank_options.rerank_k)
+        for _ in range(MAX_WIDENINGS + 1):
+            hits = index.search(query.descriptor, n_candidates, allowed_ids=allowed)
+            t = lap("search", t)
+            rows = _rows(session, [pid for pid, _ in hits])
+            candidates = [
+                _candidate(index, cache, rows[pid], model.pano_width_px)
+                for pid, _ in hits if pid in rows
+            ]
+            candidates = [c for c in candidates if c is not None]
+            t = lap("load", t)
+            ranked = rank_candidates(
+                query, candidates, model.rank_options, model.backbone, model.pooling,
+                model.pano_width_px, whitening=index.whitening,
+            )
+            t = lap("rank", t)
+            positions = group_positions(ranked, rows, settings.position_merge_m)
+            # Enough positions, or nothing more to fetch: done.
+            if len(positions) >= top_n or len(hits) < n_candidates:
+                break
+            n_candidates *= 4
+    timings.setdefault("search", 0.0)
+    results = [_result(p, prior) for p in positions[:top_n]]
+    timings["total"] = (time.perf_counter() - started) * 1000.0
+    return QueryResponsePublic(
+        results=results,
+        timings_ms=QueryTimingsPublic(**{k: round(v, 2) for k, v in timings.items()}),
+        model=f"{model.name}+{settings.pooling}",
+        fov_deg=fov,
+        fov_source=fov_source,
+        n_panoramas=index.n_panoramas,
+    )
+
+
+def _rows(session: Session, ids: list[int]) -> dict[int, Panorama]:
+    if not ids:
+        return {}
+    return {p.id: p for p in session.scalars(select(Panorama).where(Panorama.id.in_(ids)))}
+
+
+def _candidate(index, cache: PanoramaCache, row: Panorama, pano_width_px: int) -> Candidate | None:
+    try:
+        stored = index.windows_of(row.id)
+    except StorageError as exc:  # deleted (or its file lost) between search and now
+        logger.warning("panorama %s left out of this answer: %s", row.id, exc.message)
+        return None
+    windows = stored.windows
+    if index.whitening is not None:
+        # The ranking compares the whitened query with windows whitened the same way.
+        windows = replace(windows, descriptors=index.whitening.apply(windows.descriptors))
+    image_path = row.image_path
+    return Candidate(
+        key=row.id,
+        windows=windows,
+        band=stored.band,
+        band_top_cell=stored.band_top_cell,
+        map_height_cells=stored.map_height_cells,
+        pano_heading_deg=row.heading_deg,
+        load_image=lambda: cache.get(image_path, pano_width_px),
+    )
+
+
+def _result(position: _Position, prior: GpsPrior | None) -> QueryResultPublic:
+    best, row = position.best, position.panorama
+    heading = float(best.heading_deg)
+    fov = float(best.fov_deg)
+    return QueryResultPublic(
+        panorama_id=row.id,
+        lat=row.lat,
+        lon=row.lon,
+        score=round(float(best.score), 6),
+        heading_deg=round(heading, 2),
+        fov_deg=round(fov, 2),
+        confidence=round(float(best.confidence), 6),
+        view_url=view_url(row.id, heading, fov),
+        yaw_deg=round(float(best.yaw_deg), 2),
+        member_panorama_ids=position.members,
+        distance_m=(round(haversine_m(prior.lat, prior.lon, row.lat, row.lon), 2)
+                    if prior is not None else None),
+    )
