@@ -72,6 +72,9 @@ class Panorama(Base):
     __table_args__ = (
         Index("ix_panoramas_status", "status"),
         UniqueConstraint("sha256", name="uq_panoramas_sha256"),
+        # Ids are never reused (SQLite AUTOINCREMENT): descriptor files and index entries are
+        # keyed by id, so a deleted panorama's id must not come back as another one.
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)

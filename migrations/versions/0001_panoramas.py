@@ -42,6 +42,7 @@ def upgrade() -> None:
         sa.Column("created_at", UTCDateTime(), nullable=False),
         sa.Column("updated_at", UTCDateTime(), nullable=False),
         sa.UniqueConstraint("sha256", name="uq_panoramas_sha256"),
+        sqlite_autoincrement=True,
     )
     op.create_index("ix_panoramas_status", "panoramas", ["status"])
     op.create_index("ix_panoramas_external_id", "panoramas", ["external_id"])

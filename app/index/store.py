@@ -1,0 +1,541 @@
+"""The FAISS index over every window descriptor of every ready panorama.
+
+The index is derived data: the descriptor files (`app.storage.DescriptorStore`) are the source
+of truth, the DB says which panoramas are ready. The index can always be rebuilt from them
+(`rebuild`), is kept in step with the DB cheaply (`sync`, polled by the API), and is
+snapshotted to ``<data_dir>/index/`` so a restart need not re-read every descriptor file.
+
+FAISS ids encode both keys: ``label = panorama_id << WINDOW_BITS | window_index``, so removing a
+panorama is one id range and a panorama can never be in the index twice. Scores are inner
+products of L2-normalised descriptors (cosine), higher is better.
+
+Snapshot files (written with write + rename, the manifest last, so a crash in between leaves a
+manifest whose checksum does not match and the snapshot is rebuilt, never served wrong):
+
+- ``faiss.index``: the serialised FAISS index;
+- ``whitening.npz``: the PCA whitening (only when ``Settings.whitening``);
+- ``manifest.json``: fingerprint hash, factory string, sorted panorama ids with their window
+  counts, vector count, dimension and the SHA-256 of the two files above.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import faiss
+import numpy as np
+from sqlalchemy import Engine, func, select
+
+from app.core.config import Settings
+from app.exceptions import StorageError
+from app.models import Panorama, PanoramaStatus
+from app.storage import DescriptorStore, StoredDescriptors
+
+logger = logging.getLogger(__name__)
+
+#: Low bits of a FAISS label hold the window index (up to ~1M windows per panorama).
+WINDOW_BITS = 20
+MANIFEST_VERSION = 1
+#: An IVF index needs this many training vectors per list before it is worth training.
+_MIN_TRAIN_PER_LIST = 39
+_WINDOWS_CACHE_SIZE = 512
+
+
+def labels_for(panorama_id: int, n_windows: int) -> np.ndarray:
+    return (np.int64(panorama_id) << WINDOW_BITS) + np.arange(n_windows, dtype=np.int64)
+
+
+def _sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+@dataclass(frozen=True)
+class _DbSummary:
+    """Cheap fingerprint of the ready set: changes whenever a panorama becomes ready, stops
+    being ready, or a ready row is touched."""
+
+    count: int
+    max_updated_at: Any
+    id_sum: int
+
+
+class PanoramaIndex:
+    """Thread-safe FAISS index of all windows of all ready panoramas of one model.
+
+    ``fingerprint_hash`` is the `VisionModel.fingerprint_hash` of the model serving queries;
+    panoramas whose descriptors were made by another model are skipped (with a warning) until
+    ``panoloc reindex --re-extract`` has re-extracted them.
+    """
+
+    def __init__(self, settings: Settings, fingerprint_hash: str):
+        self.settings = settings
+        self.fingerprint_hash = fingerprint_hash
+        self.descriptors = DescriptorStore(settings)
+        self.index_dir = Path(settings.index_dir)
+        self.factory = settings.index_factory
+        self.whitening = None  # app.vision.whitening.PCAWhitening when enabled and learned
+        self._lock = threading.RLock()
+        self._index: faiss.Index | None = None
+        self._dim: int | None = None  # vectors in the index (after whitening)
+        self._input_dim: int | None = None  # raw descriptors (and queries)
+        #: panorama id -> number of windows it has in the index
+        self._windows: dict[int, int] = {}
+        self._n_vectors = 0
+        self._summary: _DbSummary | None = None
+        #: panorama ids skipped (fingerprint mismatch, unreadable file) at the current summary
+        self._skipped: set[int] = set()
+        #: ids removed by `remove`, with the generation they were removed at (see `sync`)
+        self._generation = 0
+        self._tombstones: dict[int, int] = {}
+        self._cache: collections.OrderedDict[int, StoredDescriptors] = collections.OrderedDict()
+
+    # --- sizes -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        """Number of window vectors in the index."""
+        return self._n_vectors
+
+    @property
+    def n_panoramas(self) -> int:
+        return len(self._windows)
+
+    @property
+    def panorama_ids(self) -> set[int]:
+        with self._lock:
+            return set(self._windows)
+
+    def __contains__(self, panorama_id: object) -> bool:
+        return panorama_id in self._windows
+
+    @property
+    def dim(self) -> int | None:
+        return self._dim
+
+    # --- DB reading ----------------------------------------------------------------------
+    def _db_summary(self, engine: Engine) -> _DbSummary:
+        with engine.connect() as conn:
+            row = conn.execute(
+                select(
+                    func.count(Panorama.id),
+                    func.max(Panorama.updated_at),
+                    func.coalesce(func.sum(Panorama.id), 0),
+                ).where(Panorama.status == PanoramaStatus.READY.value)
+            ).one()
+        return _DbSummary(int(row[0]), row[1], int(row[2]))
+
+    def _ready_rows(self, engine: Engine) -> dict[int, str | None]:
+        """Ready panorama id -> model fingerprint hash."""
+        with engine.connect() as conn:
+            rows = conn.execute(
+                select(Panorama.id, Panorama.model_fingerprint).where(
+                    Panorama.status == PanoramaStatus.READY.value
+                )
+            ).all()
+        return {int(pid): fp for pid, fp in rows}
+
+    def _usable_ids(self, ready: dict[int, str | None]) -> tuple[list[int], list[int]]:
+        usable = sorted(pid for pid, fp in ready.items() if fp == self.fingerprint_hash)
+        stale = sorted(pid for pid, fp in ready.items() if fp != self.fingerprint_hash)
+        return usable, stale
+
+    def _load_many(self, ids: list[int]) -> tuple[dict[int, StoredDescriptors], list[int]]:
+        loaded: dict[int, StoredDescriptors] = {}
+        bad: list[int] = []
+        for pid in ids:
+            try:
+                loaded[pid] = self.descriptors.load(pid)
+            except StorageError as exc:
+                logger.warning("panorama %d left out of the index: %s", pid, exc.message)
+                bad.append(pid)
+        return loaded, bad
+
+    # --- building ------------------------------------------------------------------------
+    def _new_index(self, dim: int, train: np.ndarray | None) -> faiss.Index:
+        """An empty index of ``self.factory`` (trained on ``train`` when it needs training);
+        falls back to exact ``Flat`` when there are too few vectors to train on."""
+        metric = faiss.METRIC_INNER_PRODUCT
+        if self.factory.strip().lower() in ("flat", "idmap,flat", "idmap2,flat"):
+            return faiss.index_factory(dim, "IDMap2,Flat", metric)
+        index = faiss.index_factory(dim, self.factory, metric)
+        ivf = faiss.try_extract_index_ivf(index)
+        if not index.is_trained:
+            n_needed = max(256, (ivf.nlist if ivf is not None else 1) * _MIN_TRAIN_PER_LIST)
+            if train is None or len(train) < n_needed:
+                logger.warning(
+                    "index factory %r needs >= %d training vectors, have %d: using exact Flat "
+                    "until `panoloc reindex` with more panoramas",
+                    self.factory, n_needed, 0 if train is None else len(train),
+                )
+                return faiss.index_factory(dim, "IDMap2,Flat", metric)
+            index.train(np.ascontiguousarray(train, dtype=np.float32))
+        if ivf is None:
+            index = faiss.IndexIDMap2(index)
+        else:
+            ivf.nprobe = self.settings.index_nprobe
+        return index
+
+    def _vectors(self, stored: StoredDescriptors) -> np.ndarray:
+        x = stored.windows.descriptors
+        if self.whitening is not None:
+            x = self.whitening.apply(x)
+        return np.ascontiguousarray(x, dtype=np.float32)
+
+    def _fit_whitening(self, loaded: dict[int, StoredDescriptors]) -> None:
+        self.whitening = None
+        if not self.settings.whitening or not loaded:
+            return
+        from app.vision.whitening import PCAWhitening
+
+        x = np.concatenate([s.windows.descriptors for s in loaded.values()])
+        dim = min(self.settings.whitening_dim, x.shape[1], len(x) - 1)
+        if dim < 2:
+            logger.warning("too few descriptors (%d) to learn a whitening; not whitening", len(x))
+            return
+        self.whitening = PCAWhitening.fit(x, dim)
+        logger.info("learned PCA whitening %d -> %d from %d descriptors", x.shape[1], dim, len(x))
+
+    def _add(self, pid: int, stored: StoredDescriptors) -> None:
+        """Add one panorama's windows (caller holds the lock)."""
+        raw_dim = stored.windows.dim
+        if self._input_dim is not None and raw_dim != self._input_dim:
+            logger.warning(
+                "panorama %d has %d-dim descriptors, the index %d: left out", pid, raw_dim, self._input_dim
+            )
+            self._skipped.add(pid)
+            return
+        x = self._vectors(stored)
+        if pid in self._windows:  # never twice: replace
+            self._remove_locked(pid)
+        if self._index is None:
+            self._input_dim, self._dim = raw_dim, x.shape[1]
+            self._index = self._new_index(self._dim, x)
+        self._index.add_with_ids(x, labels_for(pid, len(x)))
+        self._windows[pid] = len(x)
+        self._n_vectors += len(x)
+
+    def _remove_locked(self, pid: int) -> bool:
+        n = self._windows.pop(pid, None)
+        self._cache.pop(pid, None)
+        if n is None or self._index is None:
+            return False
+        lo = int(pid) << WINDOW_BITS
+        removed = self._index.remove_ids(faiss.IDSelectorRange(lo, lo + (1 << WINDOW_BITS)))
+        self._n_vectors -= int(removed)
+        return True
+
+    def rebuild(self, engine: Engine) -> None:
+        """Build a fresh index from the DB's ready panoramas and their descriptor files."""
+        ready_summary = self._db_summary(engine)
+        usable, stale = self._usable_ids(self._ready_rows(engine))
+        if stale:
+            logger.warning(
+                "%d ready panorama(s) were described by another model (ids %s...): skipped; run "
+                "`panoloc reindex --re-extract`", len(stale), stale[:10],
+            )
+        loaded, bad = self._load_many(usable)
+        with self._lock:
+            self._fit_whitening(loaded)
+            self._index = None
+            self._dim = self._input_dim = None
+            self._windows = {}
+            self._n_vectors = 0
+            self._cache.clear()
+            self._skipped = set(stale) | set(bad)
+            if loaded:
+                first = loaded[min(loaded)]
+                same_dim = [s for s in loaded.values() if s.windows.dim == first.windows.dim]
+                train = np.concatenate([self._vectors(s) for s in same_dim])
+                self._input_dim, self._dim = first.windows.dim, train.shape[1]
+                self._index = self._new_index(self._dim, train)
+                for pid in sorted(loaded):
+                    self._add(pid, loaded[pid])
+            self._summary = ready_summary
+            self._tombstones.clear()
+        logger.info("index rebuilt: %d panoramas, %d vectors", self.n_panoramas, len(self))
+
+    def sync(self, engine: Engine) -> bool:
+        """Bring the index in line with the DB: add newly ready panoramas, drop the ones no
+        longer ready. One aggregate query when nothing changed. True when the index changed."""
+        summary = self._db_summary(engine)
+        with self._lock:
+            if summary == self._summary:
+                return False
+            generation = self._generation
+            indexed = set(self._windows)
+            skipped = set(self._skipped)
+        ready = self._ready_rows(engine)
+        usable, stale = self._usable_ids(ready)
+        usable_set = set(usable)
+        to_add = sorted(usable_set - indexed - skipped)
+        for pid in sorted(set(stale) - skipped):
+            logger.warning(
+                "panorama %d was described by another model: not indexed; run "
+                "`panoloc reindex --re-extract`", pid,
+            )
+        loaded, bad = self._load_many(to_add)
+        changed = False
+        with self._lock:
+            for pid in sorted(set(self._windows) - usable_set):
+                changed |= self._remove_locked(pid)
+            for pid, stored in loaded.items():
+                # Removed by `remove` (the API deleting it) but the DB we read still had it:
+                # it stays removed until the DB no longer lists it as ready.
+                if pid in self._tombstones:
+                    continue
+                self._add(pid, stored)
+                changed = True
+            self._skipped = (skipped & set(ready)) | set(stale) | set(bad)
+            self._tombstones = {
+                p: g for p, g in self._tombstones.items() if p in ready or g > generation
+            }
+            self._summary = summary
+        if changed:
+            logger.info("index synced: %d panoramas, %d vectors", self.n_panoramas, len(self))
+        return changed
+
+    def remove(self, panorama_id: int) -> bool:
+        """Forget a panorama now (its windows stop matching immediately)."""
+        with self._lock:
+            self._generation += 1
+            self._tombstones[int(panorama_id)] = self._generation
+            return self._remove_locked(int(panorama_id))
+
+    # --- searching -----------------------------------------------------------------------
+    def search(
+        self,
+        query_vec: np.ndarray,
+        top_n: int,
+        allowed_ids: set[int] | list[int] | None = None,
+    ) -> list[tuple[int, float]]:
+        """Best-first ``(panorama_id, best_window_score)`` for up to ``top_n`` DISTINCT
+        panoramas (restricted to ``allowed_ids`` when given).
+
+        ``query_vec`` is the raw (L2-normalised) query descriptor; the index applies its
+        whitening itself. Windows are fetched in growing batches until ``top_n`` distinct
+        panoramas are found or the candidates are exhausted.
+        """
+        if top_n <= 0:
+            return []
+        q = np.asarray(query_vec, dtype=np.float32).reshape(1, -1)
+        with self._lock:
+            if self._index is None or self._n_vectors == 0:
+                return []
+            if q.shape[1] != self._input_dim:
+                raise ValueError(
+                    f"query descriptor has {q.shape[1]} dims, the index holds {self._input_dim}"
+                )
+            if self.whitening is not None:
+                q = np.ascontiguousarray(self.whitening.apply(q), dtype=np.float32)
+            params = None
+            if allowed_ids is not None:
+                allowed = sorted(int(p) for p in allowed_ids if int(p) in self._windows)
+                if not allowed:
+                    return []
+                n_candidates = sum(self._windows[p] for p in allowed)
+                labels = np.concatenate([labels_for(p, self._windows[p]) for p in allowed])
+                params = self._search_params(faiss.IDSelectorBatch(labels), exhaustive=True)
+            else:
+                n_candidates = self._n_vectors
+                params = self._search_params(None, exhaustive=False)
+            mean_windows = max(1, self._n_vectors // max(1, len(self._windows)))
+            k = min(n_candidates, max(64, top_n * mean_windows))
+            while True:
+                scores, labels_found = self._index.search(q, k, params=params)
+                valid = labels_found[0] >= 0
+                best: dict[int, float] = {}
+                for label, score in zip(labels_found[0][valid], scores[0][valid]):
+                    pid = int(label) >> WINDOW_BITS
+                    if pid not in best:  # results are best-first: the first is the best
+                        best[pid] = float(score)
+                if len(best) >= top_n or k >= n_candidates or valid.sum() < k:
+                    break
+                k = min(n_candidates, k * 4)
+        return sorted(best.items(), key=lambda kv: -kv[1])[:top_n]
+
+    def _search_params(self, selector, exhaustive: bool):
+        ivf = faiss.try_extract_index_ivf(self._index)
+        if ivf is not None:
+            # With a candidate filter, scan every list: the allowed panoramas may sit anywhere.
+            nprobe = ivf.nlist if exhaustive else self.settings.index_nprobe
+            return faiss.SearchParametersIVF(sel=selector, nprobe=nprobe) if selector else (
+                faiss.SearchParametersIVF(nprobe=nprobe)
+            )
+        return faiss.SearchParameters(sel=selector) if selector is not None else None
+
+    def windows_of(self, panorama_id: int) -> StoredDescriptors:
+        """The stored descriptors (windows, band) of a panorama, cached in memory."""
+        pid = int(panorama_id)
+        with self._lock:
+            stored = self._cache.get(pid)
+            if stored is not None:
+                self._cache.move_to_end(pid)
+                return stored
+        stored = self.descriptors.load(pid)
+        with self._lock:
+            self._cache[pid] = stored
+            while len(self._cache) > _WINDOWS_CACHE_SIZE:
+                self._cache.popitem(last=False)
+        return stored
+
+    # --- snapshot ------------------------------------------------------------------------
+    @property
+    def _index_path(self) -> Path:
+        return self.index_dir / "faiss.index"
+
+    @property
+    def _whitening_path(self) -> Path:
+        return self.index_dir / "whitening.npz"
+
+    @property
+    def _manifest_path(self) -> Path:
+        return self.index_dir / "manifest.json"
+
+    def snapshot(self) -> None:
+        """Write the index to ``<data_dir>/index/`` atomically (manifest last)."""
+        with self._lock:
+            ids = sorted(self._windows)
+            manifest: dict[str, Any] = {
+                "version": MANIFEST_VERSION,
+                "fingerprint_hash": self.fingerprint_hash,
+                "index_factory": self.factory,
+                "whitening": self.settings.whitening,
+                "panorama_ids": ids,
+                "window_counts": [self._windows[p] for p in ids],
+                "vector_count": self._n_vectors,
+                "dim": self._dim,
+                "input_dim": self._input_dim,
+            }
+            index_bytes = (
+                faiss.serialize_index(self._index).tobytes() if self._index is not None else b""
+            )
+            whitening = self.whitening
+        try:
+            _atomic_write_bytes(self._index_path, index_bytes)
+            manifest["faiss_sha256"] = hashlib.sha256(index_bytes).hexdigest()
+            if whitening is not None:
+                fd, tmp = tempfile.mkstemp(dir=self.index_dir, suffix=".npz")
+                os.close(fd)
+                try:
+                    whitening.save(tmp)
+                    os.replace(tmp, self._whitening_path)
+                finally:
+                    with contextlib.suppress(OSError):
+                        os.unlink(tmp)
+                manifest["whitening_sha256"] = _sha256_file(self._whitening_path)
+            _atomic_write_bytes(
+                self._manifest_path, json.dumps(manifest, indent=1).encode()
+            )
+        except OSError as exc:
+            raise StorageError(f"could not write the index snapshot to {self.index_dir}: {exc}") from exc
+        logger.info("index snapshot written: %d panoramas, %d vectors", len(ids), manifest["vector_count"])
+
+    def _try_load_snapshot(self, engine: Engine) -> str | None:
+        """Load the snapshot if it is exactly right for the DB and model; else the reason."""
+        try:
+            manifest = json.loads(self._manifest_path.read_text())
+        except FileNotFoundError:
+            return "no snapshot"
+        except (OSError, ValueError) as exc:
+            return f"unreadable manifest ({exc})"
+        if manifest.get("version") != MANIFEST_VERSION:
+            return f"manifest version {manifest.get('version')!r} != {MANIFEST_VERSION}"
+        if manifest.get("fingerprint_hash") != self.fingerprint_hash:
+            return "made by another model (fingerprint differs)"
+        if manifest.get("index_factory") != self.factory or bool(manifest.get("whitening")) != bool(
+            self.settings.whitening
+        ):
+            return "made with other index settings (factory or whitening)"
+        summary = self._db_summary(engine)
+        usable, _ = self._usable_ids(self._ready_rows(engine))
+        if usable != manifest.get("panorama_ids"):
+            return "the DB's ready set differs from the snapshot's"
+        try:
+            index_bytes = self._index_path.read_bytes()
+        except OSError as exc:
+            return f"unreadable index file ({exc})"
+        if hashlib.sha256(index_bytes).hexdigest() != manifest.get("faiss_sha256"):
+            return "index file checksum mismatch (corrupt or partly written)"
+        whitening = None
+        if self.settings.whitening and manifest.get("whitening_sha256"):
+            try:
+                if _sha256_file(self._whitening_path) != manifest["whitening_sha256"]:
+                    return "whitening file checksum mismatch"
+                from app.vision.whitening import PCAWhitening
+
+                whitening = PCAWhitening.load(self._whitening_path)
+            except (OSError, ValueError, KeyError) as exc:
+                return f"unreadable whitening file ({exc})"
+        try:
+            index = (
+                faiss.deserialize_index(np.frombuffer(index_bytes, dtype=np.uint8))
+                if index_bytes
+                else None
+            )
+        except RuntimeError as exc:
+            return f"index file does not deserialise ({exc})"
+        vector_count = int(manifest.get("vector_count", -1))
+        if (index.ntotal if index is not None else 0) != vector_count:
+            return "index vector count differs from the manifest"
+        counts = manifest.get("window_counts", [])
+        if len(counts) != len(usable) or sum(counts) != vector_count:
+            return "window counts in the manifest are inconsistent"
+        with self._lock:
+            self._index = index
+            self._dim = manifest.get("dim")
+            self._input_dim = manifest.get("input_dim")
+            ivf = faiss.try_extract_index_ivf(index) if index is not None else None
+            if ivf is not None:
+                ivf.nprobe = self.settings.index_nprobe
+            self.whitening = whitening
+            self._windows = dict(zip(usable, (int(c) for c in counts)))
+            self._n_vectors = vector_count
+            self._cache.clear()
+            self._summary = summary
+            self._skipped = set()
+            self._tombstones.clear()
+        return None
+
+    def load_or_rebuild(self, engine: Engine) -> str:
+        """On start: load the snapshot when it matches the DB and model and verifies, else
+        rebuild and write a new snapshot. Returns ``"loaded"`` or ``"rebuilt"``."""
+        reason = self._try_load_snapshot(engine)
+        if reason is None:
+            logger.info("index snapshot loaded: %d panoramas, %d vectors", self.n_panoramas, len(self))
+            # The DB may have moved between the checks and now: catch up.
+            self.sync(engine)
+            return "loaded"
+        logger.info("rebuilding the index from descriptors: %s", reason)
+        self.rebuild(engine)
+        try:
+            self.snapshot()
+        except StorageError as exc:
+            logger.warning("index built but not snapshotted: %s", exc.message)
+        return "rebuilt"
