@@ -63,35 +63,52 @@ def window_starts(W: int, width_cells: int, stride_cells: int = 1, wrap: bool = 
     return np.arange(0, W - width_cells + 1, stride_cells, dtype=np.int64)
 
 
-def _extend_circular(x: np.ndarray, width_cells: int, wrap: bool) -> np.ndarray:
-    """``... x W`` -> ``... x (W + width - 1)`` with the first columns appended (wrap)."""
-    if not wrap or width_cells <= 1:
-        return x
-    return np.concatenate([x, x[..., : width_cells - 1]], axis=-1)
+def _sliding_max_rows(x: np.ndarray, width: int) -> np.ndarray:
+    """``L x M`` -> ``(L - width + 1) x M``: row ``t`` is the maximum of rows ``t..t+width-1``.
 
-
-def sliding_max(x: np.ndarray, width: int) -> np.ndarray:
-    """Maximum over every run of ``width`` consecutive entries of the last axis.
-
-    ``... x L`` -> ``... x (L - width + 1)``; output ``t`` is ``max(x[..., t:t + width])``.
-    van Herk / Gil-Werman: split the axis into blocks of ``width``; the window starting at
-    ``t`` is the union of the suffix of ``t``'s block and the prefix of the next block up to
-    ``t + width - 1``, so the cost is a few passes over ``x`` whatever ``width`` is.
+    van Herk / Gil-Werman: split the rows into blocks of ``width``; the run starting at ``t``
+    is the union of the suffix of ``t``'s block and the prefix of the next block up to
+    ``t + width - 1``, so the cost is a few passes over ``x`` whatever ``width`` is. Running
+    along the first axis keeps every step a vectorised operation on contiguous rows.
     """
-    L = x.shape[-1]
+    L, M = x.shape
     if not 1 <= width <= L:
         raise ValueError(f"sliding max width must be in [1, {L}], got {width}")
     if width == 1:
         return x.copy()
     n_blocks = -(-L // width)
     pad = n_blocks * width - L
-    lead = x.shape[:-1]
-    xp = np.concatenate([x, np.full(lead + (pad,), -np.inf, dtype=x.dtype)], axis=-1)
-    blocks = xp.reshape(lead + (n_blocks, width))
-    prefix = np.maximum.accumulate(blocks, axis=-1).reshape(lead + (-1,))
-    suffix = np.maximum.accumulate(blocks[..., ::-1], axis=-1)[..., ::-1].reshape(lead + (-1,))
+    xp = np.concatenate([x, np.full((pad, M), -np.inf, dtype=x.dtype)], axis=0)
+    prefix = xp.reshape(n_blocks, width, M)  # a copy: xp is fresh
+    suffix = prefix.copy()
+    # One in-place maximum per position within the block, each over all blocks at once: the
+    # same L x M work as np.maximum.accumulate(axis=1) but ~20x faster in numpy.
+    for j in range(1, width):
+        np.maximum(prefix[:, j - 1], prefix[:, j], out=prefix[:, j])
+        np.maximum(suffix[:, width - j], suffix[:, width - j - 1], out=suffix[:, width - j - 1])
+    prefix, suffix = prefix.reshape(-1, M), suffix.reshape(-1, M)
     n_out = L - width + 1
-    return np.maximum(suffix[..., :n_out], prefix[..., width - 1 : width - 1 + n_out])
+    return np.maximum(suffix[:n_out], prefix[width - 1 : width - 1 + n_out])
+
+
+def sliding_max(x: np.ndarray, width: int) -> np.ndarray:
+    """Maximum over every run of ``width`` consecutive entries of the last axis.
+
+    ``... x L`` -> ``... x (L - width + 1)``; output ``t`` is ``max(x[..., t:t + width])``,
+    in time independent of ``width`` (see :func:`_sliding_max_rows`).
+    """
+    x = np.asarray(x)
+    lead, L = x.shape[:-1], x.shape[-1]
+    rows = np.ascontiguousarray(np.moveaxis(x, -1, 0).reshape(L, -1))  # L x M
+    out = _sliding_max_rows(rows, width)
+    return np.moveaxis(out.reshape((out.shape[0],) + lead), 0, -1)
+
+
+def _extend_rows(x: np.ndarray, width_cells: int, wrap: bool) -> np.ndarray:
+    """``W x ...`` -> ``(W + width - 1) x ...`` with the first rows appended (wrap)."""
+    if not wrap or width_cells <= 1:
+        return x
+    return np.concatenate([x, x[: width_cells - 1]], axis=0)
 
 
 def _check_band(band: np.ndarray) -> np.ndarray:
@@ -108,7 +125,8 @@ class Pooling:
     """A pooling of ``K x h x w`` feature maps into ``K``-vectors.
 
     Subclasses set ``name`` and ``default_conf`` (merged under the caller's conf, hloc style)
-    and implement ``_pool_windows(band, width, starts, wrap) -> (N, K)`` (not normalised).
+    and implement ``_pool_windows(band, width, starts, wrap) -> (N, K)`` (not normalised;
+    ``band`` arrives as float32).
     """
 
     name: ClassVar[str] = ""
@@ -143,7 +161,7 @@ class Pooling:
         starts = window_starts(W, width_cells, stride_cells, wrap)
         if len(starts) == 0:
             return np.zeros((0, K), dtype=np.float32)
-        desc = self._pool_windows(band.astype(np.float64, copy=False), width_cells, starts, wrap)
+        desc = self._pool_windows(band.astype(np.float32, copy=False), width_cells, starts, wrap)
         return l2_normalize(desc.astype(np.float32), axis=1)
 
     def pool_map(self, fmap: np.ndarray) -> np.ndarray:
@@ -207,9 +225,19 @@ class GeM(Pooling):
     ) -> np.ndarray:
         p, eps = float(self.conf["p"]), float(self.conf["eps"])
         K, h, _ = band.shape
-        powered = np.maximum(band, eps) ** p  # K x h x W
-        col_sums = powered.sum(axis=1)  # K x W
-        col_sums = _extend_circular(col_sums, width_cells, wrap)  # K x (W + width - 1)
+        clamped = np.maximum(band, np.float32(eps))  # K x h x W
+        # Products are much faster than a float power for the usual integer p.
+        if p == 1.0:
+            powered = clamped
+        elif p == 2.0:
+            powered = clamped * clamped
+        elif p == 3.0:
+            powered = clamped * clamped * clamped
+        else:
+            powered = np.power(clamped, np.float32(p))
+        # Sums in float64: prefix differences must not lose the small windows' mass.
+        col_sums = powered.sum(axis=1, dtype=np.float64)  # K x W
+        col_sums = _extend_rows(col_sums.T, width_cells, wrap).T  # K x (W + width - 1)
         prefix = np.zeros((K, col_sums.shape[1] + 1), dtype=np.float64)
         np.cumsum(col_sums, axis=1, out=prefix[:, 1:])
         window_sums = prefix[:, starts + width_cells] - prefix[:, starts]  # K x N
@@ -231,8 +259,9 @@ class MAC(Pooling):
     def _pool_windows(
         self, band: np.ndarray, width_cells: int, starts: np.ndarray, wrap: bool
     ) -> np.ndarray:
-        col_max = _extend_circular(band.max(axis=1), width_cells, wrap)  # K x (W + width - 1)
-        return sliding_max(col_max, width_cells)[:, starts].T  # N x K
+        col_max = np.ascontiguousarray(band.max(axis=1).T)  # K x h x W -> W x K
+        col_max = _extend_rows(col_max, width_cells, wrap)  # (W + width - 1) x K
+        return _sliding_max_rows(col_max, width_cells)[starts]  # N x K
 
 
 # --- R-MAC -----------------------------------------------------------------------------------
@@ -293,13 +322,18 @@ class RMAC(Pooling):
     ) -> np.ndarray:
         K, h, _ = band.shape
         regions = rmac_regions(h, width_cells, int(self.conf["levels"]))
+        cols_first = np.ascontiguousarray(band.transpose(2, 1, 0))  # K x h x W -> W x h x K
         total = np.zeros((len(starts), K), dtype=np.float64)
+        row_max: dict[tuple[int, int], np.ndarray] = {}
         sliding: dict[tuple[int, int, int], np.ndarray] = {}
         for row0, n_rows, col0, n_cols in regions:
+            if (row0, n_rows) not in row_max:
+                col_max = cols_first[:, row0 : row0 + n_rows].max(axis=1)  # W x K
+                row_max[row0, n_rows] = _extend_rows(col_max, width_cells, wrap)  # (W+width-1) x K
             key = (row0, n_rows, n_cols)
             if key not in sliding:
-                col_max = band[:, row0 : row0 + n_rows, :].max(axis=1)  # K x W
-                col_max = _extend_circular(col_max, width_cells, wrap)  # K x (W + width - 1)
-                sliding[key] = sliding_max(col_max, n_cols)  # K x (W + width - n_cols)
-            total += l2_normalize(sliding[key][:, starts + col0].T, axis=1)
+                sliding[key] = _sliding_max_rows(row_max[row0, n_rows], n_cols)
+            region = sliding[key][starts + col0]  # N x K
+            norm = np.linalg.norm(region, axis=1, keepdims=True)
+            total += region / np.maximum(norm, _NORM_EPS)
         return total
