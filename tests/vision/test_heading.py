@@ -146,3 +146,15 @@ def test_parabola_vertex():
     f = lambda x: -((x - 0.3) ** 2)  # noqa: E731
     assert parabola_vertex(1.0, f(-1.0), f(0.0), 2.0, f(2.0)) == pytest.approx(0.3)
     assert parabola_vertex(1.0, 1.0, 0.0, 1.0, 1.0) is None
+
+
+def test_uneven_gap_at_the_seam_still_refines():
+    """32 cells, stride 3, wrap: windows start at 0..30, so the seam gap is 2 cells."""
+    ws = _windows(stride=3)
+    first = int(np.argmin(ws.start_cell))
+    for peak_offset_cells in (-0.6, -0.3, 0.4):
+        peak = float(ws.yaw_deg[first] + peak_offset_cells * CELL_DEG)
+        est = estimate_heading(_bump(ws.yaw_deg, peak, sigma_cells=4.0), ws)
+        assert est.window_index == first
+        assert est.yaw_deg != ws.yaw_deg[first]
+        assert angular_distance_deg(est.yaw_deg, peak) / CELL_DEG < 0.1
