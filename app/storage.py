@@ -22,14 +22,16 @@ import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
 from app.core.config import Settings
 from app.exceptions import StorageError
-from app.vision.panorama import PanoramaFeatures
 from app.vision.windows import WindowSet
+
+if TYPE_CHECKING:  # importing it at run time would pull in torch (via the backbones)
+    from app.vision.panorama import PanoramaFeatures
 
 logger = logging.getLogger(__name__)
 
@@ -161,6 +163,8 @@ class StoredDescriptors:
         }
 
     def to_features(self) -> PanoramaFeatures:
+        from app.vision.panorama import PanoramaFeatures
+
         return PanoramaFeatures(
             band=self.band,
             band_top_cell=self.band_top_cell,

@@ -441,14 +441,7 @@ class PanoramaIndex:
             _atomic_write_bytes(self._index_path, index_bytes)
             manifest["faiss_sha256"] = hashlib.sha256(index_bytes).hexdigest()
             if whitening is not None:
-                fd, tmp = tempfile.mkstemp(dir=self.index_dir, suffix=".npz")
-                os.close(fd)
-                try:
-                    whitening.save(tmp)
-                    os.replace(tmp, self._whitening_path)
-                finally:
-                    with contextlib.suppress(OSError):
-                        os.unlink(tmp)
+                whitening.save(self._whitening_path)  # atomic itself
                 manifest["whitening_sha256"] = _sha256_file(self._whitening_path)
             _atomic_write_bytes(
                 self._manifest_path, json.dumps(manifest, indent=1).encode()

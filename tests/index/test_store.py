@@ -234,3 +234,23 @@ def test_query_of_the_wrong_dimension_is_a_clear_error(db_settings, db_engine):
     index.rebuild(db_engine)
     with pytest.raises(ValueError, match="dims"):
         index.search(np.ones(DIM + 1, np.float32), 3)
+
+
+def test_whitening_is_learned_applied_to_queries_and_snapshotted(db_settings, db_engine):
+    settings = db_settings.model_copy(update={"whitening": True, "whitening_dim": 8})
+    ids = [make_ready(settings, db_engine, seed) for seed in range(6)]
+    index = PanoramaIndex(settings, FP)
+    assert index.load_or_rebuild(db_engine) == "rebuilt"
+    assert index.whitening is not None and index.whitening.dim == 8 and index.dim == 8
+    assert (settings.index_dir / "whitening.npz").is_file()
+    q = queries(1)[0]
+    store = DescriptorStore(settings)
+    wq = index.whitening.apply(q[None])[0]
+    best = {p: float((index.whitening.apply(store.load(p).windows.descriptors) @ wq).max()) for p in ids}
+    expected = sorted(best.items(), key=lambda kv: -kv[1])[:3]
+    assert_same(index.search(q, 3), expected)  # the raw query is whitened by the index
+    reloaded = PanoramaIndex(settings, FP)
+    assert reloaded.load_or_rebuild(db_engine) == "loaded"
+    assert_same(reloaded.search(q, 3), expected)
+    # A snapshot without whitening is not served to a service that whitens (and vice versa).
+    assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "rebuilt"

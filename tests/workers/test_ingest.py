@@ -1,0 +1,239 @@
+"""The ingestion worker: atomic claims, leases, retries, failures, a SIGKILLed worker."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select, update
+
+from app.core.db import make_engine, session_scope
+from app.index.store import PanoramaIndex
+from app.models import Panorama, PanoramaStatus, utcnow
+from app.services.model import VisionModel
+from app.storage import DescriptorStore
+from tests.conftest import TEST_SETTINGS, insert_panorama
+from workers.ingest import SLOW_PROCESSING_ENV, Worker, reindex
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    from tests.conftest import make_test_settings
+
+    return VisionModel.from_settings(make_test_settings(tmp_path_factory.mktemp("m")))
+
+
+def row_of(engine, pid: int) -> Panorama:
+    with session_scope(engine) as session:
+        return session.get(Panorama, pid)
+
+
+def test_run_once_makes_a_panorama_ready(db_settings, db_engine, queue_panorama, model):
+    pid = queue_panorama(1)
+    worker = Worker(db_settings, worker_id="w1", engine=db_engine, model=model)
+    assert worker.run_once() is True
+    row = row_of(db_engine, pid)
+    assert row.status == PanoramaStatus.READY.value and row.error is None
+    assert row.attempts == 1 and row.lease_owner is None and row.lease_expires_at is None
+    assert row.model_fingerprint == model.fingerprint_hash
+    assert row.descriptor_path == f"descriptors/{pid}.npz"
+    stored = DescriptorStore(db_settings).load(pid)
+    assert len(stored.windows) > 0 and stored.fingerprint == json.loads(json.dumps(model.fingerprint, default=str))
+    assert worker.run_once() is False  # nothing left
+
+
+def test_two_racing_workers_process_each_panorama_exactly_once(db_settings, db_engine, queue_panorama, model):
+    ids = [queue_panorama(seed) for seed in range(8)]
+    processed: list[tuple[str, int]] = []
+    lock = threading.Lock()
+
+    class Counting(Worker):
+        def process(self, panorama_id):
+            with lock:
+                processed.append((self.worker_id, panorama_id))
+            time.sleep(0.01)  # widen the race window
+            return super().process(panorama_id)
+
+    engines = [make_engine(db_settings) for _ in range(2)]
+    workers = [Counting(db_settings, worker_id=f"w{i}", engine=e, model=model) for i, e in enumerate(engines)]
+    threads = [threading.Thread(target=w.run_until_empty) for w in workers]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    for e in engines:
+        e.dispose()
+    assert sorted(pid for _, pid in processed) == ids  # every panorama once, none twice
+    for pid in ids:
+        row = row_of(db_engine, pid)
+        assert (row.status, row.attempts) == (PanoramaStatus.READY.value, 1)
+    index = PanoramaIndex(db_settings, model.fingerprint_hash)
+    index.rebuild(db_engine)
+    assert index.n_panoramas == 8 and len(index) == 8 * len(DescriptorStore(db_settings).load(ids[0]).windows)
+
+
+def test_expired_lease_is_reclaimed_and_a_live_one_is_not(db_settings, db_engine, queue_panorama, model):
+    stale, live = queue_panorama(1), queue_panorama(2)
+    now = utcnow()
+    with session_scope(db_engine) as session:
+        for pid, expires in ((stale, now - dt.timedelta(seconds=5)), (live, now + dt.timedelta(hours=1))):
+            session.execute(
+                update(Panorama).where(Panorama.id == pid).values(
+                    status=PanoramaStatus.PROCESSING.value, lease_owner="dead-worker",
+                    lease_expires_at=expires, attempts=1,
+                )
+            )
+    worker = Worker(db_settings, worker_id="w2", engine=db_engine, model=model)
+    assert worker.claim() == stale
+    assert worker.claim() is None  # the live lease is respected
+    row = row_of(db_engine, stale)
+    assert row.lease_owner == "w2" and row.attempts == 2
+    assert row.lease_expires_at > utcnow()
+
+
+def test_a_worker_that_lost_its_lease_cannot_overwrite_the_new_owner(db_settings, db_engine, queue_panorama, model):
+    pid = queue_panorama(3)
+    slow = Worker(db_settings, worker_id="slow", engine=db_engine, model=model)
+    fast = Worker(db_settings, worker_id="fast", engine=db_engine, model=model)
+    assert slow.claim() == pid
+    with session_scope(db_engine) as session:  # slow's lease runs out
+        session.execute(update(Panorama).where(Panorama.id == pid).values(
+            lease_expires_at=utcnow() - dt.timedelta(seconds=1)))
+    assert fast.run_once() is True
+    assert slow.process(pid) == "lost"
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts, row.lease_owner) == (PanoramaStatus.READY.value, 2, None)
+    assert not slow.renew_lease(pid)
+
+
+class _Exploding:
+    """A model whose extraction fails like a transient bug would."""
+
+    def __init__(self, model):
+        self.fingerprint, self.fingerprint_hash = model.fingerprint, model.fingerprint_hash
+
+    def extract_panorama(self, rgb):
+        raise RuntimeError("CUDA out of memory (simulated)")
+
+
+def test_failures_are_retried_then_recorded_as_failed(db_settings, db_engine, queue_panorama, model):
+    settings = db_settings.model_copy(update={"worker_max_attempts": 2})
+    pid = queue_panorama(4)
+    worker = Worker(settings, worker_id="w", engine=db_engine, model=_Exploding(model))
+    assert worker.run_once()
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts) == (PanoramaStatus.QUEUED.value, 1)
+    assert "CUDA out of memory" in row.error
+    assert worker.run_once()
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts) == (PanoramaStatus.FAILED.value, 2)
+    assert row.error.startswith("failed 2 times") and "CUDA out of memory" in row.error
+    assert row.lease_owner is None
+    assert worker.run_once() is False  # failed is final
+
+
+def test_a_bad_image_fails_at_once(db_settings, db_engine, model):
+    pid = insert_panorama(db_settings, db_engine, b"this is not an image at all", ext="jpg")
+    assert Worker(db_settings, engine=db_engine, model=model).run_once()
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts) == (PanoramaStatus.FAILED.value, 1)
+    assert row.error
+
+
+def test_unwritable_descriptor_dir_fails_with_a_clear_reason_and_writes_nothing(
+    db_settings, db_engine, queue_panorama, model
+):
+    pid = queue_panorama(5)
+    db_settings.data_dir.joinpath("descriptors").write_bytes(b"")  # a file where a dir should be
+    assert Worker(db_settings, engine=db_engine, model=model).run_once()
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts) == (PanoramaStatus.FAILED.value, 1)
+    assert "could not write descriptors" in row.error and "writable" in row.error
+    assert row.descriptor_path is None
+    assert os.listdir(db_settings.uploads_tmp_dir) == []
+
+
+def test_a_job_whose_workers_keep_dying_ends_failed(db_settings, db_engine, queue_panorama, model):
+    pid = queue_panorama(6)
+    with session_scope(db_engine) as session:
+        session.execute(update(Panorama).where(Panorama.id == pid).values(
+            status=PanoramaStatus.PROCESSING.value, lease_owner="dead",
+            lease_expires_at=utcnow() - dt.timedelta(seconds=1),
+            attempts=db_settings.worker_max_attempts))
+    assert Worker(db_settings, engine=db_engine, model=model).run_once() is False
+    row = row_of(db_engine, pid)
+    assert row.status == PanoramaStatus.FAILED.value and "stopped" in row.error
+
+
+def test_reindex_re_extracts_other_models_descriptors_and_snapshots(
+    db_settings, db_engine, queue_panorama, model
+):
+    ids = [queue_panorama(seed) for seed in range(3)]
+    Worker(db_settings, engine=db_engine, model=model).run_until_empty()
+    with session_scope(db_engine) as session:
+        session.execute(update(Panorama).where(Panorama.id == ids[0]).values(model_fingerprint="old"))
+    summary = reindex(db_settings, re_extract=False, engine=db_engine)
+    assert summary["panoramas"] == 2  # the old model's descriptors are not served
+    summary = reindex(db_settings, re_extract=True, engine=db_engine)
+    assert summary["requeued"] == 1 and summary["processed"] == 1 and summary["panoramas"] == 3
+    assert row_of(db_engine, ids[0]).model_fingerprint == model.fingerprint_hash
+    loaded = PanoramaIndex(db_settings, model.fingerprint_hash)
+    assert loaded.load_or_rebuild(db_engine) == "loaded"
+
+
+def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, db_engine, queue_panorama, model):
+    pid = queue_panorama(7)
+    env = {
+        **os.environ,
+        "PANOLOC_DATA_DIR": str(db_settings.data_dir),
+        "PANOLOC_BACKBONE": TEST_SETTINGS["backbone"],
+        "PANOLOC_PANO_HEIGHT_PX": str(TEST_SETTINGS["pano_height_px"]),
+        "PANOLOC_WORKER_LEASE_S": "1.0",
+        "PANOLOC_LOG_LEVEL": "WARNING",
+        "OMP_NUM_THREADS": "1",
+        SLOW_PROCESSING_ENV: "60",
+    }
+    env.pop("PANOLOC_DATABASE_URL", None)
+    env.pop("DATABASE_URL", None)
+    if db_url:
+        env["PANOLOC_DATABASE_URL"] = db_url
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workers.ingest", "--worker-id", "doomed", "--poll-s", "0.05"],
+        cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 40
+        while row_of(db_engine, pid).lease_owner != "doomed":
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "the subprocess worker never claimed the job"
+            time.sleep(0.1)
+        time.sleep(0.5)  # it is now sleeping inside processing, renewing its lease
+        assert row_of(db_engine, pid).status == PanoramaStatus.PROCESSING.value
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        proc.stderr.close()
+    settings = db_settings.model_copy(update={"worker_lease_s": 1.0})
+    rescuer = Worker(settings, worker_id="rescuer", engine=db_engine, model=model)
+    assert rescuer.claim() is None  # the dead worker's lease has not run out yet
+    time.sleep(1.2)
+    assert rescuer.run_once() is True
+    assert rescuer.run_once() is False
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts, row.lease_owner) == (PanoramaStatus.READY.value, 2, None)
+    index = PanoramaIndex(db_settings, model.fingerprint_hash)
+    index.rebuild(db_engine)
+    assert index.panorama_ids == {pid}
+    assert len(index) == len(DescriptorStore(db_settings).load(pid).windows)  # no duplicates
+    assert sorted(os.listdir(db_settings.descriptors_dir)) == [f"{pid}.npz"]

@@ -1,0 +1,382 @@
+"""The ingestion worker: claim a queued panorama, extract its descriptors, mark it ready.
+
+Run it as ``python -m workers.ingest`` or ``panoloc-worker``; several may run at once, on one
+SQLite file or one PostgreSQL database.
+
+- Claiming is atomic: PostgreSQL ``SELECT ... FOR UPDATE SKIP LOCKED`` then ``UPDATE``; SQLite
+  one guarded ``UPDATE ... RETURNING`` (SQLite lets one writer at a time in, so the guard is
+  re-checked by whoever wins). A claim takes a lease (``lease_owner``, ``lease_expires_at``)
+  that a background thread renews while the job runs.
+- A job whose worker died (its lease expired) is claimed again by another worker.
+- Every state change after the claim is guarded by ``lease_owner = me``: a worker that lost
+  its lease cannot overwrite the result of the one that took over, so each panorama ends
+  ``ready`` once. The descriptor file is keyed by panorama id and replaced atomically, so a
+  second extraction of the same panorama leaves exactly one file.
+- Failures are retried (back to ``queued``) until ``Settings.worker_max_attempts`` claims, then
+  recorded as ``failed`` with the reason; a bad image or an unwritable data directory fails at
+  once, since retrying cannot help.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from typing import Any
+
+from sqlalchemy import Engine, and_, or_, select, update
+
+from app.core.config import Settings, get_settings
+from app.core.db import get_engine, run_migrations, session_scope
+from app.exceptions import (
+    InvalidInputError,
+    PanolocError,
+    PayloadTooLargeError,
+    StorageError,
+    UnsupportedMediaError,
+)
+from app.models import Panorama, PanoramaStatus, utcnow
+from app.storage import DescriptorStore, ImageStore
+
+logger = logging.getLogger(__name__)
+
+#: Test-only hook: seconds to sleep inside processing (after the claim, before extraction), so
+#: a test can SIGKILL a worker mid-job. Never set it in production.
+SLOW_PROCESSING_ENV = "PANOLOC_TEST_SLOW_PROCESSING_S"
+
+#: Errors that another attempt cannot fix.
+PERMANENT_ERRORS = (UnsupportedMediaError, PayloadTooLargeError, InvalidInputError, StorageError)
+
+_table = Panorama.__table__
+
+
+def _claimable(now: dt.datetime):
+    return or_(
+        Panorama.status == PanoramaStatus.QUEUED.value,
+        and_(Panorama.status == PanoramaStatus.PROCESSING.value, Panorama.lease_expires_at < now),
+    )
+
+
+def default_worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+class LeaseLost(Exception):
+    """Another worker took the job over (our lease expired): drop our result."""
+
+
+class Worker:
+    """One ingestion worker. ``run_once`` claims and processes at most one panorama."""
+
+    def __init__(self, settings: Settings, worker_id: str | None = None, engine: Engine | None = None,
+                 model=None):
+        self.settings = settings
+        self.worker_id = worker_id or default_worker_id()
+        self.engine = engine or get_engine(settings)
+        self.images = ImageStore(settings)
+        self.descriptors = DescriptorStore(settings)
+        self._model = model
+        self._model_lock = threading.Lock()
+
+    @property
+    def model(self):
+        """The `VisionModel`, built on first use (so an idle worker starts fast)."""
+        with self._model_lock:
+            if self._model is None:
+                from app.services.model import VisionModel
+
+                self._model = VisionModel.from_settings(self.settings)
+            return self._model
+
+    # --- claiming ------------------------------------------------------------------------
+    def _lease_until(self) -> dt.datetime:
+        return utcnow() + dt.timedelta(seconds=self.settings.worker_lease_s)
+
+    def _fail_exhausted_stale(self, now: dt.datetime) -> None:
+        """Jobs whose worker died on every allowed attempt (e.g. an image that crashes the
+        process) are failed instead of being claimed forever."""
+        with self.engine.begin() as conn:
+            result = conn.execute(
+                update(_table)
+                .where(
+                    Panorama.status == PanoramaStatus.PROCESSING.value,
+                    Panorama.lease_expires_at < now,
+                    Panorama.attempts >= self.settings.worker_max_attempts,
+                )
+                .values(
+                    status=PanoramaStatus.FAILED.value,
+                    error=f"the worker processing it stopped {self.settings.worker_max_attempts} "
+                    "times without finishing (crashed or was killed)",
+                    lease_owner=None,
+                    lease_expires_at=None,
+                    updated_at=now,
+                )
+            )
+            if result.rowcount:
+                logger.warning("%d panorama(s) failed after their workers died repeatedly", result.rowcount)
+
+    def claim(self) -> int | None:
+        """Atomically take one claimable panorama (queued, or processing with an expired
+        lease); returns its id or None."""
+        now = utcnow()
+        self._fail_exhausted_stale(now)
+        values = dict(
+            status=PanoramaStatus.PROCESSING.value,
+            lease_owner=self.worker_id,
+            lease_expires_at=self._lease_until(),
+            attempts=Panorama.attempts + 1,
+            updated_at=now,
+        )
+        with self.engine.begin() as conn:
+            if conn.dialect.name == "postgresql":
+                pid = conn.execute(
+                    select(Panorama.id)
+                    .where(_claimable(now))
+                    .order_by(Panorama.id)
+                    .limit(1)
+                    .with_for_update(skip_locked=True)
+                ).scalar()
+                if pid is None:
+                    return None
+                conn.execute(update(_table).where(Panorama.id == pid).values(**values))
+                return int(pid)
+            candidate = (
+                select(Panorama.id).where(_claimable(now)).order_by(Panorama.id).limit(1)
+            ).scalar_subquery()
+            pid = conn.execute(
+                update(_table)
+                .where(Panorama.id == candidate, _claimable(now))
+                .values(**values)
+                .returning(Panorama.id)
+            ).scalar()
+            return int(pid) if pid is not None else None
+
+    def renew_lease(self, panorama_id: int) -> bool:
+        """Extend our lease; False when it is no longer ours."""
+        with self.engine.begin() as conn:
+            result = conn.execute(
+                update(_table)
+                .where(
+                    Panorama.id == panorama_id,
+                    Panorama.lease_owner == self.worker_id,
+                    Panorama.status == PanoramaStatus.PROCESSING.value,
+                )
+                .values(lease_expires_at=self._lease_until())
+            )
+            return result.rowcount == 1
+
+    def _finish(self, panorama_id: int, **values: Any) -> bool:
+        """One guarded transaction: apply ``values`` only while we still hold the lease."""
+        with self.engine.begin() as conn:
+            result = conn.execute(
+                update(_table)
+                .where(
+                    Panorama.id == panorama_id,
+                    Panorama.lease_owner == self.worker_id,
+                    Panorama.status == PanoramaStatus.PROCESSING.value,
+                )
+                .values(lease_owner=None, lease_expires_at=None, updated_at=utcnow(), **values)
+            )
+            return result.rowcount == 1
+
+    # --- processing ----------------------------------------------------------------------
+    def _extract(self, panorama_id: int, lease_lost: threading.Event) -> tuple[str, str]:
+        """Image -> descriptors file; returns (descriptor_path, fingerprint hash)."""
+        from app.vision.imageio import decode_image
+
+        with session_scope(self.engine) as session:
+            row = session.get(Panorama, panorama_id)
+            if row is None:
+                raise LeaseLost(f"panorama {panorama_id} was deleted")
+            image_path = row.image_path
+        slow_s = float(os.environ.get(SLOW_PROCESSING_ENV, "0") or 0)
+        if slow_s > 0:
+            time.sleep(slow_s)
+        try:
+            data = self.images.read_bytes(image_path)
+        except FileNotFoundError as exc:
+            raise StorageError(f"the stored image {image_path} is missing from the data directory") from exc
+        except OSError as exc:
+            raise StorageError(f"cannot read the stored image {image_path}: {exc}") from exc
+        decoded = decode_image(data, self.settings.max_panorama_pixels)
+        model = self.model
+        features = model.extract_panorama(decoded.rgb)
+        if lease_lost.is_set():
+            raise LeaseLost(f"lease on panorama {panorama_id} lost during extraction")
+        descriptor_path = self.descriptors.save(panorama_id, features, model.fingerprint)
+        return descriptor_path, model.fingerprint_hash
+
+    def process(self, panorama_id: int) -> str:
+        """Process a claimed panorama; returns its new status (or ``"lost"``)."""
+        lease_lost = threading.Event()
+        done = threading.Event()
+        renew_every_s = max(0.05, self.settings.worker_lease_s / 3)
+
+        def renew() -> None:
+            while not done.wait(renew_every_s):
+                try:
+                    if not self.renew_lease(panorama_id):
+                        lease_lost.set()
+                        return
+                except Exception:  # a DB hiccup: try again at the next tick
+                    logger.exception("could not renew the lease on panorama %d", panorama_id)
+
+        renewer = threading.Thread(target=renew, name=f"lease-{panorama_id}", daemon=True)
+        renewer.start()
+        started = time.monotonic()
+        try:
+            descriptor_path, fingerprint_hash = self._extract(panorama_id, lease_lost)
+        except LeaseLost as exc:
+            logger.warning("%s; leaving it to its new owner", exc)
+            return "lost"
+        except Exception as exc:
+            return self._record_failure(panorama_id, exc)
+        finally:
+            done.set()
+            renewer.join()
+        if self._finish(
+            panorama_id,
+            status=PanoramaStatus.READY.value,
+            error=None,
+            descriptor_path=descriptor_path,
+            model_fingerprint=fingerprint_hash,
+        ):
+            logger.info("panorama %d ready in %.2f s", panorama_id, time.monotonic() - started)
+            return PanoramaStatus.READY.value
+        # Another worker re-claimed it after our lease expired; its result stands. The file we
+        # wrote has the same name and content kind, so nothing is left over.
+        logger.warning("panorama %d: lease lost before marking it ready", panorama_id)
+        return "lost"
+
+    def _record_failure(self, panorama_id: int, exc: Exception) -> str:
+        with session_scope(self.engine) as session:
+            row = session.get(Panorama, panorama_id)
+            attempts = row.attempts if row is not None else 0
+        message = exc.message if isinstance(exc, PanolocError) else f"{type(exc).__name__}: {exc}"
+        permanent = isinstance(exc, PERMANENT_ERRORS)
+        if permanent or attempts >= self.settings.worker_max_attempts:
+            status = PanoramaStatus.FAILED.value
+            if not permanent:
+                message = f"failed {attempts} times; last error: {message}"
+        else:
+            status = PanoramaStatus.QUEUED.value
+        if permanent:
+            logger.warning("panorama %d failed: %s", panorama_id, message)
+        else:
+            logger.error("panorama %d attempt %d failed: %s", panorama_id, attempts, message,
+                         exc_info=exc)
+        if not self._finish(panorama_id, status=status, error=message[:4000]):
+            logger.warning("panorama %d: lease lost before recording the failure", panorama_id)
+            return "lost"
+        return status
+
+    # --- loops ---------------------------------------------------------------------------
+    def run_once(self) -> bool:
+        """Claim and process one panorama; False when there was nothing to do."""
+        panorama_id = self.claim()
+        if panorama_id is None:
+            return False
+        logger.info("worker %s claimed panorama %d", self.worker_id, panorama_id)
+        self.process(panorama_id)
+        return True
+
+    def run_until_empty(self) -> int:
+        """Process until no panorama is claimable; returns how many were processed."""
+        n = 0
+        while self.run_once():
+            n += 1
+        return n
+
+    def run_forever(self, stop_event: threading.Event) -> None:
+        """Process jobs until ``stop_event`` is set; polls every ``worker_poll_s`` when idle.
+        A DB outage is logged and retried, never fatal."""
+        logger.info("worker %s started", self.worker_id)
+        while not stop_event.is_set():
+            try:
+                worked = self.run_once()
+            except Exception:
+                logger.exception("worker %s: unexpected error, retrying", self.worker_id)
+                worked = False
+            if not worked:
+                stop_event.wait(self.settings.worker_poll_s)
+        logger.info("worker %s stopped", self.worker_id)
+
+
+def reindex(settings: Settings, re_extract: bool = False, engine: Engine | None = None) -> dict[str, Any]:
+    """``panoloc reindex``: rebuild the FAISS snapshot from the stored descriptors.
+
+    With ``re_extract`` first re-queue (and process here) every ready panorama whose
+    descriptors were made by another model, or whose descriptor file is missing; until they
+    are done they are not searchable.
+    """
+    from app.index.store import PanoramaIndex
+
+    engine = engine or get_engine(settings)
+    run_migrations(settings, engine)
+    worker = Worker(settings, worker_id=f"reindex:{default_worker_id()}", engine=engine)
+    fingerprint_hash = worker.model.fingerprint_hash
+    requeued = processed = 0
+    if re_extract:
+        with session_scope(engine) as session:
+            rows = session.scalars(
+                select(Panorama).where(Panorama.status == PanoramaStatus.READY.value)
+            ).all()
+            for row in rows:
+                if row.model_fingerprint != fingerprint_hash or not worker.descriptors.exists(row.id):
+                    row.status = PanoramaStatus.QUEUED.value
+                    row.attempts = 0
+                    row.error = None
+                    requeued += 1
+        processed = worker.run_until_empty()
+    index = PanoramaIndex(settings, fingerprint_hash)
+    index.rebuild(engine)
+    index.snapshot()
+    summary = {
+        "requeued": requeued,
+        "processed": processed,
+        "panoramas": index.n_panoramas,
+        "vectors": len(index),
+    }
+    logger.info("reindex done: %s", summary)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="panoloc-worker", description=__doc__.split("\n")[0])
+    parser.add_argument("--once", action="store_true", help="process at most one panorama and exit")
+    parser.add_argument("--poll-s", type=float, default=None, help="idle poll interval (seconds)")
+    parser.add_argument("--worker-id", default=None, help="name shown in lease_owner")
+    args = parser.parse_args(argv)
+
+    settings = get_settings()
+    if args.poll_s is not None:
+        settings = settings.model_copy(update={"worker_poll_s": args.poll_s})
+    logging.basicConfig(
+        level=settings.log_level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    run_migrations(settings)
+    worker = Worker(settings, worker_id=args.worker_id)
+    if args.once:
+        worker.run_once()
+        return 0
+    stop = threading.Event()
+
+    def _stop(signum, _frame) -> None:
+        logger.info("signal %d: finishing the current job, then stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    worker.run_forever(stop)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
