@@ -228,6 +228,8 @@ function renderResults(data) {
   list.replaceChildren();
   data.results.forEach((r, i) => {
     const members = (r.member_panorama_ids || []).filter((m) => m !== r.panorama_id);
+    const known = state.panoramas.find((p) => String(p.id) === String(r.panorama_id));
+    const title = `${i + 1}. panorama ${r.panorama_id}` + (known && known.external_id ? ` · ${known.external_id}` : "");
     const li = el("li", { class: "result card", "data-panorama-id": r.panorama_id });
     li.append(
       el("div", { class: "rank", "aria-hidden": "true", text: String(i + 1) }),
@@ -239,7 +241,7 @@ function renderResults(data) {
           alt: `View from panorama ${r.panorama_id} at heading ${fmt(r.heading_deg, 0)}°`,
         })),
       el("div", { class: "facts" },
-        el("h2", { class: "pano-id", text: `${i + 1}. ${r.panorama_id}` }),
+        el("h2", { class: "pano-id", text: title }),
         el("dl", {},
           el("dt", { text: "score" }), el("dd", { class: "score", text: fmt(r.score, 3) }),
           el("dt", { text: "confidence" }), el("dd", { class: "confidence", text: fmt(r.confidence, 3) }),

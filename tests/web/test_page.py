@@ -21,18 +21,22 @@ import pytest
 from PIL import Image
 
 REPO = Path(__file__).resolve().parents[2]
-PANORAMAS_DIR = REPO / ".." / "shared" / "data" / "cc0-panoramas"
+PANORAMAS_DIR = (REPO / ".." / "shared" / "data" / "cc0-panoramas").resolve()  # chromedriver wants canonical paths
 ARTIFACTS_DIR = REPO / "test-artifacts"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
 API_KEY = "web-test-key"
-#: Different scenes: urban plaza, Venice waterfront, indoor hall, park (cc0-panoramas).
+#: Different scenes spread over three rows of the manifest's 7x7 grid, so the map is 2-D.
 PANORAMA_FILES = [
     "ph_potsdamer_platz.jpg",
     "ph_venice_sunset.jpg",
-    "ph_spree_bank.jpg",
-    "ph_venice_dawn_quay.jpg",
+    "ph_leadenhall_market.jpg",
+    "ph_adams_place_bridge.jpg",
+    "ph_rooitou_park.jpg",
+    "ph_spruit_sunrise.jpg",
 ]
+#: Uploaded through the page's upload tab.
+EXTRA_FILE = "ph_noon_grass.jpg"
 QUERY_FILE = "ph_venice_sunset.jpg"
 QUERY_YAW_DEG = 40.0
 QUERY_FOV_DEG = 90.0
@@ -44,7 +48,7 @@ if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
     pytest.skip(f"needs {CHROMIUM} and {CHROMEDRIVER} (apt-get install chromium chromium-driver, "
                 "or `make browser-deps`)", allow_module_level=True)
 if not PANORAMAS_DIR.is_dir():
-    pytest.skip(f"shared panoramas not found at {PANORAMAS_DIR.resolve()}",
+    pytest.skip(f"shared panoramas not found at {PANORAMAS_DIR}",
                 allow_module_level=True)
 
 selenium = pytest.importorskip("selenium", reason="selenium is not installed (pip install '.[test]')")
@@ -77,7 +81,7 @@ class LiveServer:
         from app.main import create_app
 
         self.settings = Settings(
-            data_dir=data_dir, backbone=os.environ.get("PANOLOC_TEST_WEB_BACKBONE", "tiny-test"),
+            data_dir=data_dir, backbone=os.environ.get("PANOLOC_TEST_WEB_BACKBONE", "efficientnet-lite0"),
             pano_height_px=256, api_key=API_KEY, index_refresh_s=0.2,
         )
         self.app = create_app(self.settings)
@@ -129,7 +133,7 @@ def live(tmp_dir):
                 resp = client.post("/panoramas", files={"image": (name, f, "image/jpeg")},
                                    data={"lat": lat, "lon": lon, "external_id": name})
             assert resp.status_code == 202, resp.text
-            ids[name] = resp.json()["id"]
+            ids[name] = str(resp.json()["id"])
         server.process_queue()
         for name, pano_id in ids.items():
             assert client.get(f"/panoramas/{pano_id}").json()["status"] == "ready", name
@@ -150,7 +154,7 @@ def browser(tmp_dir):
     options.binary_location = str(CHROMIUM)
     for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                 "--disable-component-update", "--disable-sync", "--no-first-run",
-                "--window-size=1400,1000", f"--user-data-dir={tmp_dir / 'chromium-profile'}"):
+                "--window-size=1400,1100", f"--user-data-dir={tmp_dir / 'chromium-profile'}"):
         options.add_argument(arg)
     driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
     driver.set_page_load_timeout(WAIT_S)
@@ -194,7 +198,8 @@ def test_locate_shows_the_right_panorama_first(live, browser, query_path):
     assert not browser.find_element(By.ID, "error").is_displayed()
     expected_id = live.ids[QUERY_FILE]
     assert results[0].get_attribute("data-panorama-id") == expected_id
-    assert expected_id in results[0].find_element(By.CSS_SELECTOR, ".pano-id").text
+    title = results[0].find_element(By.CSS_SELECTOR, ".pano-id").text
+    assert f"panorama {expected_id}" in title and QUERY_FILE in title  # external_id shown
     # The rendered view of the best panorama loads (a real JPEG from /panoramas/{id}/view).
     view = results[0].find_element(By.CSS_SELECTOR, "img.view")
     assert f"/panoramas/{expected_id}/view" in view.get_attribute("src")
@@ -243,7 +248,6 @@ def test_api_error_is_shown_readably(live, browser, tmp_dir):
 
 def test_upload_tab_polls_until_ready(live, browser):
     name = "ph_potsdamer_platz.jpg"
-    extra = sorted(p.name for p in PANORAMAS_DIR.glob("*.jpg") if p.name not in PANORAMA_FILES)[0]
     _open(browser, live)
     browser.find_element(By.ID, "tab-upload").click()
     assert browser.find_element(By.ID, "panel-upload").is_displayed()
@@ -252,7 +256,7 @@ def test_upload_tab_polls_until_ready(live, browser):
     # Without the API key the server refuses, and the page says so.
     key = browser.find_element(By.ID, "api-key")
     key.clear()
-    browser.find_element(By.ID, "pano-files").send_keys(str(PANORAMAS_DIR / extra))
+    browser.find_element(By.ID, "pano-files").send_keys(str(PANORAMAS_DIR / EXTRA_FILE))
     browser.find_element(By.ID, "pano-lat").send_keys("47.01")
     browser.find_element(By.ID, "pano-lon").send_keys("8.01")
     browser.find_element(By.ID, "upload").click()
