@@ -361,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    logging.getLogger("alembic").setLevel(logging.WARNING)
     run_migrations(settings)
     worker = Worker(settings, worker_id=args.worker_id)
     if args.once:
