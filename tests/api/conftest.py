@@ -33,14 +33,21 @@ def make_settings(data_dir: Path, **overrides) -> Settings:
 
 
 def synthetic_panorama(seed: int, height_px: int = PANO_H) -> np.ndarray:
-    """A smooth, non-repetitive colour panorama (H x 2H x 3 uint8), different per seed."""
+    """A 2:1 colour panorama of random filled circles and rectangles on a plain background
+    (H x 2H x 3 uint8), different per seed: structure at the scale the CNN cells see."""
     rng = np.random.default_rng(seed)
-    coarse = rng.integers(0, 256, size=(8, 16, 3), dtype=np.uint8)
-    fine = rng.integers(0, 256, size=(32, 64, 3), dtype=np.uint8)
     w = 2 * height_px
-    img = 0.6 * cv2.resize(coarse, (w, height_px), interpolation=cv2.INTER_CUBIC).astype(float)
-    img += 0.4 * cv2.resize(fine, (w, height_px), interpolation=cv2.INTER_LINEAR).astype(float)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    img = np.empty((height_px, w, 3), np.uint8)
+    img[:] = rng.integers(0, 256, 3)
+    for _ in range(60):
+        colour = tuple(int(v) for v in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, height_px))
+        r = int(rng.integers(height_px // 32, height_px // 6))
+        if rng.random() < 0.5:
+            cv2.circle(img, (x, y), r, colour, -1)
+        else:
+            cv2.rectangle(img, (x - r, y - r), (x + r, y + int(r * rng.uniform(0.3, 2))), colour, -1)
+    return img
 
 
 def encode(rgb: np.ndarray, fmt: str = "JPEG", **params) -> bytes:

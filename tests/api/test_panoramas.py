@@ -76,8 +76,8 @@ def test_wrong_aspect_is_422_with_the_size_in_the_detail(client):
 
 def test_too_many_bytes_is_413(make_client):
     client = make_client(max_upload_bytes=10_000)
-    r = upload(client, encode(synthetic_panorama(6), "PNG"), filename="big.png",
-               content_type="image/png")
+    noise = np.random.default_rng(6).integers(0, 256, (PANO_H, 2 * PANO_H, 3), dtype=np.uint8)
+    r = upload(client, encode(noise, "PNG"), filename="big.png", content_type="image/png")
     assert r.status_code == 413
     assert "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
 

@@ -1,0 +1,217 @@
+"""``POST /query``: the right panorama first with the right heading; positions; GPS prior;
+empty DB; error paths."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.vision.projection import render_perspective
+from tests.api.conftest import encode, synthetic_panorama, upload
+
+
+def query(client, rgb_or_bytes, headers=None, **fields):
+    data = rgb_or_bytes if isinstance(rgb_or_bytes, bytes) else encode(rgb_or_bytes)
+    form = {k: str(v) for k, v in fields.items() if v is not None}
+    return client.post("/query", data=form, files={"image": ("q.jpg", data, "image/jpeg")},
+                       headers=headers or {})
+
+
+def heading_error_deg(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+#: The tiny random test backbone needs a 16-cell wide map (256 px high panoramas) to tell
+#: the synthetic panoramas apart reliably; 128 px (8 cells) is too coarse for ranking.
+QUERY_PANO_H = 256
+
+
+@pytest.fixture
+def client(make_client):
+    return make_client(pano_height_px=QUERY_PANO_H)
+
+
+@pytest.fixture
+def three_panoramas(client, process_queue):
+    """Three different synthetic panoramas 100 m apart, ready and indexed."""
+    panos = {}
+    for i in range(3):
+        rgb = synthetic_panorama(100 + i, QUERY_PANO_H)
+        r = upload(client, rgb, lat=47.0, lon=8.0 + 0.0013 * i, heading_deg=40.0 * i)
+        assert r.status_code == 202, r.text
+        panos[r.json()["id"]] = (rgb, 40.0 * i)
+    assert process_queue() == 3
+    return panos
+
+
+def test_empty_database_gives_empty_results(client):
+    r = query(client, synthetic_panorama(1)[:, :128])
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["results"] == []
+    assert body["n_panoramas"] == 0
+    assert {"decode", "cnn", "search", "total"} <= set(body["timings_ms"])
+
+
+def test_view_of_one_panorama_finds_it_first_with_its_heading(client, three_panoramas):
+    target_id = list(three_panoramas)[1]
+    rgb, pano_heading = three_panoramas[target_id]
+    yaw = 37.0
+    view = render_perspective(rgb, yaw, 0.0, 90.0, 192, 144)
+    r = query(client, view, fov_deg=90, top_n=3)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    results = body["results"]
+    assert [res["panorama_id"] for res in results][0] == target_id
+    assert len(results) == 3  # three distinct positions
+    best = results[0]
+    assert set(best) >= {"panorama_id", "lat", "lon", "score", "heading_deg", "fov_deg",
+                         "confidence", "view_url", "member_panorama_ids"}
+    # Compass heading = the panorama's heading (40 deg here) + the view's yaw.
+    assert best["heading_deg"] == pytest.approx((pano_heading + best["yaw_deg"]) % 360, abs=0.02)
+    # (Heading ACCURACY is not asserted with the random tiny-test backbone: see the real-data
+    # test below.)
+    assert best["fov_deg"] == 90.0
+    assert best["member_panorama_ids"] == [target_id]
+    assert results[0]["score"] >= results[1]["score"] >= results[2]["score"]
+    assert body["fov_source"] == "request"
+    assert body["model"].startswith("tiny-test")
+    assert {"decode", "cnn", "search", "total"} <= set(body["timings_ms"])
+    # The view URL renders.
+    view_r = client.get(best["view_url"])
+    assert view_r.status_code == 200 and view_r.headers["content-type"] == "image/jpeg"
+
+
+REAL_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cc0-panoramas"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REAL_DATA / "manifest.csv").is_file(),
+                    reason=f"shared panoramas not found at {REAL_DATA}")
+def test_real_panoramas_with_the_real_model(make_client, tmp_path):
+    """EfficientNet-Lite0 (bundled weights) on 3 real panoramas: views rendered from each
+    find it first; the heading is within 10 deg for most of them."""
+    from app.main import refresh_index
+    from workers.ingest import Worker
+
+    client = make_client(backbone="efficientnet-lite0", pano_height_px=512)
+    files = ["ph_potsdamer_platz.jpg", "ph_spree_bank.jpg", "ph_venice_sunset.jpg"]
+    ids = {}
+    for i, name in enumerate(files):
+        r = upload(client, (REAL_DATA / name).read_bytes(), lat=47.0, lon=8.0 + 0.0013 * i,
+                   heading_deg=25.0)
+        assert r.status_code == 202, r.text
+        ids[r.json()["id"]] = np.asarray(Image.open(REAL_DATA / name).convert("RGB"))
+    state = client.app.state
+    Worker(state.settings, engine=state.engine, model=state.model).run_until_empty()
+    refresh_index(client.app)
+    errors = []
+    for pano_id, rgb in ids.items():
+        for yaw in (37.0, -120.0):
+            view = render_perspective(rgb, yaw, 0.0, 80.0, 320, 240)
+            r = query(client, view, fov_deg=80, top_n=3)
+            best = r.json()["results"][0]
+            assert best["panorama_id"] == pano_id, (pano_id, yaw, r.json())
+            errors.append(heading_error_deg(best["heading_deg"], 25.0 + yaw))
+    assert sorted(errors)[len(errors) // 2] < 10.0, errors
+
+
+def test_without_fov_the_default_is_used(client, three_panoramas):
+    target_id = list(three_panoramas)[0]
+    rgb, _ = three_panoramas[target_id]
+    r = query(client, render_perspective(rgb, -120.0, 0.0, 90.0, 192, 144))
+    assert r.status_code == 200
+    assert r.json()["fov_source"] == "default" and r.json()["fov_deg"] == 90.0
+    assert r.json()["results"][0]["panorama_id"] == target_id
+
+
+def test_gps_prior_restricts_candidates(client, three_panoramas):
+    ids = list(three_panoramas)
+    rgb, _ = three_panoramas[ids[2]]
+    view = render_perspective(rgb, 10.0, 0.0, 90.0, 192, 144)
+    # Around panorama 0 with 50 m: only it is a candidate, though the view shows panorama 2.
+    r = query(client, view, fov_deg=90, lat=47.0, lon=8.0, radius_m=50)
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert [res["panorama_id"] for res in results] == [ids[0]]
+    assert results[0]["distance_m"] == pytest.approx(0.0, abs=0.01)
+    # Nobody within 10 m of a far point: empty, not an error.
+    far = query(client, view, lat=10.0, lon=10.0, radius_m=10)
+    assert far.status_code == 200 and far.json()["results"] == []
+
+
+def test_panoramas_closer_than_merge_distance_are_one_position(client, process_queue):
+    base = synthetic_panorama(200, QUERY_PANO_H)
+    # Two captures of one spot 1 m apart (the second slightly changed) + one far away.
+    other_year = np.clip(base.astype(int) + 12, 0, 255).astype(np.uint8)
+    a = upload(client, base, lat=47.0, lon=8.0).json()["id"]
+    b = upload(client, other_year, lat=47.000009, lon=8.0).json()["id"]
+    c = upload(client, synthetic_panorama(201, QUERY_PANO_H), lat=47.001, lon=8.0).json()["id"]
+    process_queue()
+    r = query(client, render_perspective(base, 50.0, 0.0, 90.0, 192, 144), fov_deg=90, top_n=5)
+    results = r.json()["results"]
+    assert len(results) == 2
+    assert results[0]["panorama_id"] in (a, b)
+    assert sorted(results[0]["member_panorama_ids"]) == sorted([a, b])
+    assert results[0]["member_panorama_ids"][0] == results[0]["panorama_id"]
+    assert results[1]["member_panorama_ids"] == [c]
+
+
+def test_top_n_limits_positions(client, three_panoramas):
+    rgb, _ = next(iter(three_panoramas.values()))
+    r = query(client, render_perspective(rgb, 0.0, 0.0, 90.0, 192, 144), top_n=1)
+    assert r.status_code == 200 and len(r.json()["results"]) == 1
+
+
+def test_new_panorama_searchable_within_2_s_and_deleted_one_gone_at_once(client):
+    """The background refresh thread (index_refresh_s=0.2 here) picks up a ready panorama."""
+    import time
+
+    from workers.ingest import Worker
+
+    rgb = synthetic_panorama(300, QUERY_PANO_H)
+    pano_id = upload(client, rgb).json()["id"]
+    state = client.app.state
+    Worker(state.settings, engine=state.engine, model=state.model).run_until_empty()
+    view = render_perspective(rgb, 0.0, 0.0, 90.0, 192, 144)
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        if query(client, view).json()["results"]:
+            break
+        time.sleep(0.1)
+    assert query(client, view).json()["results"][0]["panorama_id"] == pano_id
+    assert client.delete(f"/panoramas/{pano_id}").status_code == 204
+    assert query(client, view).json()["results"] == []
+
+
+def test_query_error_paths(client):
+    img = synthetic_panorama(2)[:, :128]
+    cases = [
+        ({"top_n": 0}, 422, "top_n"),
+        ({"top_n": 101}, 422, "top_n"),
+        ({"top_n": "many"}, 422, "top_n"),
+        ({"fov_deg": 5}, 422, "fov_deg"),
+        ({"fov_deg": 175}, 422, "fov_deg"),
+        ({"lat": 47.0, "lon": 8.0}, 422, "lat, lon and radius_m"),
+        ({"radius_m": 10}, 422, "lat, lon and radius_m"),
+        ({"lat": 95, "lon": 8.0, "radius_m": 10}, 422, "lat"),
+        ({"lat": 47, "lon": 8.0, "radius_m": -1}, 422, "radius_m"),
+    ]
+    for fields, status, expected in cases:
+        r = query(client, img, **fields)
+        assert r.status_code == status, (fields, r.text)
+        assert expected in r.json()["detail"], (fields, r.json())
+    assert query(client, b"not an image").status_code == 415
+    assert client.post("/query", data={"top_n": "3"}).status_code == 422
+
+
+def test_query_too_large(make_client):
+    client = make_client(max_query_pixels=100 * 100, max_upload_bytes=20_000)
+    r = query(client, np.zeros((101, 101, 3), np.uint8))
+    assert r.status_code == 413 and "PANOLOC_MAX_QUERY_PIXELS" in r.json()["detail"]
+    noisy = np.random.default_rng(0).integers(0, 256, (200, 200, 3), dtype=np.uint8)
+    r = query(client, encode(noisy, "PNG"))
+    assert r.status_code == 413 and "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
