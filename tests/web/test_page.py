@@ -21,7 +21,8 @@ import pytest
 from PIL import Image
 
 REPO = Path(__file__).resolve().parents[2]
-PANORAMAS_DIR = (REPO / ".." / "shared" / "data" / "cc0-panoramas").resolve()  # chromedriver wants canonical paths
+# Resolved: chromedriver refuses file paths that are not canonical.
+PANORAMAS_DIR = (REPO / ".." / "shared" / "data" / "cc0-panoramas").resolve()
 ARTIFACTS_DIR = REPO / "test-artifacts"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
@@ -51,7 +52,7 @@ if not PANORAMAS_DIR.is_dir():
     pytest.skip(f"shared panoramas not found at {PANORAMAS_DIR}",
                 allow_module_level=True)
 
-selenium = pytest.importorskip("selenium", reason="selenium is not installed (pip install '.[test]')")
+pytest.importorskip("selenium", reason="selenium is not installed (pip install '.[test]')")
 from selenium import webdriver  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
@@ -81,8 +82,10 @@ class LiveServer:
         from app.main import create_app
 
         self.settings = Settings(
-            data_dir=data_dir, backbone=os.environ.get("PANOLOC_TEST_WEB_BACKBONE", "efficientnet-lite0"),
-            pano_height_px=256, api_key=API_KEY, index_refresh_s=0.2,
+            data_dir=data_dir, pano_height_px=256,
+            # The real default model: tiny-test's random filters do not rank real photos.
+            backbone=os.environ.get("PANOLOC_TEST_WEB_BACKBONE", "efficientnet-lite0"),
+            api_key=API_KEY, index_refresh_s=0.2,
         )
         self.app = create_app(self.settings)
         self.port = _free_port()
@@ -101,7 +104,8 @@ class LiveServer:
             time.sleep(0.05)
         from workers.ingest import Worker
 
-        self.worker = Worker(self.settings, engine=self.app.state.engine, model=self.app.state.model)
+        state = self.app.state
+        self.worker = Worker(self.settings, engine=state.engine, model=state.model)
 
     def process_queue(self) -> None:
         """Run the worker until the queue is empty."""
@@ -181,9 +185,14 @@ def _wait(driver, condition, what: str):
                              f"{driver.get_log('browser')}") from error
 
 
+def _wait_css(driver, css: str, what: str):
+    """The elements matching ``css``, once there is at least one."""
+    return _wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, css), what)
+
+
 def _open(driver, live) -> None:
     driver.get(live.url + "/")
-    _wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#map circle.pano"), "map dots")
+    _wait_css(driver, "#map circle.pano", "map dots")
 
 
 def test_locate_shows_the_right_panorama_first(live, browser, query_path):
@@ -260,8 +269,7 @@ def test_upload_tab_polls_until_ready(live, browser):
     browser.find_element(By.ID, "pano-lat").send_keys("47.01")
     browser.find_element(By.ID, "pano-lon").send_keys("8.01")
     browser.find_element(By.ID, "upload").click()
-    row = _wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, '#upload-list .upload[data-status="rejected"]'),
-                "the rejected upload")[0]
+    row = _wait_css(browser, '#upload-list .upload[data-status="rejected"]', "the rejection")[0]
     assert "API key" in row.text
     assert browser.find_element(By.ID, "upload-error").is_displayed()
 
@@ -269,8 +277,7 @@ def test_upload_tab_polls_until_ready(live, browser):
     key.send_keys(API_KEY)
     browser.find_element(By.ID, "pano-external").send_keys("web-upload")
     browser.find_element(By.ID, "upload").click()
-    row = _wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#upload-list .upload[data-id]"),
-                "the accepted upload")[0]
+    row = _wait_css(browser, "#upload-list .upload[data-id]", "the accepted upload")[0]
     new_id = row.get_attribute("data-id")
     assert row.get_attribute("data-status") in ("queued", "processing", "ready")
     live.process_queue()
@@ -278,8 +285,7 @@ def test_upload_tab_polls_until_ready(live, browser):
     assert browser.execute_script("return localStorage.getItem('panoloc.apiKey')") == API_KEY
     # The new panorama appears as a dot on the map (with its external id in the tooltip).
     browser.find_element(By.ID, "tab-locate").click()
-    dot = _wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, f'#map circle.pano[data-id="{new_id}"]'),
-                "the new dot")[0]
+    dot = _wait_css(browser, f'#map circle.pano[data-id="{new_id}"]', "the new dot")[0]
     assert "web-upload" in dot.find_element(By.TAG_NAME, "title").get_attribute("textContent")
 
     # A duplicate of an indexed panorama is answered with the existing one (200), shown ready.
@@ -288,6 +294,34 @@ def test_upload_tab_polls_until_ready(live, browser):
     browser.execute_script("arguments[0].value = '';", files)
     files.send_keys(str(PANORAMAS_DIR / name))
     browser.find_element(By.ID, "upload").click()
-    _wait(browser, lambda d: d.find_elements(
-        By.CSS_SELECTOR, f'#upload-list .upload[data-id="{live.ids[name]}"][data-status="ready"]'),
-        "the duplicate shown as ready")
+    _wait_css(browser, f'#upload-list .upload[data-id="{live.ids[name]}"][data-status="ready"]',
+              "the duplicate shown as ready")
+
+
+def test_upload_tab_shows_the_failure_reason(live, browser):
+    """A panorama the worker gave up on shows `failed` with the error text from the API."""
+    from sqlalchemy import update
+    from sqlalchemy.orm import Session
+
+    from app.models import Panorama
+
+    reason = "the panorama could not be decoded (web test)"
+    _open(browser, live)
+    browser.find_element(By.ID, "tab-upload").click()
+    key = browser.find_element(By.ID, "api-key")
+    key.clear()
+    key.send_keys(API_KEY)
+    for field, value in (("pano-lat", "47.002"), ("pano-lon", "8.002")):
+        browser.find_element(By.ID, field).clear()
+        browser.find_element(By.ID, field).send_keys(value)
+    files = browser.find_element(By.ID, "pano-files")
+    browser.execute_script("arguments[0].value = '';", files)
+    files.send_keys(str(PANORAMAS_DIR / "ph_kloppenheim_05.jpg"))
+    browser.find_element(By.ID, "upload").click()
+    row = _wait_css(browser, '#upload-list .upload[data-id][data-status="queued"]', "the upload")[0]
+    # Record the failure as the worker does after its last attempt (no worker runs meanwhile).
+    with Session(live.app.state.engine) as session, session.begin():
+        session.execute(update(Panorama).where(Panorama.id == int(row.get_attribute("data-id")))
+                        .values(status="failed", error=reason))
+    _wait(browser, lambda d: row.get_attribute("data-status") == "failed", "status failed")
+    assert row.find_element(By.CSS_SELECTOR, ".detail").text == reason
