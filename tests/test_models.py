@@ -91,3 +91,30 @@ def test_ping_is_false_when_the_database_is_unreachable(tmp_path):
         tmp_path, "postgresql+psycopg://nobody@127.0.0.1:1/none?connect_timeout=1"
     )
     assert ping(make_engine(settings)) is False
+
+
+def test_concurrent_migrations_are_serialised(db_url, tmp_path):
+    """API and workers start together: each runs the migrations; none may fail."""
+    import threading
+
+    settings = make_test_settings(tmp_path / "concurrent", db_url)
+    errors: list[BaseException] = []
+
+    def migrate() -> None:
+        engine = make_engine(settings)
+        try:
+            run_migrations(settings, engine)
+        except BaseException as exc:  # collected and asserted below
+            errors.append(exc)
+        finally:
+            engine.dispose()
+
+    threads = [threading.Thread(target=migrate) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert errors == []
+    engine = make_engine(settings)
+    assert "panoramas" in inspect(engine).get_table_names()
+    engine.dispose()
