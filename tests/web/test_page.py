@@ -81,8 +81,10 @@ class LiveServer:
         from app.core.config import Settings
         from app.main import create_app
 
+        # Pinned so a developer's .env or DATABASE_URL cannot point the test elsewhere.
         self.settings = Settings(
-            data_dir=data_dir, pano_height_px=256,
+            _env_file=None, data_dir=data_dir, database_url=None, query_api_key=None,
+            pano_height_px=256,
             # The real default model: tiny-test's random filters do not rank real photos.
             backbone=os.environ.get("PANOLOC_TEST_WEB_BACKBONE", "efficientnet-lite0"),
             api_key=API_KEY, index_refresh_s=0.2,
