@@ -1,0 +1,65 @@
+"""API keys: write endpoints need ``X-API-Key`` when PANOLOC_API_KEY is set (401 missing,
+403 wrong); ``POST /query`` only when PANOLOC_QUERY_API_KEY is set (the write key works too);
+keys never appear in the log."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from tests.api.conftest import synthetic_panorama, upload
+
+WRITE_KEY = "w-key-1234567890"
+QUERY_KEY = "q-key-0987654321"
+
+
+def _query(client, headers=None):
+    from tests.api.conftest import encode
+
+    return client.post("/query", files={"image": ("q.jpg", encode(synthetic_panorama(9)[:, :128]),
+                                                  "image/jpeg")}, headers=headers or {})
+
+
+def test_no_key_configured_allows_writes_and_warns(make_client, caplog):
+    with caplog.at_level(logging.WARNING, logger="app.main"):
+        client = make_client()
+    assert any("PANOLOC_API_KEY is not set" in rec.message for rec in caplog.records)
+    assert upload(client, synthetic_panorama(1)).status_code == 202
+
+
+def test_write_endpoints_need_the_key(make_client, caplog):
+    with caplog.at_level(logging.DEBUG):
+        client = make_client(api_key=WRITE_KEY)
+        r = upload(client, synthetic_panorama(1))
+        assert r.status_code == 401 and "X-API-Key" in r.json()["detail"]
+        r = upload(client, synthetic_panorama(1), headers={"X-API-Key": "wrong"})
+        assert r.status_code == 403 and "not valid" in r.json()["detail"]
+        ok = upload(client, synthetic_panorama(1), headers={"X-API-Key": WRITE_KEY})
+        assert ok.status_code == 202
+        pano_id = ok.json()["id"]
+        assert client.delete(f"/panoramas/{pano_id}").status_code == 401
+        assert client.delete(f"/panoramas/{pano_id}",
+                             headers={"X-API-Key": WRITE_KEY + "x"}).status_code == 403
+        # Reads stay open; the query is open when no query key is set.
+        assert client.get(f"/panoramas/{pano_id}").status_code == 200
+        assert client.get("/panoramas").status_code == 200
+        assert _query(client).status_code == 200
+        assert client.delete(f"/panoramas/{pano_id}",
+                             headers={"X-API-Key": WRITE_KEY}).status_code == 204
+        client.get("/metrics")
+    logged = "\n".join(rec.getMessage() for rec in caplog.records)
+    assert WRITE_KEY not in logged and "PANOLOC_API_KEY is not set" not in logged
+
+
+@pytest.mark.parametrize("with_write_key", [False, True])
+def test_query_key(make_client, with_write_key):
+    extra = {"api_key": WRITE_KEY} if with_write_key else {}
+    client = make_client(query_api_key=QUERY_KEY, **extra)
+    assert _query(client).status_code == 401
+    assert _query(client, {"X-API-Key": "nope"}).status_code == 403
+    assert _query(client, {"X-API-Key": QUERY_KEY}).status_code == 200
+    assert _query(client, {"X-API-Key": WRITE_KEY}).status_code == (200 if with_write_key else 403)
+    if with_write_key:  # the query key does not grant writes
+        r = upload(client, synthetic_panorama(2), headers={"X-API-Key": QUERY_KEY})
+        assert r.status_code == 403

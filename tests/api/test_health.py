@@ -1,0 +1,129 @@
+"""``/healthz``, ``/readyz``, ``/metrics``, the exception handler and the app's plumbing."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi.testclient import TestClient
+
+from app import exceptions as exc
+from app.main import create_app, http_status_for
+from tests.api.conftest import make_settings, synthetic_panorama, upload
+
+
+def test_healthz(client):
+    r = client.get("/healthz")
+    assert r.status_code == 200 and r.json() == {"status": "ok"}
+
+
+def test_readyz_ok_when_started(client):
+    r = client.get("/readyz")
+    assert r.status_code == 200
+    assert r.json() == {"status": "ready",
+                        "checks": {"database": "ok", "model": "ok", "index": "ok"}}
+
+
+def test_readyz_503_names_the_failing_part(client):
+    index = client.app.state.index
+    client.app.state.index = None
+    try:
+        r = client.get("/readyz")
+        assert r.status_code == 503
+        assert r.json()["checks"]["index"] == "not loaded"
+        assert r.json()["checks"]["database"] == "ok"
+        # Routes that need the index answer 503 with a readable detail meanwhile.
+        q = client.post("/query", files={"image": ("q.jpg", b"x", "image/jpeg")})
+        assert q.status_code == 503 and "search index is not loaded" in q.json()["detail"]
+    finally:
+        client.app.state.index = index
+
+
+def test_readyz_503_before_start(tmp_path):
+    app = create_app(make_settings(tmp_path / "data"))
+    r = TestClient(app).get("/readyz")  # no `with`: the lifespan never ran
+    assert r.status_code == 503
+    assert set(r.json()["checks"].values()) != {"ok"}
+
+
+def test_metrics_counts_requests_by_route_and_reports_state(client, process_queue):
+    upload(client, synthetic_panorama(1))
+    client.get("/panoramas/12345")
+    client.get("/healthz")
+    text = client.get("/metrics").text
+    assert client.get("/metrics").headers["content-type"].startswith("text/plain")
+    assert 'panoloc_http_requests_total{method="POST",route="/panoramas",status="202"} 1.0' in text
+    assert ('panoloc_http_requests_total{method="GET",route="/panoramas/{panorama_id}",'
+            'status="404"} 1.0') in text
+    assert "panoloc_http_request_duration_seconds_bucket" in text
+    assert 'panoloc_panoramas{status="queued"} 1.0' in text
+    assert "panoloc_queue_depth 1.0" in text
+    assert "panoloc_index_panoramas 0.0" in text
+    process_queue()
+    text = client.get("/metrics").text
+    assert 'panoloc_panoramas{status="ready"} 1.0' in text
+    assert "panoloc_queue_depth 0.0" in text
+    assert "panoloc_index_panoramas 1.0" in text
+    vectors = [line for line in text.splitlines() if line.startswith("panoloc_index_vectors ")]
+    assert vectors and float(vectors[0].split()[1]) > 0
+
+
+def test_two_apps_have_separate_metrics(tmp_path):
+    a = create_app(make_settings(tmp_path / "a"))
+    b = create_app(make_settings(tmp_path / "b"))
+    assert a.state.metrics.registry is not b.state.metrics.registry
+
+
+def test_http_status_for_every_domain_error():
+    expected = {
+        exc.BadRequestError("x"): 400, exc.AuthenticationError("x"): 401,
+        exc.PermissionDeniedError("x"): 403, exc.NotFoundError("x"): 404,
+        exc.ConflictError("x"): 409, exc.PayloadTooLargeError("x"): 413,
+        exc.UnsupportedMediaError("x"): 415, exc.InvalidInputError("x"): 422,
+        exc.ServiceUnavailableError("x"): 503, exc.PanolocError("x"): 500,
+    }
+    for error, status in expected.items():
+        assert http_status_for(error) == status, error
+
+
+def test_unexpected_error_is_500_internal_error_and_logged(client, caplog, monkeypatch):
+    from app.services import ingest
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("secret internals")
+
+    monkeypatch.setattr(ingest, "list_panoramas", boom)
+    with caplog.at_level(logging.ERROR, logger="app.main"):
+        r = client.get("/panoramas")
+    assert r.status_code == 500 and r.json() == {"detail": "internal error"}
+    assert any("unhandled error" in rec.message for rec in caplog.records)
+
+
+def test_unknown_route_and_method_have_readable_details(client):
+    r = client.get("/nope")
+    assert r.status_code == 404 and "no such endpoint" in r.json()["detail"]
+    r = client.put("/panoramas")
+    assert r.status_code == 405 and "not allowed" in r.json()["detail"]
+
+
+def test_oversized_body_is_refused_by_its_content_length(make_client):
+    client = make_client(max_upload_bytes=1000)
+    body = b"x" * 200_000  # over the limit plus the multipart allowance
+    r = client.post("/panoramas", content=body,
+                    headers={"content-type": "multipart/form-data; boundary=b"})
+    assert r.status_code == 413 and "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
+
+
+def test_openapi_lists_the_endpoints_with_examples(client):
+    schema = client.get("/openapi.json").json()
+    paths = schema["paths"]
+    for path in ("/panoramas", "/panoramas/{panorama_id}", "/panoramas/{panorama_id}/view",
+                 "/query", "/healthz", "/readyz", "/metrics"):
+        assert path in paths, path
+    assert schema["components"]["schemas"]["QueryResponsePublic"].get("examples")
+
+
+def test_docs_and_redoc_are_served_without_a_cdn(client):
+    for url in ("/docs", "/redoc"):
+        r = client.get(url)
+        assert r.status_code == 200
+        assert "cdn.jsdelivr.net" not in r.text and "unpkg.com" not in r.text
