@@ -1,0 +1,114 @@
+"""`panoloc eval make-queries | run` — the evaluation harness on the command line.
+
+`app/cli.py` hooks this in for `panoloc eval ...`: it creates the `eval` command and passes
+that command's subparsers to `add_subparsers`, then calls `run(args)` for it. Standalone:
+`python -m app.eval.cli make-queries ...` / `python -m app.eval.cli run DATASET ...`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from app.exceptions import PanolocError
+
+logger = logging.getLogger(__name__)
+
+
+def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
+    """Register `make-queries` and `run` on ``subparsers`` (those of the `eval` command)."""
+    from app.eval.methods import METHOD_KEYS
+
+    mq = subparsers.add_parser(
+        "make-queries",
+        help="render perspective queries with ground truth from panoramas",
+        description="Render perspective queries (random yaw, pitch ±10°, FOV 60-100°, "
+        "photometric change) with ground truth, into a dataset folder.",
+    )
+    mq.add_argument("--panoramas", required=True, type=Path,
+                    help="the database: a panoramas.csv (or a folder with one, or manifest.csv)")
+    mq.add_argument("--out", required=True, type=Path, help="output dataset folder")
+    mq.add_argument("--render-from", type=Path, default=None,
+                    help="render the queries from these panoramas (another capture of the "
+                    "same places) instead of the database")
+    mq.add_argument("--sanity", action="store_true",
+                    help="render from the database panoramas themselves: labelled "
+                    "'SANITY CHECK (same capture)'")
+    mq.add_argument("--n-per-pano", type=int, default=2)
+    mq.add_argument("--seed", type=int, default=0)
+    mq.add_argument("--width-px", type=int, default=640)
+    mq.add_argument("--no-progress", action="store_true")
+    mq.set_defaults(eval_command="make-queries")
+
+    rn = subparsers.add_parser(
+        "run",
+        help="evaluate the paper's baselines and our pipeline on a dataset",
+        description="Ingest the panoramas, localize every query with each method, and report "
+        "Recall@N, heading error and costs in one table (markdown, JSON, PNG plot).",
+    )
+    rn.add_argument("dataset", type=Path, help="folder with panoramas.csv and queries.csv")
+    rn.add_argument("--out", type=Path, default=None,
+                    help="output folder (default bench/results/eval-<dataset name>)")
+    rn.add_argument("--api", default=None, metavar="URL",
+                    help="evaluate the running service at URL (its own pipeline) instead")
+    rn.add_argument("--api-key", default=None, help="X-API-Key for --api")
+    rn.add_argument("--methods", nargs="+", default=None, choices=METHOD_KEYS, metavar="METHOD",
+                    help=f"rows to run (default all): {' '.join(METHOD_KEYS)}")
+    rn.add_argument("--backbone", default=None, help="backbone name (default: the setting)")
+    rn.add_argument("--device", default=None, help="torch device (default: the setting)")
+    rn.add_argument("--threshold-m", type=float, default=25.0,
+                    help="a retrieved panorama is correct within this distance (m)")
+    rn.add_argument("--max-queries", type=int, default=None, help="use only the first N queries")
+    rn.add_argument("--no-progress", action="store_true")
+    rn.set_defaults(eval_command="run")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute a parsed `eval` command; returns the process exit code."""
+    try:
+        if args.eval_command == "make-queries":
+            return _make_queries(args)
+        if args.eval_command == "run":
+            return _run(args)
+    except PanolocError as exc:
+        print(f"error: {exc.message}", file=sys.stderr)
+        return 2
+    print(f"error: unknown eval command {args.eval_command!r}", file=sys.stderr)
+    return 2
+
+
+def _make_queries(args: argparse.Namespace) -> int:
+    from app.eval.make_queries import QueryRenderConfig, make_queries
+
+    config = QueryRenderConfig(n_per_pano=args.n_per_pano, seed=args.seed, width_px=args.width_px)
+    path = make_queries(args.panoramas, args.out, config, sanity=args.sanity,
+                        render_from=args.render_from, progress=not args.no_progress)
+    print(f"wrote {path}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from app.eval.run import run_evaluation
+
+    out = args.out or Path("bench/results") / f"eval-{args.dataset.resolve().name}"
+    summary = run_evaluation(
+        args.dataset, out, methods=args.methods, backbone=args.backbone, device=args.device,
+        threshold_m=args.threshold_m, api_url=args.api, api_key=args.api_key,
+        max_queries=args.max_queries, progress=not args.no_progress,
+    )
+    print(summary.table_markdown)
+    print(f"wrote {summary.table_path}, {summary.json_path}, {summary.plot_path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    parser = argparse.ArgumentParser(prog="python -m app.eval.cli", description=__doc__)
+    add_subparsers(parser.add_subparsers(dest="eval_command", required=True))
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,246 @@
+"""The rows of the evaluation table: the paper's baselines, the paper's method, and our
+pipeline with each improvement switched on in turn — all on the same backbone and pooling.
+
+Nothing here re-implements the vision core: windows come from ``app.vision.windows`` /
+``app.vision.pooling``, views from ``app.vision.projection``, queries from
+``app.vision.query``, whitening from ``app.vision.whitening`` and every ranking stage after
+the brute-force candidate retrieval from ``app.vision.localize``.
+
+Costs are shared where the methods share work: ONE CNN pass per panorama and feature-pass
+kind (the paper's plain full pass; our seamless band pass) serves every sliding row of that
+kind (its time is measured once and reported for each of them); the query features are
+computed once per query (all rows use the same pixels per degree).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from app.vision.localize import Candidate, RankOptions, rank_candidates
+from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
+from app.vision.pooling import l2_normalize
+from app.vision.projection import gnomonic_views
+from app.vision.query import query_size_px
+from app.vision.windows import WindowConfig, WindowSet, compute_windows, width_cells_for_fov
+
+logger = logging.getLogger(__name__)
+
+#: Row keys, in table order (``--methods``).
+METHOD_KEYS = (
+    "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
+    "heading-verify", "rerank", "default",
+)
+
+#: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
+PAPER_WINDOW_FOV_DEG = 90.0
+VIEW_FOV_DEG = 90.0
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One table row."""
+
+    key: str
+    name: str
+    #: "views" (gnomonic views described like queries) or "sliding" (windows on a CNN pass).
+    kind: str
+    #: "paper" (full map, no seam padding) or "ours" (the model's seamless band pass).
+    feature_pass: str = "ours"
+    n_views: int = 0
+    window_config: WindowConfig | None = None
+    whitening: bool = False
+    rank_options: RankOptions = field(default_factory=RankOptions)
+    notes: str = ""
+
+
+def _stages_off(options: RankOptions) -> RankOptions:
+    """The model's rank options with every optional stage switched off."""
+    return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0)
+
+
+def method_specs(model, whitening_default: bool, keys: tuple[str, ...] | None = None) -> list[MethodSpec]:
+    """The rows for ``model`` (a ``VisionModel``); ``keys`` selects some (table order kept)."""
+    wc = model.window_config
+    base = _stages_off(model.rank_options)
+    single = WindowConfig(fovs_deg=(PAPER_WINDOW_FOV_DEG,), stride_cells=wc.stride_cells,
+                          wrap=True, aspect=wc.aspect)
+    multi = replace(wc, wrap=True)
+    fovs = "/".join(f"{f:g}" for f in wc.fovs_deg)
+    specs = [
+        MethodSpec("views4", "4 views (cubemap)", "views", n_views=4, rank_options=base,
+                   notes="4 gnomonic 90° views at yaws -180/-90/0/90, described like queries"),
+        MethodSpec("views8", "8 views", "views", n_views=8, rank_options=base,
+                   notes="8 gnomonic 90° views every 45°, described like queries"),
+        MethodSpec("paper-s2", "paper sliding window, no wrap, stride 2", "sliding", "paper",
+                   window_config=WindowConfig((PAPER_WINDOW_FOV_DEG,), 2, False, wc.aspect),
+                   rank_options=base,
+                   notes="one 90° window width (the paper's 14-16 of 62 VGG cells), full map, "
+                   "no seam padding"),
+        MethodSpec("paper-s3", "paper sliding window, no wrap, stride 3", "sliding", "paper",
+                   window_config=WindowConfig((PAPER_WINDOW_FOV_DEG,), 3, False, wc.aspect),
+                   rank_options=base),
+        MethodSpec("wrap", "+ wrap-around (seamless)", "sliding", window_config=single,
+                   rank_options=base,
+                   notes=f"seamless CNN pass on the ±{model.pano_config.band_lat_deg:g}° band, "
+                   f"90° windows across the seam, stride {wc.stride_cells}"),
+        MethodSpec("multi-fov", "+ multi-FOV windows", "sliding", window_config=multi,
+                   rank_options=base, notes=f"window FOVs {fovs}°"),
+        MethodSpec("whitening", "+ whitening", "sliding", window_config=multi, whitening=True,
+                   rank_options=base, notes="PCA-whitening learned from the database windows"),
+        MethodSpec("spatial", "+ spatial re-scoring", "sliding", window_config=multi,
+                   whitening=True, rank_options=replace(base, spatial_rescoring=True)),
+        MethodSpec("heading-verify", "+ heading verification & refinement by rendered views",
+                   "sliding", window_config=multi, whitening=True,
+                   rank_options=replace(base, spatial_rescoring=True, heading_verify=True)),
+        MethodSpec("rerank", "+ re-ranking by rendered views (blend 0.5)", "sliding",
+                   window_config=multi, whitening=True,
+                   rank_options=replace(base, spatial_rescoring=True, heading_verify=True,
+                                        rerank_blend=0.5)),
+        MethodSpec("default", "default pipeline", "sliding", window_config=wc,
+                   whitening=whitening_default, rank_options=model.rank_options,
+                   notes="the settings' window config, whitening and rank options"),
+    ]
+    if keys is None:
+        return specs
+    unknown = set(keys) - set(METHOD_KEYS)
+    if unknown:
+        raise ValueError(f"unknown method(s) {sorted(unknown)}; valid: {', '.join(METHOD_KEYS)}")
+    return [s for s in specs if s.key in keys]
+
+
+def paper_pano_config(model) -> PanoramaConfig:
+    """The paper's CNN pass: the whole panorama at the same size, no seam padding."""
+    return PanoramaConfig(height_px=model.pano_config.height_px, band_lat_deg=90.0,
+                          seam_pad_cells=0)
+
+
+@dataclass
+class SlidingPass:
+    """One CNN pass per panorama (the band), shared by every sliding row of that pass."""
+
+    features: list[PanoramaFeatures]
+    seconds_per_pano: float
+
+
+def extract_sliding_pass(model, images: list[np.ndarray], pano_config: PanoramaConfig,
+                         progress=None) -> SlidingPass:
+    """The band of every panorama (windows of the model's config, recomputed per row)."""
+    features = []
+    t0 = time.perf_counter()
+    for image in images:
+        features.append(extract_panorama(image, model.backbone, model.pooling, pano_config,
+                                         model.window_config))
+        if progress is not None:
+            progress.update(1)
+    return SlidingPass(features, (time.perf_counter() - t0) / max(len(images), 1))
+
+
+def windows_for(sliding: SlidingPass, model, config: WindowConfig) -> tuple[list[WindowSet], float]:
+    """Each panorama's windows for ``config`` from the shared band -> (sets, s per pano)."""
+    t0 = time.perf_counter()
+    sets = [compute_windows(f.band, f.band_top_cell, f.map_height_cells, model.pooling, config)
+            for f in sliding.features]
+    return sets, (time.perf_counter() - t0) / max(len(sets), 1)
+
+
+def view_windows(model, image: np.ndarray, n_views: int) -> WindowSet:
+    """The paper's baseline: ``n_views`` gnomonic 90° views, each described like a query
+    (at the panoramas' pixels per degree), as a WindowSet whose yaws are the view yaws."""
+    stride = int(model.backbone.output_stride)
+    side = int(round(VIEW_FOV_DEG / 360.0 * model.pano_width_px))
+    size_w, size_h = query_size_px(VIEW_FOV_DEG, side, side, model.pano_width_px, stride)
+    pano = resize_panorama(image, model.pano_config.height_px)
+    views = gnomonic_views(pano, n_views, VIEW_FOV_DEG, (size_w, size_h))
+    yaws = np.array([y for y, _ in views])
+    fmaps = model.backbone.feature_maps(np.stack([v for _, v in views]))  # n x K x h x w
+    desc = np.stack([model.pooling.pool_map(f) for f in fmaps])
+    map_w = model.pano_width_px // stride
+    width = width_cells_for_fov(VIEW_FOV_DEG, map_w)
+    start = np.mod(np.rint((yaws + 180.0) / 360.0 * map_w - width / 2.0), map_w).astype(int)
+    return WindowSet(descriptors=l2_normalize(desc), yaw_deg=yaws,
+                     fov_deg=np.full(n_views, VIEW_FOV_DEG), width_cells=np.full(n_views, width),
+                     start_cell=start)
+
+
+class WindowMatrix:
+    """All windows of a database in one matrix, for brute-force candidate retrieval."""
+
+    def __init__(self, sets: list[WindowSet]):
+        self.sets = sets
+        self.matrix = np.concatenate([s.descriptors for s in sets]).astype(np.float32)
+        self.pano_of_row = np.concatenate([np.full(len(s), i) for i, s in enumerate(sets)])
+        self.n_panos = len(sets)
+
+    def best_per_panorama(self, query_descriptor: np.ndarray) -> np.ndarray:
+        """(n_panos,) best window score of each panorama (-inf for one without windows)."""
+        scores = self.matrix @ query_descriptor.astype(np.float32)
+        best = np.full(self.n_panos, -np.inf, dtype=np.float32)
+        np.maximum.at(best, self.pano_of_row, scores)
+        return best
+
+
+def whiten_sets(sets: list[WindowSet], whitening) -> list[WindowSet]:
+    """The same windows with whitened descriptors (``whitening.apply``)."""
+    return [WindowSet(whitening.apply(s.descriptors), s.yaw_deg, s.fov_deg, s.width_cells,
+                      s.start_cell) for s in sets]
+
+
+class Ranker:
+    """One row's ranking: brute-force candidate retrieval over all windows (numpy), then
+    ``app.vision.localize.rank_candidates`` on the best candidates.
+
+    Stage a of localize sorts by best-window score and the later stages re-order only the top
+    ``rerank_k``, so ranking the best ``max_n + rerank_k + 10`` panoramas by that same score
+    gives the same top ``max_n`` as ranking them all.
+    """
+
+    def __init__(self, model, spec: MethodSpec, sets: list[WindowSet], sliding: SlidingPass | None,
+                 images: list[np.ndarray], pano_headings_deg: list[float | None], whitening=None):
+        self.model = model
+        self.spec = spec
+        self.whitening = whitening
+        self.sets = whiten_sets(sets, whitening) if whitening is not None else sets
+        self.matrix = WindowMatrix(self.sets)
+        self.candidates = []
+        for i, ws in enumerate(self.sets):
+            feat = sliding.features[i] if sliding is not None else None
+            self.candidates.append(Candidate(
+                key=i, windows=ws,
+                band=None if feat is None else feat.band,
+                band_top_cell=0 if feat is None else feat.band_top_cell,
+                map_height_cells=0 if feat is None else feat.map_height_cells,
+                pano_heading_deg=pano_headings_deg[i],
+                load_image=(lambda im=images[i]: im),
+            ))
+        self._fovs = np.unique(np.concatenate([s.fov_deg for s in self.sets]))
+
+    def _window_mask(self, query) -> np.ndarray | None:
+        """Mirror of localize's ``match_query_fov``: only the nearest FOV's windows compete."""
+        opts = self.spec.rank_options
+        if not (opts.match_query_fov and query.fov_source != "default") or len(self._fovs) < 2:
+            return None
+        nearest = self._fovs[int(np.argmin(np.abs(self._fovs - query.fov_deg)))]
+        return np.concatenate([s.fov_deg == nearest for s in self.sets])
+
+    def rank(self, query, max_n: int) -> tuple[list[int], float | None]:
+        """-> (panorama indices best first, at most ``max_n``; compass heading of the first)."""
+        q = np.asarray(query.descriptor, dtype=np.float32)
+        if self.whitening is not None:
+            q = self.whitening.apply(q[None])[0]
+        scores = self.matrix.matrix @ q
+        mask = self._window_mask(query)
+        if mask is not None:
+            scores = np.where(mask, scores, -np.inf)
+        best = np.full(self.matrix.n_panos, -np.inf, dtype=np.float32)
+        np.maximum.at(best, self.matrix.pano_of_row, scores)
+        n_cand = min(len(best), max_n + self.spec.rank_options.rerank_k + 10)
+        top = np.argsort(-best, kind="stable")[:n_cand]
+        ranked = rank_candidates(query, [self.candidates[i] for i in top], self.spec.rank_options,
+                                 self.model.backbone, self.model.pooling, self.model.pano_width_px,
+                                 whitening=self.whitening)
+        keys = [int(r.key) for r in ranked[:max_n]]
+        return keys, (ranked[0].heading_deg if ranked else None)

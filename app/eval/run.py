@@ -1,0 +1,193 @@
+"""`panoloc eval run`: every row of the table in ONE run on the same queries, database and
+backbone, then the markdown table, the JSON file and the Recall@N plot.
+
+Directly through the vision core (the default) or, with ``api_url``, through a running
+panoloc service (ingest over HTTP, query over HTTP: one row, the service's own pipeline).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from app.core.config import Settings, get_settings
+from app.eval import methods as M
+from app.eval.dataset import SANITY_LABEL, Dataset, load_dataset
+from app.eval.make_queries import read_rgb
+from app.eval.report import (
+    MethodResult,
+    QueryOutcome,
+    markdown_table,
+    plot_recall,
+    score_method,
+    write_json,
+)
+from app.services.model import VisionModel
+from app.vision.imageio import decode_image
+from app.vision.panorama import resize_panorama
+from app.vision.query import QueryFeatures, choose_fov
+from app.vision.whitening import PCAWhitening
+
+logger = logging.getLogger(__name__)
+
+MAX_N = 20
+
+
+@dataclass
+class EvalSummary:
+    results: list[MethodResult]
+    table_markdown: str
+    table_path: Path
+    json_path: Path
+    plot_path: Path
+    wall_s: float
+
+
+def _settings(backbone: str | None, device: str | None) -> Settings:
+    overrides = {k: v for k, v in {"backbone": backbone, "device": device}.items() if v}
+    return get_settings().model_copy(update=overrides)
+
+
+def _describe_queries(model: VisionModel, settings: Settings, ds: Dataset, bar) -> tuple[
+        list[QueryFeatures], np.ndarray]:
+    """Every query described once (decode + FOV + CNN) -> (features, CNN ms per query)."""
+    feats, cnn_ms = [], []
+    for q in ds.queries:
+        decoded = decode_image(q.path.read_bytes(), settings.max_query_pixels)
+        fov, source = choose_fov(q.fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
+        t0 = time.perf_counter()
+        feats.append(model.describe_query(decoded.rgb, fov, source))
+        cnn_ms.append(1e3 * (time.perf_counter() - t0))
+        bar.update(1)
+    return feats, np.asarray(cnn_ms)
+
+
+def run_evaluation(
+    dataset: str | Path,
+    out_dir: str | Path,
+    methods: list[str] | None = None,
+    backbone: str | None = None,
+    device: str | None = None,
+    threshold_m: float = 25.0,
+    api_url: str | None = None,
+    api_key: str | None = None,
+    max_queries: int | None = None,
+    progress: bool = True,
+    settings: Settings | None = None,
+) -> EvalSummary:
+    """Run the evaluation of ``dataset`` and write table.md, results.json and recall.png."""
+    t_start = time.perf_counter()
+    ds = load_dataset(dataset)
+    if max_queries is not None:
+        ds.queries = ds.queries[:max_queries]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings = settings or _settings(backbone, device)
+    pano_latlon = np.array([[p.lat, p.lon] for p in ds.panoramas])
+    query_latlon = np.array([[q.lat, q.lon] for q in ds.queries])
+    truth_heading = [q.heading_deg for q in ds.queries]
+
+    if api_url:
+        from app.eval.api_client import evaluate_via_api
+
+        outcomes, extract_s, name = evaluate_via_api(api_url, ds, api_key, MAX_N, progress)
+        results = [score_method(name, outcomes, query_latlon, truth_heading, pano_latlon,
+                                extract_s, threshold_m, MAX_N,
+                                notes=f"through the service at {api_url} (its own settings)")]
+        model_name = name
+    else:
+        results, model_name = _evaluate_direct(ds, settings, methods, threshold_m, progress,
+                                               pano_latlon, query_latlon, truth_heading)
+
+    wall_s = time.perf_counter() - t_start
+    title = (f"{ds.root.name}: {len(ds.panoramas)} panoramas, {len(ds.queries)} queries, "
+             f"backbone {model_name}, correct within {threshold_m:g} m"
+             + (f" — {SANITY_LABEL}" if ds.sanity_check else ""))
+    table = markdown_table(results, title, ds.sanity_check)
+    meta = {
+        "dataset": str(ds.root), "label": ds.label, "sanity_check": ds.sanity_check,
+        "n_panoramas": len(ds.panoramas), "n_queries": len(ds.queries),
+        "backbone": model_name, "threshold_m": threshold_m, "api_url": api_url,
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "wall_s": wall_s,
+        "settings": json.loads(settings.model_dump_json(exclude={"api_key", "query_api_key",
+                                                                 "database_url"})),
+    }
+    table_path = out_dir / "table.md"
+    table_path.write_text(table)
+    json_path = write_json(out_dir / "results.json", results, meta)
+    plot_path = plot_recall(out_dir / "recall.png", results, title)
+    logger.info("evaluation finished in %.1f s", wall_s)
+    return EvalSummary(results, table, table_path, json_path, plot_path, wall_s)
+
+
+def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, query_latlon,
+                     truth_heading) -> tuple[list[MethodResult], str]:
+    model = VisionModel.from_settings(settings)
+    specs = M.method_specs(model, settings.whitening, tuple(keys) if keys else None)
+    passes_needed = sorted({s.feature_pass for s in specs if s.kind == "sliding"})
+    views_needed = sorted({s.n_views for s in specs if s.kind == "views"})
+    n_p, n_q = len(ds.panoramas), len(ds.queries)
+    total = n_p * (1 + len(passes_needed) + len(views_needed)) + n_q * (1 + len(specs))
+    bar = tqdm(total=total, desc="eval", unit="step", disable=not progress)
+
+    bar.set_postfix_str("loading panoramas")
+    images = []
+    for p in ds.panoramas:
+        images.append(resize_panorama(read_rgb(p.path), model.pano_config.height_px))
+        bar.update(1)
+    headings = [p.heading_deg for p in ds.panoramas]
+
+    passes: dict[str, M.SlidingPass] = {}
+    for kind in passes_needed:
+        bar.set_postfix_str(f"CNN pass ({kind})")
+        cfg = M.paper_pano_config(model) if kind == "paper" else model.pano_config
+        passes[kind] = M.extract_sliding_pass(model, images, cfg, bar)
+    views: dict[int, tuple[list, float]] = {}
+    for n in views_needed:
+        bar.set_postfix_str(f"{n} views")
+        t0 = time.perf_counter()
+        sets = []
+        for image in images:
+            sets.append(M.view_windows(model, image, n))
+            bar.update(1)
+        views[n] = (sets, (time.perf_counter() - t0) / max(n_p, 1))
+
+    bar.set_postfix_str("query CNN")
+    qfeats, q_cnn_ms = _describe_queries(model, settings, ds, bar)
+
+    results = []
+    whitenings: dict[tuple, PCAWhitening] = {}
+    for spec in specs:
+        bar.set_postfix_str(spec.key)
+        if spec.kind == "views":
+            sets, extract_s = views[spec.n_views]
+            sliding = None
+        else:
+            sliding = passes[spec.feature_pass]
+            sets, pool_s = M.windows_for(sliding, model, spec.window_config)
+            extract_s = sliding.seconds_per_pano + pool_s
+        whitening = None
+        if spec.whitening:
+            wkey = (spec.feature_pass, spec.window_config)
+            if wkey not in whitenings:
+                whitenings[wkey] = PCAWhitening.fit(
+                    np.concatenate([s.descriptors for s in sets]), settings.whitening_dim)
+            whitening = whitenings[wkey]
+        ranker = M.Ranker(model, spec, sets, sliding, images, headings, whitening)
+        outcomes = []
+        for qf, cnn_ms in zip(qfeats, q_cnn_ms):
+            t0 = time.perf_counter()
+            ranked, heading = ranker.rank(qf, MAX_N)
+            outcomes.append(QueryOutcome(ranked, heading, cnn_ms + 1e3 * (time.perf_counter() - t0)))
+            bar.update(1)
+        results.append(score_method(spec.name, outcomes, query_latlon, truth_heading, pano_latlon,
+                                    extract_s, threshold_m, MAX_N, spec.notes))
+    bar.close()
+    return results, model.name
