@@ -49,12 +49,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_worker(args: argparse.Namespace) -> int:
-    from workers.ingest import main as worker_main
-
-    return int(worker_main(args.worker_args) or 0)
-
-
 def cmd_reindex(args: argparse.Namespace) -> int:
     from app.core.config import get_settings
     from workers.ingest import reindex
@@ -271,11 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="also run an ingestion worker in this process")
     serve.set_defaults(func=cmd_serve)
 
-    worker = sub.add_parser("worker", help="run an ingestion worker (same as panoloc-worker)",
-                            add_help=False)
-    worker.add_argument("worker_args", nargs=argparse.REMAINDER,
-                        help="arguments passed to the worker")
-    worker.set_defaults(func=cmd_worker)
+    # Listed for --help only: `main` hands `panoloc worker ...` to workers.ingest.main.
+    sub.add_parser("worker", help="run an ingestion worker (same as panoloc-worker; "
+                   "see panoloc worker --help)", add_help=False)
 
     ingest = sub.add_parser("ingest", help="bulk-upload a folder of panoramas over HTTP")
     ingest.add_argument("directory", type=Path, help="folder holding the panorama files")
@@ -337,6 +329,13 @@ def _eval_unavailable(reason: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["worker"]:
+        # Everything after `worker` belongs to the worker's own parser (argparse's REMAINDER
+        # cannot pass options such as --once through a subcommand).
+        from workers.ingest import main as worker_main
+
+        return int(worker_main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command != "serve" and args.command != "worker":

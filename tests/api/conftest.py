@@ -5,6 +5,9 @@ images."""
 from __future__ import annotations
 
 import io
+import socket
+import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -118,3 +121,40 @@ def upload(client: TestClient, rgb_or_bytes, *, filename: str = "pano.jpg",
     form = {k: str(v) for k, v in form.items() if v is not None}
     return client.post("/panoramas", data=form, files={"image": (filename, data, content_type)},
                        headers=headers or {})
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def live_server(tmp_path: Path) -> Iterator[Callable[..., str]]:
+    """``live_server(with_worker=False, **setting_overrides)`` -> base URL of a real uvicorn
+    server on 127.0.0.1 (a free port), in a thread, stopped at teardown."""
+    import uvicorn
+
+    from app.main import create_app
+
+    servers: list[tuple[uvicorn.Server, threading.Thread]] = []
+
+    def start(with_worker: bool = False, **overrides) -> str:
+        port = _free_port()
+        app = create_app(make_settings(tmp_path / "data", **overrides), with_worker=with_worker)
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
+                                               log_level="warning"))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        servers.append((server, thread))
+        deadline = time.monotonic() + 30
+        while not server.started:
+            if time.monotonic() > deadline or not thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.05)
+        return f"http://127.0.0.1:{port}"
+
+    yield start
+    for server, thread in servers:
+        server.should_exit = True
+        thread.join(timeout=15)

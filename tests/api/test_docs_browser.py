@@ -4,9 +4,6 @@ from the package (fastapi-offline), and the endpoints are listed."""
 from __future__ import annotations
 
 import shutil
-import socket
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -21,34 +18,6 @@ pytestmark = [
         reason="Debian chromium/chromium-driver not installed (make browser-deps)",
     ),
 ]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture
-def live_server(tmp_path):
-    import uvicorn
-
-    from app.main import create_app
-    from tests.api.conftest import make_settings
-
-    port = _free_port()
-    app = create_app(make_settings(tmp_path / "data"))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        if time.monotonic() > deadline or not thread.is_alive():
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(timeout=10)
 
 
 @pytest.fixture
@@ -70,11 +39,12 @@ def browser(tmp_path):
 
 
 def test_swagger_ui_lists_the_endpoints(live_server, browser):
+    base_url = live_server()
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
 
-    browser.get(f"{live_server}/docs")
+    browser.get(f"{base_url}/docs")
     WebDriverWait(browser, 30).until(
         ec.presence_of_all_elements_located((By.CSS_SELECTOR, ".opblock-summary-path"))
     )
@@ -88,4 +58,4 @@ def test_swagger_ui_lists_the_endpoints(live_server, browser):
         "return Array.from(document.querySelectorAll('script[src],link[href]'))"
         ".map(e => e.src || e.href)"
     )
-    assert sources and all(s.startswith(live_server) for s in sources), sources
+    assert sources and all(s.startswith(base_url) for s in sources), sources

@@ -1,0 +1,137 @@
+"""``panoloc`` CLI: ingest (resumable, failures reported, exit code), query, reindex, worker,
+against a real server on 127.0.0.1."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from app.cli import build_parser, main
+from app.vision.projection import render_perspective
+from tests.api.conftest import (  # noqa: F401  (fixtures)
+    _fresh_engines,
+    encode,
+    live_server,
+    synthetic_panorama,
+)
+
+PANO_H = 256
+
+
+def _write_dataset(directory: Path, n: int = 3, broken: bool = True) -> list[str]:
+    directory.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(n):
+        name = f"pano_{i}.jpg"
+        (directory / name).write_bytes(encode(synthetic_panorama(100 + i, PANO_H)))
+        rows.append({"file": name, "lat": 47.0, "lon": 8.0 + 0.0013 * i, "heading_deg": 10 * i,
+                     "place_id": f"P{i}"})
+    if broken:
+        (directory / "broken.jpg").write_bytes(b"not an image at all")
+        rows.append({"file": "broken.jpg", "lat": 47.0, "lon": 9.0, "heading_deg": "",
+                     "place_id": "bad"})
+        rows.append({"file": "missing.jpg", "lat": 47.0, "lon": 9.1, "heading_deg": "",
+                     "place_id": "gone"})
+    with open(directory / "manifest.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["file", "lat", "lon", "heading_deg", "place_id"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return [r["file"] for r in rows]
+
+
+@pytest.fixture
+def settings_env(tmp_path, monkeypatch):
+    """Environment settings for the commands that read them (reindex, worker)."""
+    from app.core.config import get_settings
+
+    monkeypatch.setenv("PANOLOC_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("PANOLOC_BACKBONE", "tiny-test")
+    monkeypatch.setenv("PANOLOC_PANO_HEIGHT_PX", str(PANO_H))
+    get_settings.cache_clear()
+    yield
+    get_settings.cache_clear()
+
+
+def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys):
+    api = live_server(with_worker=True, pano_height_px=PANO_H)
+    data = tmp_path / "set"
+    _write_dataset(data)
+    argv = ["ingest", str(data), "--manifest", str(data / "manifest.csv"), "--api", api,
+            "--no-progress", "--wait", "--wait-timeout", "60"]
+    assert main(argv) == 1  # the broken and the missing file
+    err = capsys.readouterr().err
+    assert "3 uploaded" in err and "2 failed" in err
+    assert "FAILED broken.jpg: HTTP 415" in err and "FAILED missing.jpg" in err
+    state = json.loads((data / ".panoloc-ingest-state.json").read_text())
+    assert sorted(state) == ["pano_0.jpg", "pano_1.jpg", "pano_2.jpg"]
+
+    # Resumable: a second run skips what was done and re-reports only the failures.
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "0 uploaded" in err and "3 skipped" in err and "2 failed" in err
+
+    # --force re-sends: the service recognises the same images (200, not duplicates).
+    clean = tmp_path / "clean"
+    _write_dataset(clean, broken=False)
+    assert main(["ingest", str(clean), "--api", api, "--no-progress", "--wait"]) == 0
+    err = capsys.readouterr().err
+    assert "0 uploaded, 3 already in the database" in err
+
+    import httpx
+
+    listing = httpx.get(f"{api}/panoramas", params={"status": "ready"}).json()
+    assert listing["total"] == 3
+    assert {p["external_id"] for p in listing["items"]} == {"P0", "P1", "P2"}
+
+    # panoloc query prints the service's JSON.
+    view = render_perspective(synthetic_panorama(101, PANO_H), 37.0, 0.0, 90.0, 192, 144)
+    query_path = tmp_path / "q.jpg"
+    query_path.write_bytes(encode(view))
+    assert main(["query", str(query_path), "--api", api, "--fov", "90", "--top-n", "2"]) == 0
+    answer = json.loads(capsys.readouterr().out)
+    assert len(answer["results"]) == 2 and "timings_ms" in answer
+
+
+def test_ingest_unreachable_api_fails(tmp_path, capsys):
+    data = tmp_path / "set"
+    _write_dataset(data, n=1, broken=False)
+    assert main(["ingest", str(data), "--api", "http://127.0.0.1:9", "--no-progress"]) == 1
+    assert "request failed" in capsys.readouterr().err
+
+
+def test_query_errors_have_nonzero_exit(live_server, tmp_path, capsys):
+    api = live_server()
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"text")
+    assert main(["query", str(bad), "--api", api]) == 1
+    assert "HTTP 415" in capsys.readouterr().err
+    assert main(["query", str(tmp_path / "none.jpg"), "--api", api]) == 2
+
+
+def test_worker_and_reindex_commands(settings_env, tmp_path, capsys):
+    from fastapi.testclient import TestClient
+
+    from app.core.config import get_settings
+    from app.main import create_app
+    from tests.api.conftest import upload
+
+    with TestClient(create_app(get_settings())) as client:
+        for i in range(2):
+            assert upload(client, synthetic_panorama(i, PANO_H)).status_code == 202
+    assert main(["worker", "--once"]) == 0
+    assert main(["worker", "--once"]) == 0
+    assert main(["reindex"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["panoramas"] == 2 and summary["vectors"] > 0
+    assert (tmp_path / "data" / "index" / "manifest.json").is_file()
+
+
+def test_parser_has_every_command():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert {"serve", "worker", "ingest", "query", "reindex", "eval"} <= set(sub.choices)
+    args = parser.parse_args(["serve", "--host", "0.0.0.0", "--port", "9000", "--with-worker"])
+    assert (args.host, args.port, args.with_worker) == ("0.0.0.0", 9000, True)
