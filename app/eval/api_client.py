@@ -1,0 +1,89 @@
+"""`panoloc eval run --api URL`: the same evaluation through a running panoloc service.
+
+The panoramas are uploaded (``POST /panoramas``; an image already there returns its id), the
+tool waits until every one is ``ready``, then sends each query (``POST /query`` with its FOV
+when known). One row: the service's own pipeline, whatever its settings are.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import httpx
+from tqdm import tqdm
+
+from app.eval.dataset import Dataset
+from app.eval.report import QueryOutcome
+from app.exceptions import ServiceUnavailableError
+
+logger = logging.getLogger(__name__)
+
+READY_TIMEOUT_S = 3600.0
+
+
+def _check(resp: httpx.Response, what: str) -> dict:
+    if resp.status_code >= 400:
+        try:
+            detail = resp.json().get("detail")
+        except ValueError:
+            detail = resp.text[:200]
+        raise ServiceUnavailableError(f"{what} failed with HTTP {resp.status_code}: {detail}")
+    return resp.json()
+
+
+def evaluate_via_api(api_url: str, ds: Dataset, api_key: str | None, max_n: int,
+                     progress: bool = True) -> tuple[list[QueryOutcome], float, str]:
+    """-> (outcomes per query, seconds per panorama from upload to ready, row name)."""
+    headers = {"X-API-Key": api_key} if api_key else {}
+    with httpx.Client(base_url=api_url.rstrip("/"), headers=headers, timeout=120) as client:
+        t0 = time.perf_counter()
+        id_to_index: dict[str, int] = {}
+        for i, p in enumerate(tqdm(ds.panoramas, desc="uploading", unit="pano", disable=not progress)):
+            data = {"lat": p.lat, "lon": p.lon}
+            if p.heading_deg is not None:
+                data["heading_deg"] = p.heading_deg
+            if p.captured_at:
+                data["captured_at"] = p.captured_at
+            with p.path.open("rb") as fh:
+                body = _check(client.post("/panoramas", files={"image": (p.path.name, fh)}, data=data),
+                              f"uploading {p.path.name}")
+            id_to_index[str(body["id"])] = i
+        pending = set(id_to_index)
+        while pending:
+            for pid in list(pending):
+                status = _check(client.get(f"/panoramas/{pid}"), "panorama status")
+                if status["status"] == "ready":
+                    pending.discard(pid)
+                elif status["status"] == "failed":
+                    logger.warning("panorama %s failed: %s", pid, status.get("error"))
+                    pending.discard(pid)
+            if time.perf_counter() - t0 > READY_TIMEOUT_S:
+                raise ServiceUnavailableError(f"{len(pending)} panoramas not ready after "
+                                              f"{READY_TIMEOUT_S:.0f} s")
+            if pending:
+                time.sleep(0.5)
+        extract_s = (time.perf_counter() - t0) / len(ds.panoramas)
+        time.sleep(2.0)  # the API refreshes its index from the DB within ~1 s
+
+        outcomes, model = [], "api"
+        for q in tqdm(ds.queries, desc="querying", unit="query", disable=not progress):
+            data = {"top_n": min(max_n, 100)}
+            if q.fov_deg is not None:
+                data["fov_deg"] = q.fov_deg
+            t = time.perf_counter()
+            body = _check(client.post("/query", files={"image": (q.path.name, q.path.read_bytes())},
+                                      data=data), f"query {q.path.name}")
+            ms = 1e3 * (time.perf_counter() - t)
+            model = body.get("model", model)
+            ranked = []
+            for r in body["results"]:
+                members = [r["panorama_id"], *r.get("member_panorama_ids", [])]
+                for m in members:
+                    idx = id_to_index.get(str(m))
+                    if idx is not None and idx not in ranked:
+                        ranked.append(idx)
+                        break
+            heading = body["results"][0]["heading_deg"] if body["results"] else None
+            outcomes.append(QueryOutcome(ranked, heading, ms))
+    return outcomes, extract_s, f"service at {api_url} ({model})"
