@@ -229,7 +229,8 @@ def free_port() -> int:
 class ServerProcess:
     """``panoloc serve`` on 127.0.0.1:<free port> in a subprocess, stopped on exit."""
 
-    def __init__(self, env: dict[str, str], with_worker: bool = False, log_path: Path | None = None):
+    def __init__(self, env: dict[str, str], with_worker: bool = False, log_path: Path | None = None,
+                 cwd: Path | None = None):
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         # The console script of the package (installed next to this interpreter).
@@ -239,7 +240,9 @@ class ServerProcess:
             cmd.append("--with-worker")
         self.log_path = log_path
         self._log = open(log_path, "wb") if log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=self._log,
+        # Not the repository root: a developer's `.env` there must not leak into the test.
+        cwd = cwd or Path(env["PANOLOC_DATA_DIR"]).parent
+        self.proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=self._log,
                                      stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
@@ -303,3 +306,98 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float, interval_s: float 
             return True
         time.sleep(interval_s)
     return predicate()
+
+
+# --- a database of synthetic panoramas ----------------------------------------------------------
+
+
+def seed_synthetic_panoramas(settings, n: int, seed: int = 0, lat0: float = 47.0,
+                             spacing_deg: float = 0.001) -> list[int]:
+    """``n`` READY panoramas whose descriptors are synthetic: one panorama really extracted
+    by the settings' model, then per panorama its windows and band perturbed with noise
+    (re-normalised), written with `DescriptorStore` and recorded in the DB with the model's
+    fingerprint, as the worker would. Returns their ids. All share one stored image."""
+    import dataclasses
+    import hashlib
+
+    from app.core.db import get_engine, run_migrations, session_scope
+    from app.models import Panorama, PanoramaStatus
+    from app.services.model import VisionModel
+    from app.storage import DescriptorStore, ImageStore
+    from app.vision.imageio import decode_image
+    from app.vision.windows import WindowSet
+
+    engine = get_engine(settings)
+    run_migrations(settings, engine)
+    model = VisionModel.from_settings(settings)
+    template_bytes = pano_jpeg(seed=seed + 12345)
+    _, image_rel = ImageStore(settings).save_stream(template_bytes, "jpg")
+    template = model.extract_panorama(decode_image(template_bytes, 1 << 26).rgb)
+    store = DescriptorStore(settings)
+    rng = np.random.default_rng(seed)
+    side = max(1, int(np.ceil(np.sqrt(n))))
+    rows = []
+    for i in range(n):
+        rows.append(Panorama(
+            sha256=hashlib.sha256(f"synthetic-{seed}-{i}".encode()).hexdigest(),
+            status=PanoramaStatus.READY.value, attempts=1,
+            lat=lat0 + (i // side) * spacing_deg, lon=8.0 + (i % side) * spacing_deg,
+            heading_deg=float(rng.uniform(0, 360)), image_path=image_rel, image_format="JPEG",
+            width_px=template.width_px, height_px=template.height_px,
+            model_fingerprint=model.fingerprint_hash,
+        ))
+    with session_scope(engine) as session:
+        session.add_all(rows)
+        session.flush()
+        ids = [int(r.id) for r in rows]
+    windows = template.windows
+    for pid in ids:
+        desc = windows.descriptors + rng.normal(0, 0.5, windows.descriptors.shape).astype(np.float32)
+        desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+        band = template.band * rng.uniform(0.5, 1.5, template.band.shape).astype(np.float32)
+        features = dataclasses.replace(
+            template, band=band,
+            windows=WindowSet(descriptors=desc, yaw_deg=windows.yaw_deg, fov_deg=windows.fov_deg,
+                              width_cells=windows.width_cells, start_cell=windows.start_cell),
+        )
+        rel = store.save(pid, features, model.fingerprint)
+        assert rel == store.relative_path(pid)
+    with session_scope(engine) as session:
+        for row in session.query(Panorama).filter(Panorama.id.in_(ids)):
+            row.descriptor_path = store.relative_path(row.id)
+    return ids
+
+
+class WorkerProcess:
+    """``python -m workers.ingest`` in a subprocess (its log in ``log_path``)."""
+
+    def __init__(self, env: dict[str, str], log_path: Path, extra_env: dict[str, str] | None = None):
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "workers.ingest", "--worker-id", log_path.stem],
+            cwd=Path(env["PANOLOC_DATA_DIR"]).parent, env={**env, **(extra_env or {})},
+            stdout=self._log, stderr=subprocess.STDOUT,
+        )
+        self.worker_id = log_path.stem
+
+    def log(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        if not self._log.closed:
+            self._log.close()
