@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import logging
 import os
@@ -21,7 +22,6 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 DEFAULT_API = os.environ.get("PANOLOC_API_URL", "http://127.0.0.1:8000")
-STATE_FILE_NAME = ".panoloc-ingest-state.json"
 #: Manifest column names accepted for each field (first match wins).
 FILE_COLUMNS = ("file", "path", "image", "filename")
 EXTERNAL_ID_COLUMNS = ("external_id", "place_id")
@@ -31,6 +31,9 @@ def _configure_logging(level: str = "INFO") -> None:
     logging.basicConfig(
         level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    # Their INFO lines (which SIMD build loaded, alembic plugins) are noise to an operator.
+    for name in ("faiss.loader", "alembic.runtime.plugins"):
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 # --- serve / worker / reindex ----------------------------------------------------------------
@@ -103,11 +106,11 @@ def read_manifest(path: Path) -> list[dict[str, Any]]:
 
 
 def default_state_path(directory: Path) -> Path:
-    """``<DIR>/.panoloc-ingest-state.json``, or in the working directory when DIR is
-    read-only (e.g. a shared data set)."""
-    if os.access(directory, os.W_OK):
-        return directory / STATE_FILE_NAME
-    return Path.cwd() / f".panoloc-ingest-state-{directory.resolve().name}.json"
+    """The resume state of ``ingest DIR``: a file in the working directory named after DIR
+    (the data set's own folder is left untouched; it may be shared or read-only)."""
+    resolved = directory.resolve()
+    tag = hashlib.sha256(str(resolved).encode()).hexdigest()[:8]
+    return Path.cwd() / f".panoloc-ingest-{resolved.name}-{tag}.json"
 
 
 def _load_state(path: Path) -> dict[str, Any]:
@@ -278,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     ingest.add_argument("--api-key", default=os.environ.get("PANOLOC_API_KEY"),
                         help="X-API-Key (default: $PANOLOC_API_KEY)")
     ingest.add_argument("--state", type=Path, default=None,
-                        help=f"resume state file (default DIR/{STATE_FILE_NAME})")
+                        help="resume state file (default ./.panoloc-ingest-<DIR name>-<hash>.json)")
     ingest.add_argument("--force", action="store_true", help="re-send files done before")
     ingest.add_argument("--wait", action="store_true",
                         help="then wait until every panorama is ready or failed")

@@ -127,7 +127,7 @@ class QueryResultPublic(BaseModel):
     confidence: float = Field(
         description="Margin between the best heading's score and the best one >= 30 deg away."
     )
-    view_url: str = Field(description="JPEG of the panorama seen at this heading and FOV.")
+    view_url: str = Field(description="JPEG of the panorama at this heading, at the photo's FOV.")
     yaw_deg: float = Field(description="Heading relative to the panorama's centre column.")
     member_panorama_ids: list[int] = Field(
         description="All panoramas of this position (best first), e.g. captures of other years."

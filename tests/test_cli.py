@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import build_parser, main
+from app.cli import build_parser, default_state_path, main
 from app.vision.projection import render_perspective
 from tests.api.conftest import (  # noqa: F401  (fixtures)
     _fresh_engines,
@@ -55,7 +55,8 @@ def settings_env(tmp_path, monkeypatch):
     get_settings.cache_clear()
 
 
-def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys):
+def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     api = live_server(with_worker=True, pano_height_px=PANO_H)
     data = tmp_path / "set"
     _write_dataset(data)
@@ -65,7 +66,9 @@ def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys
     err = capsys.readouterr().err
     assert "3 uploaded" in err and "2 failed" in err
     assert "FAILED broken.jpg: HTTP 415" in err and "FAILED missing.jpg" in err
-    state = json.loads((data / ".panoloc-ingest-state.json").read_text())
+    state_path = default_state_path(data)
+    assert state_path.parent == Path.cwd()  # the data set's folder is never written to
+    state = json.loads(state_path.read_text())
     assert sorted(state) == ["pano_0.jpg", "pano_1.jpg", "pano_2.jpg"]
 
     # Resumable: a second run skips what was done and re-reports only the failures.
@@ -95,7 +98,8 @@ def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys
     assert len(answer["results"]) == 2 and "timings_ms" in answer
 
 
-def test_ingest_unreachable_api_fails(tmp_path, capsys):
+def test_ingest_unreachable_api_fails(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     data = tmp_path / "set"
     _write_dataset(data, n=1, broken=False)
     assert main(["ingest", str(data), "--api", "http://127.0.0.1:9", "--no-progress"]) == 1

@@ -153,7 +153,7 @@ def locate(
                 break
             n_candidates *= 4
     timings.setdefault("search", 0.0)
-    results = [_result(p, prior) for p in positions[:top_n]]
+    results = [_result(p, prior, fov) for p in positions[:top_n]]
     timings["total"] = (time.perf_counter() - started) * 1000.0
     return QueryResponsePublic(
         results=results,
@@ -193,7 +193,7 @@ def _candidate(index, cache: PanoramaCache, row: Panorama, pano_width_px: int) -
     )
 
 
-def _result(position: _Position, prior: GpsPrior | None) -> QueryResultPublic:
+def _result(position: _Position, prior: GpsPrior | None, query_fov_deg: float) -> QueryResultPublic:
     best, row = position.best, position.panorama
     heading = float(best.heading_deg)
     fov = float(best.fov_deg)
@@ -205,7 +205,8 @@ def _result(position: _Position, prior: GpsPrior | None) -> QueryResultPublic:
         heading_deg=round(heading, 2),
         fov_deg=round(fov, 2),
         confidence=round(float(best.confidence), 6),
-        view_url=view_url(row.id, heading, fov),
+        # The view a person compares with the photo: at the photo's own FOV.
+        view_url=view_url(row.id, heading, query_fov_deg),
         yaw_deg=round(float(best.yaw_deg), 2),
         member_panorama_ids=position.members,
         distance_m=(round(haversine_m(prior.lat, prior.lon, row.lat, row.lon), 2)
