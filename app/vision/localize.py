@@ -1,0 +1,382 @@
+"""The ranking pipeline shared by the API and the evaluation tool: candidates in, ranked
+positions with headings out. Neither caller re-implements any of it.
+
+Stages (each a small function, switched by ``RankOptions``):
+
+a. ``score_windows``: every candidate's score is its best window's cosine with the query
+   (``heading.window_scores`` + ``heading.estimate_heading``: parabola-refined yaw, margin
+   confidence). Candidates are sorted by it. With ``match_query_fov`` and a known query FOV
+   (``fov_source`` "request" or "exif"), only the windows of the nearest FOV are scored: the
+   scale is known, and wider windows otherwise win by pooling more generic content (measured
+   on 6 real panoramas, Lite0: known-FOV 9/9 right scale, median heading error 6.4° against
+   6/9 and 13.7° with every FOV competing). Multi-FOV windows are for queries of unknown FOV.
+b. ``spatial_stage`` (``spatial_rescoring``): for the top ``rerank_k`` candidates with a stored
+   band, score = mean(window score, ``rerank.spatial_rescore`` score); the yaw becomes the
+   spatial one.
+c. ``blend_stage`` (``rerank_blend > 0``): for the top ``rerank_k`` candidates with an image,
+   render the view at their current yaw and FOV (at the query's pixel size), describe it like
+   a query, score = ``(1 - b) * score + b * rendered``.
+d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_results``
+   results, choose the heading among up to ``verify_candidates`` distinct window headings
+   (``heading.candidate_yaws``, at least ``min_sep_deg`` apart) by rendered views, then refine
+   it by rendering at ± half the window spacing around the winner, walking by half-strides
+   while a side scores higher (``refine_max_steps``), and taking the vertex of the parabola
+   through the last three rendered scores. The score is not changed by this stage; the
+   heading is.
+
+Stages b and c re-order only the top ``rerank_k`` block: the candidates below it keep their
+window order and stay below it (their scores are on the window scale only).
+
+Whitening (optional) is applied to the query descriptor for the window stage; the stored
+windows are assumed whitened with the same transform. Rendered views are compared with the
+RAW query descriptor (they are raw pooled descriptors too).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from app.vision import heading, rerank
+from app.vision.backbones.base import Backbone
+from app.vision.heading import HeadingEstimate
+from app.vision.pooling import Pooling
+from app.vision.query import QueryFeatures
+from app.vision.verify import cosine_to, describe_views, render_views
+from app.vision.windows import WindowSet
+
+logger = logging.getLogger(__name__)
+
+
+class _Whitening(Protocol):
+    def apply(self, X: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass
+class Candidate:
+    """One panorama to rank. ``band`` etc. are needed by the spatial stage only, ``load_image``
+    (returning the panorama's ``H x W x 3`` RGB at any resolution) by the rendering stages;
+    stages skip candidates that lack them."""
+
+    key: Any
+    windows: WindowSet
+    band: np.ndarray | None = None
+    band_top_cell: int = 0
+    map_height_cells: int = 0
+    pano_heading_deg: float | None = None
+    load_image: Callable[[], np.ndarray] | None = None
+
+
+@dataclass(frozen=True)
+class RankOptions:
+    """Which stages run (see the module docstring)."""
+
+    spatial_rescoring: bool = False
+    heading_verify: bool = True
+    heading_verify_results: int = 1
+    rerank_k: int = 10
+    #: 0 = window score only; 0.5 = mean with the rendered-view score; 1 = rendered only.
+    rerank_blend: float = 0.0
+    #: Distinct headings compared by the heading verification.
+    verify_candidates: int = 3
+    #: Headings closer than this (degrees) count as one, for candidates and confidence.
+    min_sep_deg: float = 30.0
+    #: When the query's FOV is known (source "request" or "exif"), score only the windows of
+    #: the FOV nearest to it; with the default FOV every window FOV competes (unknown scale).
+    match_query_fov: bool = True
+    #: Heading refinement may walk this many half-strides past the verified window yaw.
+    refine_max_steps: int = 3
+    #: Then one more parabola at a quarter stride (3 renders).
+    refine_fine: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.rerank_blend <= 1.0:
+            raise ValueError(f"rerank_blend must be in [0, 1], got {self.rerank_blend}")
+        if self.rerank_k < 1 or self.heading_verify_results < 0 or self.verify_candidates < 1:
+            raise ValueError(
+                f"rerank_k >= 1, heading_verify_results >= 0 and verify_candidates >= 1 needed, got "
+                f"{self.rerank_k}, {self.heading_verify_results}, {self.verify_candidates}"
+            )
+
+
+@dataclass
+class RankedCandidate:
+    """One ranked panorama: ``score`` after every stage that ran, ``window_score`` of stage a,
+    the view's panorama-relative ``yaw_deg`` and ``fov_deg``, its compass ``heading_deg``,
+    ``confidence`` (a score margin, see ``heading_verify_stage``) and the per-stage scores."""
+
+    key: Any
+    score: float
+    window_score: float
+    yaw_deg: float
+    fov_deg: float
+    confidence: float
+    heading_deg: float
+    stages: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Work:
+    """A candidate being ranked."""
+
+    candidate: Candidate
+    scores: np.ndarray  # (N,) window scores
+    estimate: HeadingEstimate
+    score: float
+    yaw_deg: float
+    fov_deg: float
+    confidence: float
+    stages: dict[str, float]
+    _image: np.ndarray | None = None
+
+    def image(self) -> np.ndarray | None:
+        if self._image is None and self.candidate.load_image is not None:
+            self._image = np.asarray(self.candidate.load_image())
+        return self._image
+
+
+@dataclass(frozen=True)
+class _Renderer:
+    """What the rendering stages need to describe a view like the query."""
+
+    backbone: Backbone
+    pooling: Pooling
+    pano_width_px: int
+    query: QueryFeatures
+
+    def scores(self, items: Sequence[tuple[np.ndarray, float, float]]) -> np.ndarray:
+        """Rendered-view cosines for ``[(pano_image, yaw_deg, fov_deg), ...]``, one CNN call."""
+        if not items:
+            return np.zeros(0, np.float32)
+        views = np.concatenate(
+            [
+                render_views(img, [yaw], fov, self.pano_width_px, self.query.size_px)
+                for img, yaw, fov in items
+            ]
+        )
+        return cosine_to(self.query.descriptor, describe_views(views, self.backbone, self.pooling))
+
+
+# --- stages ------------------------------------------------------------------------------------
+
+
+def nearest_fov_windows(windows: WindowSet, fov_deg: float) -> WindowSet:
+    """The windows whose FOV is the one nearest to ``fov_deg``."""
+    if len(windows) == 0:
+        return windows
+    fovs = np.unique(windows.fov_deg)
+    nearest = fovs[int(np.argmin(np.abs(fovs - fov_deg)))]
+    return windows.subset(windows.fov_deg == nearest)
+
+
+def score_windows(
+    query_descriptor: np.ndarray,
+    candidates: Sequence[Candidate],
+    min_sep_deg: float = 30.0,
+    fov_deg: float | None = None,
+) -> list[_Work]:
+    """Stage a: best-window score, yaw and confidence of every candidate, best first.
+
+    With ``fov_deg`` only each candidate's windows of the FOV nearest to it are scored.
+    """
+    work = []
+    for cand in candidates:
+        if fov_deg is not None:
+            cand = replace(cand, windows=nearest_fov_windows(cand.windows, fov_deg))
+        if len(cand.windows) == 0:
+            logger.warning("candidate %r has no windows; skipped", cand.key)
+            continue
+        scores = heading.window_scores(query_descriptor, cand.windows)
+        est = heading.estimate_heading(scores, cand.windows, min_sep_deg)
+        work.append(
+            _Work(
+                candidate=cand,
+                scores=scores,
+                estimate=est,
+                score=est.score,
+                yaw_deg=est.yaw_deg,
+                fov_deg=est.fov_deg,
+                confidence=est.confidence,
+                stages={"window": est.score},
+            )
+        )
+    work.sort(key=lambda w: -w.score)
+    return work
+
+
+def _resort_top(work: list[_Work], k: int) -> list[_Work]:
+    top = sorted(work[:k], key=lambda w: -w.score)
+    return top + work[k:]
+
+
+def spatial_stage(work: list[_Work], query: QueryFeatures, options: RankOptions) -> list[_Work]:
+    """Stage b: mean of window and spatial-correlation scores for the top ``rerank_k``."""
+    for w in work[: options.rerank_k]:
+        c = w.candidate
+        if c.band is None:
+            continue
+        spatial, yaw = rerank.spatial_rescore(query.fmap, c.band, c.band_top_cell, c.map_height_cells)
+        w.stages["spatial"] = float(spatial)
+        w.stages["spatial_yaw_deg"] = float(yaw)
+        w.score = 0.5 * (w.score + float(spatial))
+        w.yaw_deg = float(yaw)
+    return _resort_top(work, options.rerank_k)
+
+
+def blend_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) -> list[_Work]:
+    """Stage c: blend the score with the rendered view's at the current yaw (top ``rerank_k``)."""
+    b = options.rerank_blend
+    chosen = [w for w in work[: options.rerank_k] if w.image() is not None]
+    rendered = renderer.scores([(w.image(), w.yaw_deg, w.fov_deg) for w in chosen])
+    for w, r in zip(chosen, rendered):
+        w.stages["rendered"] = float(r)
+        w.score = (1.0 - b) * w.score + b * float(r)
+    return _resort_top(work, options.rerank_k)
+
+
+def _window_spacing_deg(windows: WindowSet, fov_deg: float) -> float:
+    """Yaw spacing (degrees) of the windows of ``fov_deg``: the stride, in degrees."""
+    yaws = np.sort(windows.yaw_deg[windows.fov_deg == fov_deg])
+    if len(yaws) < 2:
+        return 0.0
+    return float(np.median(np.diff(yaws)))
+
+
+def heading_candidates(w: _Work, options: RankOptions) -> list[float]:
+    """Current yaw first, then other distinct window headings, at most ``verify_candidates``."""
+    yaws = [w.yaw_deg]
+    others = heading.candidate_yaws(
+        w.scores, w.candidate.windows, n=options.verify_candidates + 1, min_sep_deg=options.min_sep_deg
+    )
+    for est in others:
+        if len(yaws) >= options.verify_candidates:
+            break
+        if np.all(heading.angular_distance_deg(est.yaw_deg, yaws) >= options.min_sep_deg):
+            yaws.append(est.yaw_deg)
+    return yaws
+
+
+def refine_by_rendering(
+    image: np.ndarray,
+    yaw_deg: float,
+    score: float,
+    half_deg: float,
+    fov_deg: float,
+    renderer: _Renderer,
+    options: RankOptions,
+) -> tuple[float, float]:
+    """Refine a verified heading: render at ``yaw ± half_deg``; while a side scores higher,
+    step that way by ``half_deg`` (at most ``refine_max_steps`` times, one render each, since a
+    window's yaw can be off by more than half a stride); then put the heading at the vertex of
+    the parabola through the last three scores; with ``refine_fine`` once more at a quarter
+    stride. Returns ``(yaw_deg, offset from yaw_deg)``."""
+    s_left, s_right = (float(v) for v in renderer.scores(
+        [(image, yaw_deg - half_deg, fov_deg), (image, yaw_deg + half_deg, fov_deg)]
+    ))
+    centre, s_centre = yaw_deg, score
+    for _ in range(options.refine_max_steps):
+        if s_right > s_centre and s_right >= s_left:
+            centre, s_left, s_centre = centre + half_deg, s_centre, s_right
+            s_right = float(renderer.scores([(image, centre + half_deg, fov_deg)])[0])
+        elif s_left > s_centre:
+            centre, s_right, s_centre = centre - half_deg, s_centre, s_left
+            s_left = float(renderer.scores([(image, centre - half_deg, fov_deg)])[0])
+        else:
+            break
+    vertex = heading.parabola_vertex(half_deg, s_left, s_centre, half_deg, s_right)
+    offset = float(np.clip(vertex, -half_deg, half_deg)) if vertex is not None else 0.0
+    yaw = centre + offset
+    if options.refine_fine:
+        # A CNN of stride s is not shift-invariant below a cell: the score curve ripples, so
+        # a parabola over ± half a stride is only approximate; one more at a quarter stride.
+        quarter = half_deg / 2
+        s_left, s_centre, s_right = (float(v) for v in renderer.scores(
+            [(image, yaw - quarter, fov_deg), (image, yaw, fov_deg), (image, yaw + quarter, fov_deg)]
+        ))
+        vertex = heading.parabola_vertex(quarter, s_left, s_centre, quarter, s_right)
+        if vertex is not None:
+            yaw += float(np.clip(vertex, -quarter, quarter))
+    return float(heading.wrap_deg(yaw)), float(heading.wrap_deg(yaw - yaw_deg))
+
+
+def verify_heading(w: _Work, renderer: _Renderer, options: RankOptions) -> None:
+    """Choose ``w``'s heading among its distinct candidates by rendered views, then refine it
+    by rendering at ± half the window spacing (parabola through the three scores).
+
+    The confidence becomes the margin of the winner's rendered score over the best other
+    candidate heading's (0 when there was only one candidate).
+    """
+    image = w.image()
+    if image is None:
+        return
+    yaws = heading_candidates(w, options)
+    scores = renderer.scores([(image, y, w.fov_deg) for y in yaws])
+    best = int(np.argmax(scores))
+    winner, s0 = yaws[best], float(scores[best])
+    others = np.delete(scores, best)
+    w.stages["verify"] = s0
+    w.stages["verify_margin"] = s0 - float(others.max()) if len(others) else 0.0
+    w.stages["verify_choice"] = float(best)
+    half = 0.5 * _window_spacing_deg(w.candidate.windows, w.fov_deg)
+    yaw = winner
+    if half > 0:
+        yaw, _ = refine_by_rendering(image, winner, s0, half, w.fov_deg, renderer, options)
+    w.stages["refine_offset_deg"] = float(heading.wrap_deg(yaw - winner))
+    w.yaw_deg = yaw
+    w.confidence = w.stages["verify_margin"]
+
+
+def heading_verify_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) -> list[_Work]:
+    """Stage d: verify and refine the heading of the top ``heading_verify_results``."""
+    for w in work[: options.heading_verify_results]:
+        verify_heading(w, renderer, options)
+    return work
+
+
+# --- the pipeline ------------------------------------------------------------------------------
+
+
+def rank_candidates(
+    query: QueryFeatures,
+    candidates: Sequence[Candidate],
+    options: RankOptions,
+    backbone: Backbone,
+    pooling: Pooling,
+    pano_width_px: int,
+    whitening: _Whitening | None = None,
+) -> list[RankedCandidate]:
+    """Rank ``candidates`` for ``query`` through the stages ``options`` switch on; best first.
+
+    ``pano_width_px`` is the width panoramas were resized to for their feature band (the
+    rendering stages render at that resolution). ``whitening`` (with ``.apply(X)``), when
+    given, whitens the query descriptor for the window stage.
+    """
+    q = np.asarray(query.descriptor, dtype=np.float32)
+    if whitening is not None:
+        q = np.asarray(whitening.apply(q[None]), dtype=np.float32)[0]
+    known_fov = options.match_query_fov and query.fov_source != "default"
+    work = score_windows(q, candidates, options.min_sep_deg, query.fov_deg if known_fov else None)
+    renderer = _Renderer(backbone, pooling, pano_width_px, query)
+    if options.spatial_rescoring:
+        work = spatial_stage(work, query, options)
+    if options.rerank_blend > 0:
+        work = blend_stage(work, renderer, options)
+    if options.heading_verify and options.heading_verify_results > 0:
+        work = heading_verify_stage(work, renderer, options)
+    return [
+        RankedCandidate(
+            key=w.candidate.key,
+            score=float(w.score),
+            window_score=float(w.estimate.score),
+            yaw_deg=float(w.yaw_deg),
+            fov_deg=float(w.fov_deg),
+            confidence=float(w.confidence),
+            heading_deg=heading.compass_heading(w.candidate.pano_heading_deg, w.yaw_deg),
+            stages=dict(w.stages),
+        )
+        for w in work
+    ]

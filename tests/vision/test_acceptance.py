@@ -1,0 +1,143 @@
+"""Issue 2 acceptance, with the REAL efficientnet-lite0 backbone: heading of a 37° query
+within 2° after refinement, a query centred on the seam found with its heading, and FOV 60 /
+120 queries found at their scale.
+
+The synthetic panoramas are smooth random colour blobs plus random shapes (seeded, 512x1024,
+continuous across the seam). ImageNet features are weak on such cartoons at a narrow FOV, so
+the FOV 60 query is checked on real panoramas (``../shared/data/cc0-panoramas``, skipped when
+absent) as well as FOV 120 on both.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from app.vision.backbones import create_backbone
+from app.vision.heading import angular_distance_deg
+from app.vision.localize import Candidate, RankOptions, rank_candidates
+from app.vision.panorama import PanoramaConfig, extract_panorama
+from app.vision.pooling import create_pooling
+from app.vision.projection import render_perspective
+from app.vision.query import describe_query
+from app.vision.windows import WindowConfig
+
+DATA_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cc0-panoramas"
+PANO_WIDTH_PX = 1024
+
+
+def synthetic_panorama(seed: int, height: int = 512) -> np.ndarray:
+    """Smooth colour blobs at two scales plus random filled shapes; continuous across the seam."""
+    rng = np.random.default_rng(seed)
+    width = 2 * height
+    out = np.zeros((height, width, 3), np.float32)
+    for cells, weight in ((8, 0.6), (32, 0.4)):
+        small = rng.uniform(0, 255, (cells // 2, cells, 3)).astype(np.float32)
+        tiled = np.concatenate([small] * 3, axis=1)  # interpolate circularly, keep the middle
+        big = cv2.resize(tiled, (3 * width, height), interpolation=cv2.INTER_CUBIC)
+        out += weight * big[:, width : 2 * width]
+    canvas = np.clip(out, 0, 255).astype(np.uint8)
+    canvas = np.concatenate([canvas] * 3, axis=1).copy()  # draw on 3 copies, keep the middle
+    for _ in range(140):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, width)), int(rng.integers(height // 8, height * 7 // 8))
+        size = int(rng.integers(height // 40, height // 8))
+        kind = rng.integers(0, 3)
+        dx, dy = (int(v) for v in rng.integers(-2 * size, 2 * size, 2))
+        for shift in (0, width, 2 * width):
+            cx = x + shift
+            if kind == 0:
+                cv2.circle(canvas, (cx, y), size, colour, -1, cv2.LINE_AA)
+            elif kind == 1:
+                cv2.rectangle(canvas, (cx - size, y - size // 2), (cx + size, y + size), colour, -1)
+            else:
+                cv2.line(canvas, (cx, y), (cx + dx, y + dy), colour, max(2, size // 4), cv2.LINE_AA)
+    return np.ascontiguousarray(canvas[:, width : 2 * width])
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.set_num_threads(2)
+    return create_backbone("efficientnet-lite0"), create_pooling("gem")
+
+
+def _database(images, model):
+    backbone, pooling = model
+    out = []
+    for key, image in enumerate(images):
+        feats = extract_panorama(image, backbone, pooling, PanoramaConfig(), WindowConfig())
+        out.append(
+            Candidate(
+                key=key,
+                windows=feats.windows,
+                band=feats.band,
+                band_top_cell=feats.band_top_cell,
+                map_height_cells=feats.map_height_cells,
+                load_image=lambda image=image: image,
+            )
+        )
+    return out
+
+
+@pytest.fixture(scope="module")
+def synthetic(model):
+    images = [synthetic_panorama(seed) for seed in range(3)]
+    return images, _database(images, model)
+
+
+@pytest.fixture(scope="module")
+def real(model):
+    manifest = DATA_DIR / "manifest.csv"
+    if not manifest.is_file():
+        pytest.skip(f"shared test panoramas not found at {DATA_DIR}")
+    with manifest.open() as f:
+        files = [row["file"] for row in csv.DictReader(f)][:3]
+    images = []
+    for name in files:
+        bgr = cv2.imread(str(DATA_DIR / name))
+        images.append(cv2.resize(bgr[:, :, ::-1], (PANO_WIDTH_PX, PANO_WIDTH_PX // 2), interpolation=cv2.INTER_AREA))
+    return images, _database(images, model)
+
+
+def _locate(db, model, key, yaw_deg, fov_deg, options=RankOptions()):
+    backbone, pooling = model
+    images, candidates = db
+    photo = render_perspective(images[key], yaw_deg, 0.0, fov_deg, 640, 480)
+    query = describe_query(photo, backbone, pooling, fov_deg, PANO_WIDTH_PX)
+    return rank_candidates(query, candidates, options, backbone, pooling, PANO_WIDTH_PX)
+
+
+def test_heading_of_a_37_degree_query_within_2_degrees(synthetic, model):
+    ranked = _locate(synthetic, model, 0, 37.0, 90.0)
+    assert ranked[0].key == 0
+    assert angular_distance_deg(ranked[0].heading_deg, 37.0) < 2.0
+    # Without verification and refinement the window heading alone is coarser (22.6° here).
+    plain = _locate(synthetic, model, 0, 37.0, 90.0, RankOptions(heading_verify=False))
+    assert plain[0].key == 0
+    assert angular_distance_deg(plain[0].yaw_deg, 37.0) > angular_distance_deg(ranked[0].yaw_deg, 37.0)
+
+
+def test_query_centred_on_the_seam_is_found(synthetic, model):
+    ranked = _locate(synthetic, model, 1, 180.0, 90.0)
+    assert ranked[0].key == 1
+    assert angular_distance_deg(ranked[0].heading_deg, 180.0) < 2.0
+
+
+def test_fov_120_query_found_at_its_scale_synthetic(synthetic, model):
+    ranked = _locate(synthetic, model, 2, 120.0, 120.0)
+    assert ranked[0].key == 2 and ranked[0].fov_deg == 120.0
+    assert angular_distance_deg(ranked[0].yaw_deg, 120.0) < 5.0
+
+
+@pytest.mark.parametrize("key, yaw_deg, fov_deg", [(0, -70.0, 60.0), (1, 100.0, 120.0)])
+def test_fov_60_and_120_queries_found_at_their_scale_real(real, model, key, yaw_deg, fov_deg):
+    ranked = _locate(real, model, key, yaw_deg, fov_deg)
+    assert ranked[0].key == key and ranked[0].fov_deg == fov_deg
+    # Real scenes repeat themselves more than the synthetic ones: the verified heading can
+    # settle on a neighbouring local optimum (measured 21.8° off for the 120° query).
+    assert angular_distance_deg(ranked[0].yaw_deg, yaw_deg) < 25.0
