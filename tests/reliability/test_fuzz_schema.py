@@ -110,19 +110,33 @@ def test_openapi_schema_fuzz_no_server_errors_and_conforming_responses(settings)
             assert response.status_code in (200, 202), response.text
         run_worker_until_idle(settings)
 
-        schema = schemathesis.openapi.from_asgi("/openapi.json", client.app)
+        app = client.app
+
+        async def without_lifespan(scope, receive, send):
+            """The app, already started by ``client``: schemathesis' own test client must not
+            run the lifespan again (its shutdown would unload the model and index)."""
+            if scope["type"] == "lifespan":
+                while True:
+                    message = await receive()
+                    if message["type"] == "lifespan.startup":
+                        await send({"type": "lifespan.startup.complete"})
+                    elif message["type"] == "lifespan.shutdown":
+                        await send({"type": "lifespan.shutdown.complete"})
+                        return
+            await app(scope, receive, send)
+
+        schema = schemathesis.openapi.from_asgi("/openapi.json", without_lifespan)
         checks = [not_a_server_error, status_code_conformance, content_type_conformance,
                   response_schema_conformance]
         failures: list[str] = []
         n_cases = 0
-        for result in schema.get_all_operations():
-            operation = result.ok()
-            strategy = operation.as_strategy()
+        def fuzz(operation) -> None:
+            label = f"{operation.method.upper()} {operation.path}"
 
             @hsettings(max_examples=25, deadline=None, derandomize=True,
                        suppress_health_check=list(HealthCheck))
-            @given(case=strategy)
-            def run(case, _op=operation) -> None:
+            @given(case=operation.as_strategy())
+            def run(case) -> None:
                 nonlocal n_cases
                 n_cases += 1
                 try:
@@ -130,14 +144,18 @@ def test_openapi_schema_fuzz_no_server_errors_and_conforming_responses(settings)
                     response = case.call()
                     case.validate_response(response, checks=checks)
                 except Exception as exc:  # noqa: BLE001 - collected, reported together below
-                    failures.append(
-                        f"{_op.method.upper()} {_op.path}: {type(exc).__name__}: {str(exc)[:600]}"
-                    )
+                    failures.append(f"{label}: {type(exc).__name__}: {str(exc)[:600]}")
                     raise
 
             try:
                 run()
-            except Exception:  # noqa: BLE001 - the failure is already recorded
-                pass
-        assert n_cases > 0
+            except Exception as exc:  # noqa: BLE001 - recorded above, or recorded here
+                if not any(f.startswith(label + ":") for f in failures):
+                    failures.append(f"{label}: could not run: {type(exc).__name__}: {exc}")
+
+        for result in schema.get_all_operations():
+            fuzz(result.ok())
+        assert client.get("/readyz").status_code == 200, "the fuzzing unloaded the app"
+        print(f"schemathesis: {n_cases} generated requests over the API's operations")
         assert not failures, "\n\n".join(failures[:10])
+        assert n_cases > 0
