@@ -65,8 +65,12 @@ async def stage_upload(
 ) -> StagedUpload:
     """Copy an upload (``read(n)`` returns up to n bytes, b"" at the end) to a temp file in
     ``settings.uploads_tmp_dir``, hashing it; 413 as soon as it passes ``max_upload_bytes``."""
-    settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix="upload-", suffix=".part", dir=settings.uploads_tmp_dir)
+    try:
+        settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix="upload-", suffix=".part",
+                                    dir=settings.uploads_tmp_dir)
+    except OSError as exc:
+        raise _storage_error(settings, exc) from exc
     path = Path(name)
     digest = hashlib.sha256()
     size = 0
@@ -83,10 +87,20 @@ async def stage_upload(
                     )
                 digest.update(chunk)
                 out.write(chunk)
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        raise _storage_error(settings, exc) from exc
     except BaseException:
         path.unlink(missing_ok=True)
         raise
     return StagedUpload(path=path, sha256=digest.hexdigest(), size_bytes=size)
+
+
+def _storage_error(settings: Settings, exc: OSError) -> StorageError:
+    return StorageError(
+        f"could not stage the upload in {settings.uploads_tmp_dir}: {exc.strerror or exc} "
+        f"(check free disk space and that PANOLOC_DATA_DIR={settings.data_dir} is writable)"
+    )
 
 
 def read_prefix(path: Path, n_bytes: int = PROBE_BYTES) -> bytes:

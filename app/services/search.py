@@ -182,6 +182,10 @@ def _candidate(index, cache: PanoramaCache, row: Panorama, pano_width_px: int) -
         # The ranking compares the whitened query with windows whitened the same way.
         windows = replace(windows, descriptors=index.whitening.apply(windows.descriptors))
     image_path = row.image_path
+    try:
+        has_image = cache.image_store.path(image_path).is_file()
+    except StorageError:
+        has_image = False
     return Candidate(
         key=row.id,
         windows=windows,
@@ -189,7 +193,8 @@ def _candidate(index, cache: PanoramaCache, row: Panorama, pano_width_px: int) -
         band_top_cell=stored.band_top_cell,
         map_height_cells=stored.map_height_cells,
         pano_heading_deg=row.heading_deg,
-        load_image=lambda: cache.get(image_path, pano_width_px),
+        # Rendering stages skip a candidate whose original image is gone.
+        load_image=(lambda: cache.get(image_path, pano_width_px)) if has_image else None,
     )
 
 

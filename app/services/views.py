@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.exceptions import InvalidInputError, NotFoundError
+from app.exceptions import InvalidInputError, NotFoundError, StorageError
 from app.models import Panorama
 from app.vision.imageio import decode_image, encode_jpeg
 from app.vision.projection import render_perspective
@@ -48,7 +48,13 @@ class PanoramaCache:
             if key in self._items:
                 self._items.move_to_end(key)
                 return self._items[key]
-        data = self.image_store.read_bytes(image_path)
+        try:
+            data = self.image_store.read_bytes(image_path)
+        except OSError as exc:
+            raise StorageError(
+                f"the stored image {image_path} cannot be read ({exc.strerror or exc}); "
+                "delete the panorama and upload it again"
+            ) from exc
         rgb = decode_image(data, self.max_pixels, "PANOLOC_MAX_PANORAMA_PIXELS").rgb
         target_w = int(width_px)
         if rgb.shape[1] != target_w:

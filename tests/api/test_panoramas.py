@@ -185,3 +185,29 @@ def test_view_bad_params_are_422(client):
         r = client.get(f"/panoramas/{pano_id}/view", params=params)
         assert r.status_code == 422, params
         assert r.json()["detail"]
+
+
+def test_delete_marks_the_snapshot_stale_and_the_next_snapshot_forgets_it(client, process_queue):
+    import json
+
+    ids = [upload(client, synthetic_panorama(40 + i)).json()["id"] for i in range(2)]
+    process_queue()
+    refresher = client.app.state.refresher
+    refresher.snapshot_if_due(force=True)
+    manifest = client.app.state.settings.index_dir / "manifest.json"
+    assert json.loads(manifest.read_text())["panorama_ids"] == sorted(ids)
+    assert client.delete(f"/panoramas/{ids[0]}").status_code == 204
+    refresher.snapshot_if_due(force=True)
+    assert json.loads(manifest.read_text())["panorama_ids"] == [ids[1]]
+
+
+def test_missing_image_file_gives_503_for_views_and_queries_still_work(client, process_queue):
+    rgb = synthetic_panorama(50)
+    pano_id = upload(client, rgb).json()["id"]
+    process_queue()
+    state = client.app.state
+    state.image_store.path(_image_path(state, pano_id)).unlink()
+    r = client.get(f"/panoramas/{pano_id}/view")
+    assert r.status_code == 503 and "cannot be read" in r.json()["detail"]
+    q = client.post("/query", files={"image": ("q.jpg", encode(rgb[:, :128]), "image/jpeg")})
+    assert q.status_code == 200 and q.json()["results"][0]["panorama_id"] == pano_id

@@ -6,7 +6,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
@@ -151,6 +151,7 @@ def get_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic
     responses={**_ERRORS, 404: {"model": ErrorPublic, "description": "No such panorama"}},
 )
 def delete_panorama(
+    request: Request,
     session: SessionDep,
     index: IndexDep,
     image_store: ImageStoreDep,
@@ -163,6 +164,9 @@ def delete_panorama(
     image_path = ingest.get_panorama(session, panorama_id).image_path
     ingest.delete_panorama(session, panorama_id, index, image_store, descriptor_store)
     cache.drop(image_path)
+    refresher = getattr(request.app.state, "refresher", None)
+    if refresher is not None:  # the index changed: snapshot it soon
+        refresher.mark_dirty()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
