@@ -127,3 +127,15 @@ def test_docs_and_redoc_are_served_without_a_cdn(client):
         r = client.get(url)
         assert r.status_code == 200
         assert "cdn.jsdelivr.net" not in r.text and "unpkg.com" not in r.text
+
+
+def test_oversized_chunked_body_is_refused_while_streaming(make_client):
+    client = make_client(max_upload_bytes=1000)
+
+    def chunks():
+        for _ in range(50):
+            yield b"y" * 10_000
+
+    r = client.post("/panoramas", content=chunks(),
+                    headers={"content-type": "multipart/form-data; boundary=b"})
+    assert r.status_code == 413 and "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
