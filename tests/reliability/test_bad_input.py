@@ -107,6 +107,8 @@ def test_decompression_bomb_refused_by_header(client, endpoint: str) -> None:
         _, peak_bytes = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
+    print(f"bomb on {endpoint}: {response.status_code} in {elapsed_s * 1000:.0f} ms, "
+          f"traced peak {peak_bytes / 2**20:.1f} MiB")
     detail = assert_error(response, 413)
     assert "40000x20000" in detail and "PANOLOC_MAX_" in detail, detail
     assert elapsed_s < 3.0, f"took {elapsed_s:.2f} s: the image was decoded?"
@@ -128,16 +130,30 @@ def test_panorama_over_pixel_limit_is_413(make_settings) -> None:
 
 
 @pytest.mark.parametrize("endpoint", ["/panoramas", "/query"])
-def test_upload_over_max_upload_bytes_is_413(make_settings, data_dir: Path, endpoint: str) -> None:
+@pytest.mark.parametrize("how", ["declared length far over", "just over the limit", "chunked"])
+def test_upload_over_max_upload_bytes_is_413(make_settings, data_dir: Path, endpoint: str,
+                                             how: str) -> None:
+    """Refused by Content-Length before reading, by the staging copy when only the file
+    part is over, and by counting streamed bytes when no length is declared."""
+    from tests.reliability.support import multipart_body
+
     limit = 100_000
     settings = make_settings(max_upload_bytes=limit)
     # A valid image padded past the limit (JPEG decoders ignore bytes after the end marker).
-    data = PANO + b"\x00" * (2 * limit)
+    extra = 2 * limit if how == "declared length far over" else limit - len(PANO) + 5_000
+    data = PANO + b"\x00" * extra
+    fields = {"lat": "47.0", "lon": "8.0"} if endpoint == "/panoramas" else {}
+    body, content_type = multipart_body(fields, "image", "big.jpg", data)
     with open_client(settings) as client:
-        if endpoint == "/panoramas":
-            response = upload(client, data)
+        if how == "chunked":
+            def chunks():
+                for start in range(0, len(body), 16 * 1024):
+                    yield body[start:start + 16 * 1024]
+
+            content = chunks()
         else:
-            response = query(client, data)
+            content = body
+        response = client.post(endpoint, content=content, headers={"Content-Type": content_type})
         detail = assert_error(response, 413)
         assert "PANOLOC_MAX_UPLOAD_BYTES" in detail and str(limit) in detail, detail
         assert client.get("/panoramas").json()["total"] == 0
