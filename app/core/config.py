@@ -49,6 +49,11 @@ class Settings(BaseSettings):
     backbone_weights: Path | None = Field(
         None, description="Weights file; required for vgg16/resnet50, optional for lite0."
     )
+    backbone_layer: str | None = Field(
+        None,
+        description="Feature layer where the backbone has a choice: efficientnet-lite0 "
+        "head|blocks, resnet50 layer3|layer4; empty = the backbone's default.",
+    )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
     pooling: Literal["gem", "mac", "rmac"] = "gem"
     gem_p: float = Field(3.0, gt=0)

@@ -42,7 +42,12 @@ def _weights_identity(settings: Settings) -> str:
 
 
 def backbone_conf_from_settings(settings: Settings) -> dict[str, Any]:
-    return {"weights_path": str(settings.backbone_weights)} if settings.backbone_weights else {}
+    conf: dict[str, Any] = {}
+    if settings.backbone_weights:
+        conf["weights_path"] = str(settings.backbone_weights)
+    if settings.backbone_layer:
+        conf["layer"] = settings.backbone_layer
+    return conf
 
 
 def pooling_conf_from_settings(settings: Settings) -> dict[str, Any]:
