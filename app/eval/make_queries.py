@@ -36,6 +36,7 @@ from app.eval.dataset import (
     load_panoramas,
 )
 from app.exceptions import InvalidInputError
+from app.vision.projection import render_perspective
 
 logger = logging.getLogger(__name__)
 
@@ -123,8 +124,6 @@ def render_queries_for_panorama(
     pano_rgb: np.ndarray, record: PanoramaRecord, pano_index: int, config: QueryRenderConfig,
 ) -> list[tuple[RenderedQuery, bytes]]:
     """The ``config.n_per_pano`` queries of one panorama (file names relative to the out dir)."""
-    from app.vision.projection import render_perspective
-
     out = []
     stem = record.path.stem
     for j in range(config.n_per_pano):
