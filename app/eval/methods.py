@@ -32,7 +32,7 @@ logger = logging.getLogger(__name__)
 #: Row keys, in table order (``--methods``).
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
-    "heading-verify", "rerank", "default",
+    "heading-verify", "spatial-verify", "rerank", "default",
 )
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
@@ -89,17 +89,22 @@ def method_specs(model, whitening_default: bool, keys: tuple[str, ...] | None = 
                    f"90° windows across the seam, stride {wc.stride_cells}"),
         MethodSpec("multi-fov", "+ multi-FOV windows", "sliding", window_config=multi,
                    rank_options=base, notes=f"window FOVs {fovs}°"),
-        MethodSpec("whitening", "+ whitening", "sliding", window_config=multi, whitening=True,
-                   rank_options=base, notes="PCA-whitening learned from the database windows"),
-        MethodSpec("spatial", "+ spatial re-scoring", "sliding", window_config=multi,
-                   whitening=True, rank_options=replace(base, spatial_rescoring=True)),
-        MethodSpec("heading-verify", "+ heading verification & refinement by rendered views",
-                   "sliding", window_config=multi, whitening=True,
+        # Each improvement below is switched on ALONE on top of the multi-FOV row (not
+        # cumulatively), so a stage that hurts (whitening did) does not colour later rows.
+        MethodSpec("whitening", "multi-FOV + whitening", "sliding", window_config=multi,
+                   whitening=True, rank_options=base,
+                   notes="PCA-whitening learned from the database windows"),
+        MethodSpec("spatial", "multi-FOV + spatial re-scoring", "sliding", window_config=multi,
+                   rank_options=replace(base, spatial_rescoring=True)),
+        MethodSpec("heading-verify", "multi-FOV + heading verification & refinement by rendered views",
+                   "sliding", window_config=multi,
+                   rank_options=replace(base, heading_verify=True)),
+        MethodSpec("spatial-verify", "multi-FOV + spatial re-scoring + heading verification",
+                   "sliding", window_config=multi,
                    rank_options=replace(base, spatial_rescoring=True, heading_verify=True)),
-        MethodSpec("rerank", "+ re-ranking by rendered views (blend 0.5)", "sliding",
-                   window_config=multi, whitening=True,
-                   rank_options=replace(base, spatial_rescoring=True, heading_verify=True,
-                                        rerank_blend=0.5)),
+        MethodSpec("rerank", "multi-FOV + heading verification + re-ranking by rendered views (blend 0.5)",
+                   "sliding", window_config=multi,
+                   rank_options=replace(base, heading_verify=True, rerank_blend=0.5)),
         MethodSpec("default", "default pipeline", "sliding", window_config=wc,
                    whitening=whitening_default, rank_options=model.rank_options,
                    notes="the settings' window config, whitening and rank options"),

@@ -47,9 +47,11 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path):
     assert names == [
         "4 views (cubemap)", "8 views", "paper sliding window, no wrap, stride 2",
         "paper sliding window, no wrap, stride 3", "+ wrap-around (seamless)",
-        "+ multi-FOV windows", "+ whitening", "+ spatial re-scoring",
-        "+ heading verification & refinement by rendered views",
-        "+ re-ranking by rendered views (blend 0.5)", "default pipeline",
+        "+ multi-FOV windows", "multi-FOV + whitening", "multi-FOV + spatial re-scoring",
+        "multi-FOV + heading verification & refinement by rendered views",
+        "multi-FOV + spatial re-scoring + heading verification",
+        "multi-FOV + heading verification + re-ranking by rendered views (blend 0.5)",
+        "default pipeline",
     ]
     for r in summary.results:
         assert r.n_queries == 3 and r.extraction_s_per_pano > 0 and r.query_ms > 0
