@@ -28,7 +28,7 @@ class Settings(BaseSettings):
         validation_alias=AliasChoices("PANOLOC_DATABASE_URL", "DATABASE_URL", "database_url"),
         description="SQLAlchemy URL; default: SQLite file `<data_dir>/panoloc.db`.",
     )
-    sqlite_busy_timeout_ms: int = Field(30_000, ge=0)
+    sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="SQLite waits this long for a lock.")
 
     # --- security and limits --------------------------------------------------------------
     api_key: SecretStr | None = Field(None, description="If set, write endpoints need X-API-Key.")
@@ -55,8 +55,8 @@ class Settings(BaseSettings):
         "head|blocks, resnet50 layer3|layer4; empty = the backbone's default.",
     )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
-    pooling: Literal["gem", "mac", "rmac"] = "gem"
-    gem_p: float = Field(3.0, gt=0)
+    pooling: Literal["gem", "mac", "rmac"] = Field("gem", description="Window pooling: gem, mac or rmac.")
+    gem_p: float = Field(3.0, gt=0, description="GeM exponent p.")
 
     # --- panorama feature map and windows --------------------------------------------------
     pano_height_px: int = Field(512, ge=64, description="Panoramas are resized to H x 2H.")
@@ -64,15 +64,17 @@ class Settings(BaseSettings):
         55.0, gt=0, le=90, description="CNN runs on the band within ±this latitude."
     )
     window_fovs_deg: list[float] = Field([60.0, 90.0, 120.0], description="Window widths as FOVs.")
-    window_stride_cells: int = Field(1, ge=1)
+    window_stride_cells: int = Field(1, ge=1, description="Step between windows, in map cells.")
     window_wrap: bool = Field(True, description="Windows cross the ±180° seam.")
 
     # --- ranking -------------------------------------------------------------------------
     whitening: bool = Field(False, description="PCA-whiten descriptors (learned from the DB).")
-    whitening_dim: int = Field(256, ge=8)
+    whitening_dim: int = Field(256, ge=8, description="Dimension kept by PCA-whitening.")
     index_factory: str = Field("Flat", description="FAISS factory string, e.g. IVF1024,PQ32.")
-    index_nprobe: int = Field(16, ge=1)
-    default_query_fov_deg: float = Field(90.0, gt=0, lt=180)
+    index_nprobe: int = Field(16, ge=1, description="IVF lists visited per search.")
+    default_query_fov_deg: float = Field(
+        90.0, gt=0, lt=180, description="Query FOV when neither the request nor EXIF gives one."
+    )
     spatial_rescoring: bool = Field(False, description="Re-score top candidates by correlation.")
     heading_verify: bool = Field(True, description="Verify top headings by rendered views.")
     heading_verify_results: int = Field(1, ge=0, description="How many top results to verify.")
@@ -83,12 +85,12 @@ class Settings(BaseSettings):
     position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
 
     # --- worker and index freshness -------------------------------------------------------
-    worker_lease_s: float = Field(60.0, gt=0)
-    worker_poll_s: float = Field(0.5, gt=0)
-    worker_max_attempts: int = Field(3, ge=1)
+    worker_lease_s: float = Field(60.0, gt=0, description="A job not renewed this long is re-claimed.")
+    worker_poll_s: float = Field(0.5, gt=0, description="Idle worker polls the queue this often.")
+    worker_max_attempts: int = Field(3, ge=1, description="Tries before a panorama is failed.")
     index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
 
-    log_level: str = "INFO"
+    log_level: str = Field("INFO", description="Python logging level.")
 
     @field_validator("window_fovs_deg")
     @classmethod
