@@ -32,7 +32,7 @@ logger = logging.getLogger(__name__)
 #: Row keys, in table order (``--methods``).
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
-    "heading-verify", "spatial-verify", "rerank", "default",
+    "heading-verify", "spatial-verify", "default", "rerank",
 )
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
@@ -102,12 +102,14 @@ def method_specs(model, whitening_default: bool, keys: tuple[str, ...] | None = 
         MethodSpec("spatial-verify", "multi-FOV + spatial re-scoring + heading verification",
                    "sliding", window_config=multi,
                    rank_options=replace(base, spatial_rescoring=True, heading_verify=True)),
-        MethodSpec("rerank", "multi-FOV + heading verification + re-ranking by rendered views (blend 0.5)",
-                   "sliding", window_config=multi,
-                   rank_options=replace(base, heading_verify=True, rerank_blend=0.5)),
         MethodSpec("default", "default pipeline", "sliding", window_config=wc,
                    whitening=whitening_default, rank_options=model.rank_options,
                    notes="the settings' window config, whitening and rank options"),
+        MethodSpec("rerank", "default pipeline + re-ranking by rendered views (blend 0.5)",
+                   "sliding", window_config=wc, whitening=whitening_default,
+                   rank_options=replace(model.rank_options, rerank_blend=0.5),
+                   notes="the optional re-ranking switched on: score = mean of window and "
+                   "rendered-view scores for the top rerank_k"),
     ]
     if keys is None:
         return specs

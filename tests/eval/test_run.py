@@ -50,8 +50,8 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path):
         "+ multi-FOV windows", "multi-FOV + whitening", "multi-FOV + spatial re-scoring",
         "multi-FOV + heading verification & refinement by rendered views",
         "multi-FOV + spatial re-scoring + heading verification",
-        "multi-FOV + heading verification + re-ranking by rendered views (blend 0.5)",
         "default pipeline",
+        "default pipeline + re-ranking by rendered views (blend 0.5)",
     ]
     for r in summary.results:
         assert r.n_queries == 3 and r.extraction_s_per_pano > 0 and r.query_ms > 0
