@@ -59,7 +59,9 @@ class Settings(BaseSettings):
     gem_p: float = Field(3.0, gt=0, description="GeM exponent p.")
 
     # --- panorama feature map and windows --------------------------------------------------
-    pano_height_px: int = Field(512, ge=64, description="Panoramas are resized to H x 2H.")
+    pano_height_px: int = Field(
+        768, ge=64, description="Panoramas are resized to H x 2H (a multiple of the stride)."
+    )
     band_lat_deg: float = Field(
         55.0, gt=0, le=90, description="CNN runs on the band within ±this latitude."
     )
@@ -75,8 +77,12 @@ class Settings(BaseSettings):
     default_query_fov_deg: float = Field(
         90.0, gt=0, lt=180, description="Query FOV when neither the request nor EXIF gives one."
     )
-    spatial_rescoring: bool = Field(False, description="Re-score top candidates by correlation.")
-    heading_verify: bool = Field(True, description="Verify top headings by rendered views.")
+    # Defaults chosen by `panoloc eval run` (docs/eval-sanity.md): spatial re-scoring gave
+    # the best R@1 and heading for ~5 ms; rendered verification cost ~230 ms for no gain there.
+    spatial_rescoring: bool = Field(
+        True, description="Re-score the top rerank_k by feature-map correlation (and heading)."
+    )
+    heading_verify: bool = Field(False, description="Verify top headings by rendered views.")
     heading_verify_results: int = Field(1, ge=0, description="How many top results to verify.")
     rerank_k: int = Field(10, ge=1, description="Candidates considered by re-ranking stages.")
     rerank_blend: float = Field(

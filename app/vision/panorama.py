@@ -34,7 +34,9 @@ class PanoramaConfig:
     """How a panorama's feature band is computed (see the module docstring)."""
 
     #: Panoramas are resized to ``height_px x 2 height_px``; a multiple of the backbone stride.
-    height_px: int = 512
+    #: 768 (a 24 x 48 map at stride 32, 7.5° cells) beat 512 on the shared panoramas: R@1 99.0
+    #: vs 98.0, median heading error 1.3° vs 1.9°, at 0.44 vs 0.17 s per panorama.
+    height_px: int = 768
     #: The CNN runs on the rows within ±this latitude (degrees), rounded out to whole cells.
     band_lat_deg: float = 55.0
     #: Circular padding left and right before the CNN, in cells of the backbone's stride.

@@ -1,11 +1,11 @@
-"""Issue 2 acceptance, with the REAL efficientnet-lite0 backbone: heading of a 37° query
-within 2° after refinement, a query centred on the seam found with its heading, and FOV 60 /
-120 queries found at their scale.
+"""Issue 2 acceptance, with the REAL efficientnet-lite0 backbone and the service's DEFAULT
+panorama size and ranking (spatial re-scoring, no rendering): heading of a 37° query within 2°
+after refinement, a query centred on the seam found with its heading, and FOV 60 / 120
+queries found at their scale.
 
-The synthetic panoramas are smooth random colour blobs plus random shapes (seeded, 512x1024,
-continuous across the seam). ImageNet features are weak on such cartoons at a narrow FOV, so
-the FOV 60 query is checked on real panoramas (``../shared/data/cc0-panoramas``, skipped when
-absent) as well as FOV 120 on both.
+The synthetic panoramas are smooth random colour blobs plus random shapes (seeded, continuous
+across the seam). FOV 60 and 120 are also checked on real panoramas
+(``../shared/data/cc0-panoramas``, skipped when absent).
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 import torch
 
+from app.core.config import Settings
+from app.services.model import rank_options_from_settings
 from app.vision.backbones import create_backbone
 from app.vision.heading import angular_distance_deg
 from app.vision.localize import Candidate, RankOptions, rank_candidates
@@ -28,7 +30,11 @@ from app.vision.query import describe_query
 from app.vision.windows import WindowConfig
 
 DATA_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cc0-panoramas"
-PANO_WIDTH_PX = 1024
+#: The service's defaults: panorama size and ranking (spatial re-scoring on, no rendering).
+DEFAULTS = Settings(_env_file=None)
+PANO_HEIGHT_PX = DEFAULTS.pano_height_px
+PANO_WIDTH_PX = 2 * PANO_HEIGHT_PX
+DEFAULT_OPTIONS = rank_options_from_settings(DEFAULTS)
 
 
 def synthetic_panorama(seed: int, height: int = 512) -> np.ndarray:
@@ -70,7 +76,9 @@ def _database(images, model):
     backbone, pooling = model
     out = []
     for key, image in enumerate(images):
-        feats = extract_panorama(image, backbone, pooling, PanoramaConfig(), WindowConfig())
+        feats = extract_panorama(
+            image, backbone, pooling, PanoramaConfig(height_px=PANO_HEIGHT_PX), WindowConfig()
+        )
         out.append(
             Candidate(
                 key=key,
@@ -86,7 +94,7 @@ def _database(images, model):
 
 @pytest.fixture(scope="module")
 def synthetic(model):
-    images = [synthetic_panorama(seed) for seed in range(3)]
+    images = [synthetic_panorama(seed, PANO_HEIGHT_PX) for seed in range(3)]
     return images, _database(images, model)
 
 
@@ -104,7 +112,7 @@ def real(model):
     return images, _database(images, model)
 
 
-def _locate(db, model, key, yaw_deg, fov_deg, options=RankOptions()):
+def _locate(db, model, key, yaw_deg, fov_deg, options=DEFAULT_OPTIONS):
     backbone, pooling = model
     images, candidates = db
     photo = render_perspective(images[key], yaw_deg, 0.0, fov_deg, 640, 480)
@@ -116,7 +124,7 @@ def test_heading_of_a_37_degree_query_within_2_degrees(synthetic, model):
     ranked = _locate(synthetic, model, 0, 37.0, 90.0)
     assert ranked[0].key == 0
     assert angular_distance_deg(ranked[0].heading_deg, 37.0) < 2.0
-    # Without verification and refinement the window heading alone is coarser (22.6° here).
+    # Without the spatial re-scoring the window heading alone is coarser.
     plain = _locate(synthetic, model, 0, 37.0, 90.0, RankOptions(heading_verify=False))
     assert plain[0].key == 0
     assert angular_distance_deg(plain[0].yaw_deg, 37.0) > angular_distance_deg(ranked[0].yaw_deg, 37.0)
@@ -128,16 +136,16 @@ def test_query_centred_on_the_seam_is_found(synthetic, model):
     assert angular_distance_deg(ranked[0].heading_deg, 180.0) < 2.0
 
 
-def test_fov_120_query_found_at_its_scale_synthetic(synthetic, model):
-    ranked = _locate(synthetic, model, 2, 120.0, 120.0)
-    assert ranked[0].key == 2 and ranked[0].fov_deg == 120.0
-    assert angular_distance_deg(ranked[0].yaw_deg, 120.0) < 5.0
+@pytest.mark.parametrize("key, yaw_deg, fov_deg", [(2, 120.0, 120.0), (0, -70.0, 60.0)])
+def test_fov_60_and_120_queries_found_at_their_scale_synthetic(synthetic, model, key, yaw_deg, fov_deg):
+    ranked = _locate(synthetic, model, key, yaw_deg, fov_deg)
+    assert ranked[0].key == key and ranked[0].fov_deg == fov_deg
+    assert angular_distance_deg(ranked[0].yaw_deg, yaw_deg) < 2.0
 
 
 @pytest.mark.parametrize("key, yaw_deg, fov_deg", [(0, -70.0, 60.0), (1, 100.0, 120.0)])
 def test_fov_60_and_120_queries_found_at_their_scale_real(real, model, key, yaw_deg, fov_deg):
     ranked = _locate(real, model, key, yaw_deg, fov_deg)
     assert ranked[0].key == key and ranked[0].fov_deg == fov_deg
-    # Real scenes repeat themselves more than the synthetic ones: the verified heading can
-    # settle on a neighbouring local optimum (measured 21.8° off for the 120° query).
-    assert angular_distance_deg(ranked[0].yaw_deg, yaw_deg) < 25.0
+    # Real scenes repeat more than the synthetic ones (one of these is 6.3° off).
+    assert angular_distance_deg(ranked[0].yaw_deg, yaw_deg) < 10.0

@@ -143,7 +143,7 @@ def test_lite0_bundled_state_dict_loads_strictly(lite0):
 @pytest.mark.parametrize(("layer", "channels"), [("head", 1280), ("blocks", 320)])
 @pytest.mark.parametrize(("h", "w"), [(64, 128), (96, 320)])
 def test_lite0_shapes(lite0, layer, channels, h, w):
-    model = lite0 if layer == "head" else create_backbone("efficientnet-lite0", {"layer": layer})
+    model = lite0 if layer == "blocks" else create_backbone("efficientnet-lite0", {"layer": layer})
     fmap = model.feature_map(_image(h, w))
     assert model.out_channels == channels and model.output_stride == 32
     assert fmap.shape == (channels, h // 32, w // 32) and fmap.dtype == np.float32
@@ -151,9 +151,10 @@ def test_lite0_shapes(lite0, layer, channels, h, w):
 
 
 def test_lite0_full_panorama_map_is_16_by_32_and_same_padding_rounds_up(lite0):
-    assert lite0.feature_map(_image(512, 1024)).shape == (1280, 16, 32)
+    assert lite0.conf["layer"] == "blocks"  # the default layer
+    assert lite0.feature_map(_image(512, 1024)).shape == (320, 16, 32)
     # TF "SAME": ceil(n / 32) cells for sizes that are not multiples of the stride.
-    assert lite0.feature_map(_image(100, 200)).shape == (1280, 4, 7)
+    assert lite0.feature_map(_image(100, 200)).shape == (320, 4, 7)
 
 
 def test_lite0_batch_equals_single(lite0):

@@ -140,15 +140,17 @@ def bundled_weights_path() -> Path:
 class EfficientNetLite0Backbone(Backbone):
     """``efficientnet-lite0``: the bundled default backbone, output stride 32.
 
-    conf ``weights_path``: None = the bundled ImageNet file. conf ``layer``: "head" (1280
-    channels, conv_head + BN + ReLU6, the default) or "blocks" (320 channels, the last MBConv
-    block's linear output).
+    conf ``weights_path``: None = the bundled ImageNet file. conf ``layer``: "blocks" (320
+    channels, the last MBConv block's linear output; the default) or "head" (1280 channels,
+    conv_head + BN + ReLU6). "blocks" is the default because, measured on the shared
+    panoramas (docs/eval-sanity.md), it gives the same Recall@1 with spatial re-scoring as
+    "head", a better heading, and 4x smaller descriptors, index and stored bands.
     """
 
     name = "efficientnet-lite0"
-    default_conf: dict[str, Any] = {"weights_path": None, "layer": "head"}
+    default_conf: dict[str, Any] = {"weights_path": None, "layer": "blocks"}
     output_stride = 32
-    out_channels = _HEAD_CHANNELS
+    out_channels = _LITE0_STAGES[-1][5]
     input_mean = (127.0, 127.0, 127.0)
     input_std = (128.0, 128.0, 128.0)
     channel_order = "rgb"
