@@ -132,8 +132,11 @@ def locate(
     positions: list[_Position] = []
     if index.n_panoramas and (allowed is None or allowed):
         n_candidates = max(top_n * 3, model.rank_options.rerank_k)
+        # A known FOV: the ranking scores only the nearest FOV's windows, so search only those.
+        known_fov = model.rank_options.match_query_fov and fov_source in ("request", "exif")
         for _ in range(MAX_WIDENINGS + 1):
-            hits = index.search(query.descriptor, n_candidates, allowed_ids=allowed)
+            hits = index.search(query.descriptor, n_candidates, allowed_ids=allowed,
+                                fov_deg=fov if known_fov else None)
             t = lap("search", t)
             rows = _rows(session, [pid for pid, _ in hits])
             candidates = [

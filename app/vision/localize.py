@@ -47,7 +47,7 @@ from app.vision.heading import HeadingEstimate
 from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
 from app.vision.verify import cosine_to, describe_views, render_views
-from app.vision.windows import WindowSet
+from app.vision.windows import WindowSet, nearest_fov
 
 logger = logging.getLogger(__name__)
 
@@ -168,9 +168,7 @@ def nearest_fov_windows(windows: WindowSet, fov_deg: float) -> WindowSet:
     """The windows whose FOV is the one nearest to ``fov_deg``."""
     if len(windows) == 0:
         return windows
-    fovs = np.unique(windows.fov_deg)
-    nearest = fovs[int(np.argmin(np.abs(fovs - fov_deg)))]
-    return windows.subset(windows.fov_deg == nearest)
+    return windows.subset(windows.fov_deg == nearest_fov(windows.fov_deg, fov_deg))
 
 
 def score_windows(

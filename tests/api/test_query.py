@@ -128,6 +128,34 @@ def test_without_fov_the_default_is_used(client, three_panoramas):
     assert r.json()["results"][0]["panorama_id"] == target_id
 
 
+def test_a_known_fov_searches_only_that_fovs_windows(client, three_panoramas, monkeypatch):
+    from dataclasses import replace
+
+    state = client.app.state
+    seen = []
+    search = state.index.search
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("fov_deg"))
+        return search(*args, **kwargs)
+
+    monkeypatch.setattr(state.index, "search", spy)
+    target_id = list(three_panoramas)[2]
+    view = render_perspective(three_panoramas[target_id][0], 20.0, 0.0, 90.0, 192, 144)
+    r = query(client, view, fov_deg=80)
+    assert r.status_code == 200 and r.json()["fov_source"] == "request"
+    assert seen and set(seen) == {80.0}
+    seen.clear()
+    assert query(client, view).json()["fov_source"] == "default"
+    assert seen and set(seen) == {None}  # unknown FOV: every FOV's windows
+    seen.clear()
+    monkeypatch.setattr(state.model, "rank_options",
+                        replace(state.model.rank_options, match_query_fov=False))
+    r = query(client, view, fov_deg=80)
+    assert r.status_code == 200 and r.json()["results"][0]["panorama_id"] == target_id
+    assert seen and set(seen) == {None}  # the ranking scores every FOV: so does the search
+
+
 def test_gps_prior_restricts_candidates(client, three_panoramas):
     ids = list(three_panoramas)
     rgb, _ = three_panoramas[ids[2]]

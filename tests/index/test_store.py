@@ -1,4 +1,5 @@
-"""The FAISS panorama index: rebuild, incremental sync, search, remove, snapshots."""
+"""The FAISS panorama index: rebuild, incremental sync, search (all FOVs or the query's),
+remove, snapshots (one FAISS file per FOV)."""
 
 from __future__ import annotations
 
@@ -17,10 +18,19 @@ from tests.test_storage import fake_features
 FP = "fp-test"
 DIM = 16
 N_WINDOWS = 12
+FOVS = (60.0, 90.0, 120.0)
 
 
-def make_ready(settings, engine, seed: int, fingerprint_hash: str = FP, n_windows: int = N_WINDOWS) -> int:
-    """A ready panorama row with a descriptor file of random windows."""
+def fov_features(seed: int, fovs=FOVS, n_windows: int = N_WINDOWS):
+    """Random windows split evenly over ``fovs`` (in blocks, as `compute_windows` orders them)."""
+    feats = fake_features(n_windows=n_windows, dim=DIM, seed=seed)
+    feats.windows.fov_deg[:] = np.repeat(np.asarray(fovs, dtype=float), n_windows // len(fovs))
+    return feats
+
+
+def make_ready(settings, engine, seed: int, fingerprint_hash: str = FP, n_windows: int = N_WINDOWS,
+               fovs=(90.0,)) -> int:
+    """A ready panorama row with a descriptor file of random windows of ``fovs``."""
     with session_scope(engine) as session:
         row = Panorama(
             sha256=f"{seed:064x}", status=PanoramaStatus.READY.value, lat=0.0, lon=0.0,
@@ -31,16 +41,21 @@ def make_ready(settings, engine, seed: int, fingerprint_hash: str = FP, n_window
         session.flush()
         pid = row.id
     rel = DescriptorStore(settings).save(
-        pid, fake_features(n_windows=n_windows, dim=DIM, seed=seed), {"fp": fingerprint_hash}
+        pid, fov_features(seed, fovs, n_windows), {"fp": fingerprint_hash}
     )
     with session_scope(engine) as session:
         session.get(Panorama, pid).descriptor_path = rel
     return pid
 
 
-def brute_force(settings, ids, q, top_n):
+def brute_force(settings, ids, q, top_n, fov_deg=None):
+    """Best window per panorama over all its windows, or only those of FOV ``fov_deg``."""
     store = DescriptorStore(settings)
-    best = {pid: float((store.load(pid).windows.descriptors @ q).max()) for pid in ids}
+    best = {}
+    for pid in ids:
+        windows = store.load(pid).windows
+        x = windows.descriptors if fov_deg is None else windows.descriptors[windows.fov_deg == fov_deg]
+        best[pid] = float((x @ q).max())
     return sorted(best.items(), key=lambda kv: -kv[1])[:top_n]
 
 
@@ -188,7 +203,7 @@ def test_snapshot_round_trip_stale_and_corrupt(db_settings, db_engine):
     assert stale.n_panoramas == 5
 
     # Corrupt: flip bytes in the FAISS file (the manifest checksum no longer matches).
-    path = db_settings.index_dir / "faiss.index"
+    path = db_settings.index_dir / "faiss-fov90.00.index"
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF
     path.write_bytes(bytes(data))
@@ -210,11 +225,11 @@ def test_ivf_factory_trains_when_enough_vectors_and_falls_back_to_flat(db_settin
     small = PanoramaIndex(settings, FP)
     make_ready(settings, db_engine, 0)
     small.rebuild(db_engine)  # 12 vectors: too few to train -> exact Flat
-    assert "IVF" not in type(small._index).__name__ and len(small) == N_WINDOWS
+    assert "IVF" not in type(small._indices[90.0]).__name__ and len(small) == N_WINDOWS
     ids = [make_ready(settings, db_engine, seed) for seed in range(1, 30)]
     index = PanoramaIndex(settings, FP)
     index.rebuild(db_engine)
-    assert "IVF" in type(index._index).__name__
+    assert "IVF" in type(index._indices[90.0]).__name__
     q = queries(1)[0]
     all_ids = [ids[0] - 1, *ids]
     assert_same(index.search(q, 5), brute_force(settings, all_ids, q, 5))  # nprobe = nlist
@@ -254,3 +269,138 @@ def test_whitening_is_learned_applied_to_queries_and_snapshotted(db_settings, db
     assert_same(reloaded.search(q, 3), expected)
     # A snapshot without whitening is not served to a service that whitens (and vice versa).
     assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+
+
+# --- one sub-index per window FOV --------------------------------------------------------------
+
+
+def test_known_fov_searches_only_the_nearest_fovs_windows(db_settings, db_engine):
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(8)]
+    index = PanoramaIndex(db_settings, FP)
+    index.rebuild(db_engine)
+    assert index.fovs_deg == list(FOVS) and len(index) == 8 * N_WINDOWS
+    # 75 is as near 60 as 90: the smaller wins, as in localize's `nearest_fov_windows`.
+    for query_fov, nearest in [(60.0, 60.0), (75.0, 60.0), (100.0, 90.0), (200.0, 120.0), (10.0, 60.0)]:
+        for q in queries(3):
+            assert_same(index.search(q, 4, fov_deg=query_fov), brute_force(db_settings, ids, q, 4, nearest))
+            allowed = {ids[0], ids[5], ids[6]}
+            assert_same(
+                index.search(q, 2, allowed_ids=allowed, fov_deg=query_fov),
+                brute_force(db_settings, sorted(allowed), q, 2, nearest),
+            )
+    for q in queries(3):  # unknown FOV: every FOV's windows compete, best window per panorama
+        assert_same(index.search(q, 5), brute_force(db_settings, ids, q, 5))
+        assert_same(index.search(q, 3, allowed_ids={ids[1], ids[2]}), brute_force(db_settings, ids[1:3], q, 3))
+
+
+def test_the_query_fov_decides_which_panorama_wins(db_settings, db_engine):
+    # A's 120-degree windows equal the query, B's 60-degree ones are close to it.
+    q = queries(1)[0]
+    a = make_ready(db_settings, db_engine, 1, fovs=FOVS)
+    b = make_ready(db_settings, db_engine, 2, fovs=FOVS)
+    store = DescriptorStore(db_settings)
+    feats = fov_features(1)
+    feats.windows.descriptors[feats.windows.fov_deg == 120.0] = q
+    store.save(a, feats, {})
+    feats = fov_features(2)
+    near = q + 0.3 * queries(2)[1]
+    feats.windows.descriptors[feats.windows.fov_deg == 60.0] = near / np.linalg.norm(near)
+    store.save(b, feats, {})
+    for seed in range(3, 7):
+        make_ready(db_settings, db_engine, seed, fovs=FOVS)
+    index = PanoramaIndex(db_settings, FP)
+    index.rebuild(db_engine)
+    assert index.search(q, 1)[0][0] == a
+    assert index.search(q, 1, fov_deg=120.0)[0][0] == a
+    assert index.search(q, 1, fov_deg=55.0)[0][0] == b
+    assert index.search(q, 8, fov_deg=55.0)[0][1] < 0.999  # A's 120-degree windows not searched
+
+
+def test_removal_and_sync_touch_every_fov(db_settings, db_engine):
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(4)]
+    index = PanoramaIndex(db_settings, FP)
+    index.rebuild(db_engine)
+    ids.append(make_ready(db_settings, db_engine, 4, fovs=FOVS))
+    ids.append(make_ready(db_settings, db_engine, 5, fovs=(45.0, 60.0, 90.0)))  # a new FOV, by sync
+    assert index.sync(db_engine) is True
+    assert index.fovs_deg == [45.0, *FOVS] and len(index) == 6 * N_WINDOWS
+    q = queries(1)[0]
+    assert_same(index.search(q, 6), brute_force(db_settings, ids, q, 6))
+    assert_same(index.search(q, 6, fov_deg=40.0), brute_force(db_settings, [ids[5]], q, 1, 45.0))
+    gone = ids[2]
+    assert index.remove(gone) is True
+    assert len(index) == 5 * N_WINDOWS and gone not in index
+    for fov in (None, *FOVS):
+        assert gone not in {p for p, _ in index.search(q, 10, fov_deg=fov)}
+    assert sum(sub.ntotal for sub in index._indices.values()) == len(index)
+    kept = [p for p in ids if p != gone]
+    assert_same(index.search(q, 5, fov_deg=90.0), brute_force(db_settings, kept, q, 5, 90.0))
+    assert index.remove(ids[5]) is True
+    # The 45-degree sub-index is empty now: the nearest FOV that still has windows is used.
+    assert_same(index.search(q, 5, fov_deg=40.0), brute_force(db_settings, kept[:-1], q, 5, 60.0))
+
+
+def test_snapshot_has_one_file_per_fov_and_each_is_verified(db_settings, db_engine):
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(5)]
+    first = PanoramaIndex(db_settings, FP)
+    assert first.load_or_rebuild(db_engine) == "rebuilt"
+    index_dir = db_settings.index_dir
+    manifest = json.loads((index_dir / "manifest.json").read_text())
+    assert [e["fov_deg"] for e in manifest["fovs"]] == list(FOVS)
+    assert sorted(p.name for p in index_dir.glob("faiss*.index")) == [
+        "faiss-fov120.00.index", "faiss-fov60.00.index", "faiss-fov90.00.index"
+    ]
+    assert all(e["vector_count"] == 5 * N_WINDOWS // 3 for e in manifest["fovs"])
+
+    loaded = PanoramaIndex(db_settings, FP)
+    assert loaded.load_or_rebuild(db_engine) == "loaded"
+    assert loaded.fovs_deg == list(FOVS)
+    for q in queries(3):
+        for fov in (None, 60.0, 90.0, 130.0):
+            assert_same(loaded.search(q, 3, fov_deg=fov), first.search(q, 3, fov_deg=fov))
+    assert loaded.remove(ids[0]) and len(loaded) == 4 * N_WINDOWS  # from every loaded sub-index
+    assert ids[0] not in {p for p, _ in loaded.search(queries(1)[0], 10, fov_deg=120.0)}
+
+    # One FOV file damaged (the others intact): rebuilt, never served.
+    path = index_dir / "faiss-fov120.00.index"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    rebuilt = PanoramaIndex(db_settings, FP)
+    assert rebuilt.load_or_rebuild(db_engine) == "rebuilt"
+    assert rebuilt.n_panoramas == 5 and rebuilt.fovs_deg == list(FOVS)
+    assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "loaded"  # repaired
+
+    # One FOV file missing.
+    (index_dir / "faiss-fov60.00.index").unlink()
+    assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+
+
+def test_an_old_single_file_snapshot_is_rebuilt_not_fatal(db_settings, db_engine):
+    import hashlib
+
+    import faiss
+
+    from app.index.store import labels_for
+
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(3)]
+    index_dir = db_settings.index_dir
+    index_dir.mkdir(parents=True, exist_ok=True)
+    # What version 1 wrote: every FOV's windows in one faiss.index, and a manifest that matches it.
+    flat = faiss.IndexIDMap2(faiss.IndexFlatIP(DIM))
+    store = DescriptorStore(db_settings)
+    for pid in ids:
+        flat.add_with_ids(store.load(pid).windows.descriptors, labels_for(pid, N_WINDOWS))
+    data = faiss.serialize_index(flat).tobytes()
+    (index_dir / "faiss.index").write_bytes(data)
+    (index_dir / "manifest.json").write_text(json.dumps({
+        "version": 1, "fingerprint_hash": FP, "index_factory": db_settings.index_factory,
+        "whitening": False, "panorama_ids": sorted(ids), "window_counts": [N_WINDOWS] * 3,
+        "vector_count": 3 * N_WINDOWS, "dim": DIM, "input_dim": DIM,
+        "faiss_sha256": hashlib.sha256(data).hexdigest(),
+    }))
+    index = PanoramaIndex(db_settings, FP)
+    assert index.load_or_rebuild(db_engine) == "rebuilt"
+    assert index.fovs_deg == list(FOVS) and len(index) == 3 * N_WINDOWS
+    assert not (index_dir / "faiss.index").exists()  # the new snapshot cleared the old file
+    assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "loaded"
