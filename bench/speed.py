@@ -202,13 +202,15 @@ def _pano_topn(scores: np.ndarray, ids: np.ndarray, windows_per_pano: int, n: in
 
 def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: int,
                  factory: str, nprobe: int, recall_ns=(1, 5, 10), seed: int = 0,
-                 max_exact_vectors: int = 500_000) -> list[dict]:
+                 max_exact_vectors: int = 500_000, n_fovs: int = 1) -> list[dict]:
     """Search latency / memory for exact and IVF-PQ over random unit window descriptors.
 
     Queries are noisy copies of random database windows (cosine ~0.8 to their source), so the
     exact search has a meaningful answer. Above ``max_exact_vectors`` windows the exact index
     is searched chunk by chunk over a repeated block (same FLOPs; memory is the analytic
-    ``4 * dim`` bytes per window) — labelled "chunked" in the output.
+    ``4 * dim`` bytes per window) — labelled "chunked" in the output. With ``n_fovs > 1`` a
+    second exact row times a query of known FOV, which `app.index.store` searches in the
+    nearest FOV's sub-index only: ``1 / n_fovs`` of the windows (no recall: another window set).
     """
     import faiss
 
@@ -242,6 +244,21 @@ def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: 
                      "note": "" if reps == 1 else f"chunked: {reps} x {block_n} windows",
                      **{f"recall@{n}": 1.0 for n in recall_ns}})
         del flat
+        if n_fovs > 1:
+            fov_n = -(-n_vec // n_fovs)
+            fov_block_n = min(fov_n, block_n)
+            flat_fov = faiss.IndexFlatIP(dim)
+            flat_fov.add(block[:fov_block_n])
+            reps_fov = -(-fov_n // fov_block_n)
+            t0 = time.perf_counter()
+            for _ in range(reps_fov):
+                flat_fov.search(q, k_windows)
+            rows.append({"panoramas": n_panos, "windows": fov_n,
+                         "index": f"Flat (exact), query FOV known: 1 of {n_fovs} FOVs",
+                         "search_ms_per_query": 1e3 * (time.perf_counter() - t0) / n_queries,
+                         "bytes_per_pano": 4 * dim * windows_per_pano,
+                         "note": "" if reps_fov == 1 else f"chunked: {reps_fov} x {fov_block_n} windows"})
+            del flat_fov
 
         # IVF-PQ (trained and filled with the first block only when chunked)
         nlist = int(factory.split(",")[0].removeprefix("IVF")) if factory.startswith("IVF") else 0
@@ -348,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
     if "search" not in args.skip:
         scales = [1000, 10000] if args.quick else [1000, 10000, 100000]
         rows = bench_search(scales, dim, windows_per_pano, n_queries=20 if args.quick else 100,
-                            factory=args.factory, nprobe=args.nprobe)
+                            factory=args.factory, nprobe=args.nprobe,
+                            n_fovs=len(settings.window_fovs_deg))
         if cuda and "gpu" not in args.skip:
             rows += bench_gpu_search(scales, dim, windows_per_pano, 50)
         report["search"] = rows
