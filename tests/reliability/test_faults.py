@@ -223,7 +223,7 @@ def test_damaged_snapshot_is_rebuilt_on_start(make_settings, data_dir, damage: s
     n_windows = len(DescriptorStore(settings).load(ids[0]).windows)
     index, _ = _fresh_index(settings)
     index.snapshot()
-    index_file = data_dir / "index" / "faiss.index"
+    index_file = data_dir / "index" / "faiss-fov90.00.index"  # one file per window FOV
     manifest = data_dir / "index" / "manifest.json"
     if damage == "truncated index file":
         data = index_file.read_bytes()
@@ -233,7 +233,7 @@ def test_damaged_snapshot_is_rebuilt_on_start(make_settings, data_dir, damage: s
         index.remove(ids[3])
         import faiss
 
-        index_file.write_bytes(faiss.serialize_index(index._index).tobytes())
+        index_file.write_bytes(faiss.serialize_index(index._indices[90.0]).tobytes())
     elif damage == "garbage manifest":
         manifest.write_bytes(b'{"version": 1, "panorama_ids": [1, 2')
     elif damage == "manifest missing":
