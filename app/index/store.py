@@ -40,6 +40,7 @@ import logging
 import os
 import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -652,9 +653,22 @@ class PanoramaIndex:
             self._tombstones.clear()
         return None
 
+    def _remove_stale_part_files(self, older_than_s: float = 600.0) -> None:
+        """Delete temporary snapshot files left by a process killed while writing them. Only
+        old ones: another API process sharing the data directory may be writing one now."""
+        cutoff = time.time() - older_than_s
+        for part in self.index_dir.glob(".*.part"):
+            try:
+                if part.stat().st_mtime < cutoff:
+                    part.unlink()
+                    logger.info("removed a leftover partial snapshot file %s", part.name)
+            except OSError:  # gone already, or not ours to delete: harmless
+                pass
+
     def load_or_rebuild(self, engine: Engine) -> str:
         """On start: load the snapshot when it matches the DB and model and verifies, else
         rebuild and write a new snapshot. Returns ``"loaded"`` or ``"rebuilt"``."""
+        self._remove_stale_part_files()
         reason = self._try_load_snapshot(engine)
         if reason is None:
             logger.info("index snapshot loaded: %d panoramas, %d vectors", self.n_panoramas, len(self))

@@ -4,6 +4,8 @@ remove, snapshots (one FAISS file per FOV)."""
 from __future__ import annotations
 
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -404,3 +406,17 @@ def test_an_old_single_file_snapshot_is_rebuilt_not_fatal(db_settings, db_engine
     assert index.fovs_deg == list(FOVS) and len(index) == 3 * N_WINDOWS
     assert not (index_dir / "faiss.index").exists()  # the new snapshot cleared the old file
     assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "loaded"
+
+
+def test_old_partial_snapshot_files_are_removed_on_start_recent_ones_kept(db_settings, db_engine):
+    make_ready(db_settings, db_engine, 0)
+    PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine)
+    old = db_settings.index_dir / ".faiss-fov90.00.index.dead.part"
+    recent = db_settings.index_dir / ".manifest.json.live.part"
+    old.write_bytes(b"\0" * 100)
+    recent.write_bytes(b"\0" * 100)
+    an_hour_ago = time.time() - 3600
+    os.utime(old, (an_hour_ago, an_hour_ago))
+    assert PanoramaIndex(db_settings, FP).load_or_rebuild(db_engine) == "loaded"
+    assert not old.exists()  # left by a killed writer: cleaned up
+    assert recent.exists()  # may be another process's snapshot in progress
