@@ -200,6 +200,13 @@ def _pano_topn(scores: np.ndarray, ids: np.ndarray, windows_per_pano: int, n: in
     return out
 
 
+def _search_one_by_one(index, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Search each query row on its own, as the service does (one query per request): a
+    batched search would amortise the scan over the batch and understate the latency."""
+    out = [index.search(q[j : j + 1], k) for j in range(len(q))]
+    return np.concatenate([s for s, _ in out]), np.concatenate([i for _, i in out])
+
+
 def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: int,
                  factory: str, nprobe: int, recall_ns=(1, 5, 10), seed: int = 0,
                  max_exact_vectors: int = 500_000, n_fovs: int = 1) -> list[dict]:
@@ -232,7 +239,7 @@ def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: 
         t0 = time.perf_counter()
         all_s, all_i = [], []
         for r in range(reps):
-            s, i = flat.search(q, k_windows)
+            s, i = _search_one_by_one(flat, q, k_windows)
             all_s.append(s)
             all_i.append(np.where(i >= 0, i + r * block_n, -1))
         exact_ms = 1e3 * (time.perf_counter() - t0) / n_queries
@@ -252,7 +259,7 @@ def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: 
             reps_fov = -(-fov_n // fov_block_n)
             t0 = time.perf_counter()
             for _ in range(reps_fov):
-                flat_fov.search(q, k_windows)
+                _search_one_by_one(flat_fov, q, k_windows)
             rows.append({"panoramas": n_panos, "windows": fov_n,
                          "index": f"Flat (exact), query FOV known: 1 of {n_fovs} FOVs",
                          "search_ms_per_query": 1e3 * (time.perf_counter() - t0) / n_queries,
@@ -274,7 +281,7 @@ def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: 
         build_s = time.perf_counter() - t0
         faiss.extract_index_ivf(ivf).nprobe = nprobe if nlist else 1
         t0 = time.perf_counter()
-        s2, i2 = ivf.search(q, k_windows)
+        s2, i2 = _search_one_by_one(ivf, q, k_windows)
         ivf_ms = 1e3 * (time.perf_counter() - t0) / n_queries
         got = _pano_topn(s2, i2, windows_per_pano, max(recall_ns))
         code_bytes = ivf.sa_code_size() if hasattr(ivf, "sa_code_size") else 0
