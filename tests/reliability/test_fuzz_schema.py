@@ -17,6 +17,15 @@ from PIL import Image
 
 from tests.reliability.support import encode, image_in_mode, textured_rgb
 
+try:
+    # schemathesis imports its OpenAPI machinery lazily, and pytest rewrites (re-parses) those
+    # modules on import. Parsing them deep inside a running test trips a CPython 3.11 bug
+    # ("AST constructor recursion depth mismatch"); importing them here, at collection time
+    # with a shallow stack, does not.
+    import schemathesis.specs.openapi.schemas  # noqa: F401
+except ImportError:  # the test below skips with a reason
+    pass
+
 _RGB = Image.fromarray(textured_rgb(96, 48, seed=3))
 SEEDS = {
     "jpeg": encode(_RGB, "JPEG", quality=85),
