@@ -117,6 +117,12 @@ def test_unknown_panorama_is_404(client):
         assert r.status_code == 404, (method, url)
         assert r.json()["detail"] == "panorama 999 does not exist"
     assert client.get("/panoramas/abc").status_code == 422
+    # Larger than any id the DB can hold: a clear 422, not a driver overflow (found by fuzzing).
+    for method, url in [("GET", f"/panoramas/{2**63}"), ("DELETE", f"/panoramas/{2**63}"),
+                        ("GET", f"/panoramas/{2**63}/view")]:
+        r = client.request(method, url, headers={"X-API-Key": "k"})
+        assert r.status_code == 422, (method, url, r.text)
+        assert "panorama_id" in r.json()["detail"]
 
 
 def test_list_is_paginated_newest_first_and_filters_by_status(client, process_queue):

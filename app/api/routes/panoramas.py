@@ -34,7 +34,10 @@ _ERRORS = {
     401: {"model": ErrorPublic, "description": "X-API-Key missing (PANOLOC_API_KEY is set)"},
     403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
 }
-PanoramaId = Annotated[int, Path(ge=1, description="Panorama id")]
+#: Ids are 32-bit integers in the DB (PostgreSQL INTEGER); a larger one cannot exist, and
+#: passing it to the driver would overflow (a 500) instead of a clear 422.
+PANORAMA_ID_MAX = 2**31 - 1
+PanoramaId = Annotated[int, Path(ge=1, le=PANORAMA_ID_MAX, description="Panorama id")]
 
 
 def panorama_public(panorama) -> PanoramaPublic:
