@@ -60,8 +60,8 @@ def encode(rgb: np.ndarray, fmt: str = "JPEG", **params) -> bytes:
 
 
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
-    return make_settings(tmp_path / "data")
+def settings(tmp_path: Path, db_url: str | None) -> Settings:
+    return make_settings(tmp_path / "data", database_url=db_url)
 
 
 @pytest.fixture(autouse=True)
@@ -73,14 +73,15 @@ def _fresh_engines():
 
 
 @pytest.fixture
-def make_client(tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
-    """``make_client(**setting_overrides)`` -> a started TestClient (closed at teardown)."""
+def make_client(tmp_path: Path, db_url: str | None) -> Iterator[Callable[..., TestClient]]:
+    """``make_client(**setting_overrides)`` -> a started TestClient (closed at teardown), on
+    SQLite and again on PostgreSQL (``db_url`` from tests/conftest.py)."""
     from app.main import create_app
 
     opened: list[TestClient] = []
 
     def make(**overrides) -> TestClient:
-        settings = make_settings(tmp_path / "data", **overrides)
+        settings = make_settings(tmp_path / "data", **{"database_url": db_url, **overrides})
         client = TestClient(create_app(settings), raise_server_exceptions=False)
         client.__enter__()
         opened.append(client)

@@ -84,7 +84,6 @@ class LiveServer:
         # Pinned so a developer's .env or DATABASE_URL cannot point the test elsewhere.
         self.settings = Settings(
             _env_file=None, data_dir=data_dir, database_url=None, query_api_key=None,
-            pano_height_px=256,
             # The real default model: tiny-test's random filters do not rank real photos.
             backbone=os.environ.get("PANOLOC_TEST_WEB_BACKBONE", "efficientnet-lite0"),
             api_key=API_KEY, index_refresh_s=0.2,
@@ -222,6 +221,8 @@ def test_locate_shows_the_right_panorama_first(live, browser, query_path):
     needle = results[0].find_element(By.CSS_SELECTOR, ".compass .needle")
     heading_deg = float(needle.get_attribute("transform").removeprefix("rotate(").rstrip(")"))
     assert f"{heading_deg:.1f}°" in heading_text
+    # ... and it is the heading the photo was taken at (the panorama's heading is unknown: 0).
+    assert abs((heading_deg - QUERY_YAW_DEG + 180) % 360 - 180) < 10.0, heading_deg
     # The map highlights the results, numbered, with the best one on top of its dot.
     hits = browser.find_elements(By.CSS_SELECTOR, "#map .hit")
     assert len(hits) == len(results)
