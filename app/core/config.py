@@ -72,7 +72,12 @@ class Settings(BaseSettings):
     # --- ranking -------------------------------------------------------------------------
     whitening: bool = Field(False, description="PCA-whiten descriptors (learned from the DB).")
     whitening_dim: int = Field(256, ge=8, description="Dimension kept by PCA-whitening.")
-    index_factory: str = Field("Flat", description="FAISS factory string, e.g. IVF1024,PQ32.")
+    # SQfp16: every window is compared (exhaustive, exact inner products) with the vectors
+    # stored at float16: scores within 4e-5 of float32, half the memory, ~1.9x faster at 10k
+    # panoramas (measured: bench/speed.py). "Flat" = float32; IVF/PQ strings = approximate.
+    index_factory: str = Field(
+        "SQfp16", description="FAISS factory string: SQfp16 (exhaustive), Flat, IVF1024,PQ32, ..."
+    )
     index_nprobe: int = Field(16, ge=1, description="IVF lists visited per search.")
     default_query_fov_deg: float = Field(
         90.0, gt=0, lt=180, description="Query FOV when neither the request nor EXIF gives one."

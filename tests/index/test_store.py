@@ -66,9 +66,14 @@ def queries(n: int = 5) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+#: The default index (SQfp16) stores vectors at float16: its exact inner products differ from
+#: float32 brute force by < 1e-4 on unit vectors (the ranking is the same).
+SCORE_ATOL = 2e-4
+
+
 def assert_same(a, b):
     assert [p for p, _ in a] == [p for p, _ in b]
-    np.testing.assert_allclose([s for _, s in a], [s for _, s in b], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose([s for _, s in a], [s for _, s in b], rtol=0, atol=SCORE_ATOL)
 
 
 def test_empty_index_returns_nothing(db_settings, db_engine):
@@ -97,6 +102,17 @@ def test_rebuild_and_incremental_sync_agree_and_match_brute_force(db_settings, d
         expected = brute_force(db_settings, ids, q, 4)
         assert_same(synced.search(q, 4), expected)
         assert_same(rebuilt.search(q, 4), expected)
+
+
+@pytest.mark.parametrize(("factory", "atol"), [("Flat", 1e-6), ("SQfp16", SCORE_ATOL)])
+def test_exhaustive_factories_score_like_brute_force(db_settings, db_engine, factory, atol):
+    ids = [make_ready(db_settings, db_engine, seed) for seed in range(4)]
+    index = PanoramaIndex(db_settings.model_copy(update={"index_factory": factory}), FP)
+    index.rebuild(db_engine)
+    for q in queries():
+        got, expected = index.search(q, 4), brute_force(db_settings, ids, q, 4)
+        assert [p for p, _ in got] == [p for p, _ in expected]
+        np.testing.assert_allclose([s for _, s in got], [s for _, s in expected], rtol=0, atol=atol)
 
 
 def test_search_returns_distinct_panoramas_best_first_and_respects_allowed_ids(db_settings, db_engine):
