@@ -139,8 +139,8 @@ def extract_sliding_pass(model, images: list[np.ndarray], pano_config: PanoramaC
     features = []
     t0 = time.perf_counter()
     for image in images:
-        features.append(extract_panorama(image, model.backbone, model.pooling, pano_config,
-                                         model.window_config))
+        features.append(model.run(extract_panorama, image, model.backbone, model.pooling,
+                                  pano_config, model.window_config))
         if progress is not None:
             progress.update(1)
     return SlidingPass(features, (time.perf_counter() - t0) / max(len(images), 1))
@@ -163,7 +163,7 @@ def view_windows(model, image: np.ndarray, n_views: int) -> WindowSet:
     pano = resize_panorama(image, model.pano_config.height_px)
     views = gnomonic_views(pano, n_views, VIEW_FOV_DEG, (size_w, size_h))
     yaws = np.array([y for y, _ in views])
-    fmaps = model.backbone.feature_maps(np.stack([v for _, v in views]))  # n x K x h x w
+    fmaps = model.run(model.backbone.feature_maps, np.stack([v for _, v in views]))  # n x K x h x w
     desc = np.stack([model.pooling.pool_map(f) for f in fmaps])
     map_w = model.pano_width_px // stride
     width = width_cells_for_fov(VIEW_FOV_DEG, map_w)
@@ -246,8 +246,8 @@ class Ranker:
         np.maximum.at(best, self.matrix.pano_of_row, scores)
         n_cand = min(len(best), max_n + self.spec.rank_options.rerank_k + 10)
         top = np.argsort(-best, kind="stable")[:n_cand]
-        ranked = rank_candidates(query, [self.candidates[i] for i in top], self.spec.rank_options,
-                                 self.model.backbone, self.model.pooling, self.model.pano_width_px,
-                                 whitening=self.whitening)
+        ranked = self.model.run(rank_candidates, query, [self.candidates[i] for i in top],
+                                self.spec.rank_options, self.model.backbone, self.model.pooling,
+                                self.model.pano_width_px, whitening=self.whitening)
         keys = [int(r.key) for r in ranked[:max_n]]
         return keys, (ranked[0].heading_deg if ranked else None)

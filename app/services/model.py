@@ -11,9 +11,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -27,6 +28,8 @@ from app.vision.query import QueryFeatures, describe_query
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 def _weights_identity(settings: Settings) -> str:
@@ -74,13 +77,22 @@ class VisionModel:
     window_config: WindowConfig
     rank_options: RankOptions
     fingerprint: dict[str, Any]
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    #: Every torch call of the process runs on this ONE thread. Each thread that runs torch
+    #: gets its own OpenMP team whose idle threads spin; with the API's request threads and an
+    #: in-process worker, several teams fight for 2 cores (measured: a Lite0 query pass took
+    #: 71-81 ms from request threads against 33 ms from one thread).
+    _executor: ThreadPoolExecutor = field(
+        default_factory=lambda: ThreadPoolExecutor(1, thread_name_prefix="panoloc-torch"),
+        repr=False,
+    )
 
     @classmethod
     def from_settings(cls, settings: Settings) -> "VisionModel":
-        backbone = create_backbone(
-            settings.backbone, backbone_conf_from_settings(settings), device=settings.device
-        )
+        executor = ThreadPoolExecutor(1, thread_name_prefix="panoloc-torch")
+        backbone = executor.submit(
+            create_backbone, settings.backbone, backbone_conf_from_settings(settings),
+            device=settings.device,
+        ).result()
         pooling = create_pooling(settings.pooling, pooling_conf_from_settings(settings))
         pano_config = PanoramaConfig(
             height_px=settings.pano_height_px, band_lat_deg=settings.band_lat_deg
@@ -107,6 +119,7 @@ class VisionModel:
             window_config=window_config,
             rank_options=rank_options_from_settings(settings),
             fingerprint=fingerprint,
+            _executor=executor,
         )
 
     @property
@@ -122,19 +135,26 @@ class VisionModel:
     def pano_width_px(self) -> int:
         return 2 * self.pano_config.height_px
 
+    def run(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """Run ``fn`` on the model's torch thread (one call at a time: torch already uses
+        every core for one) and return its result; exceptions propagate."""
+        def call() -> T:
+            with torch.inference_mode():
+                return fn(*args, **kwargs)
+
+        return self._executor.submit(call).result()
+
     def extract_panorama(self, image: np.ndarray) -> PanoramaFeatures:
         """Equirectangular RGB -> feature band + sliding-window descriptors (one CNN pass)."""
-        # One forward pass at a time per process: torch already uses every core for one.
-        with self._lock, torch.inference_mode():
-            return extract_panorama(
-                image, self.backbone, self.pooling, self.pano_config, self.window_config
-            )
+        return self.run(
+            extract_panorama, image, self.backbone, self.pooling, self.pano_config, self.window_config
+        )
 
     def describe_query(
         self, image: np.ndarray, fov_deg: float, fov_source: str = "request"
     ) -> QueryFeatures:
         """Perspective RGB photo -> its descriptor at the panoramas' pixels per degree."""
-        with self._lock, torch.inference_mode():
-            return describe_query(
-                image, self.backbone, self.pooling, fov_deg, self.pano_width_px, fov_source=fov_source
-            )
+        return self.run(
+            describe_query, image, self.backbone, self.pooling, fov_deg, self.pano_width_px,
+            fov_source=fov_source,
+        )

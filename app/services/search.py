@@ -145,8 +145,9 @@ def locate(
             ]
             candidates = [c for c in candidates if c is not None]
             t = lap("load", t)
-            ranked = rank_candidates(
-                query, candidates, model.rank_options, model.backbone, model.pooling,
+            # On the model's torch thread: the rendering stages run the CNN.
+            ranked = model.run(
+                rank_candidates, query, candidates, model.rank_options, model.backbone, model.pooling,
                 model.pano_width_px, whitening=index.whitening,
             )
             t = lap("rank", t)
