@@ -254,31 +254,24 @@ def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: 
         if n_fovs > 1:
             fov_n = -(-n_vec // n_fovs)
             fov_block_n = min(fov_n, block_n)
-            flat_fov = faiss.IndexFlatIP(dim)
-            flat_fov.add(block[:fov_block_n])
             reps_fov = -(-fov_n // fov_block_n)
-            t0 = time.perf_counter()
-            for _ in range(reps_fov):
-                _search_one_by_one(flat_fov, q, k_windows)
-            rows.append({"panoramas": n_panos, "windows": fov_n,
-                         "index": f"Flat (exact), query FOV known: 1 of {n_fovs} FOVs",
-                         "search_ms_per_query": 1e3 * (time.perf_counter() - t0) / n_queries,
-                         "bytes_per_pano": 4 * dim * windows_per_pano,
-                         "note": "" if reps_fov == 1 else f"chunked: {reps_fov} x {fov_block_n} windows"})
-            del flat_fov
-            # The service's default index: exhaustive inner products over float16 vectors.
-            sq = faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_fp16,
-                                            faiss.METRIC_INNER_PRODUCT)
-            sq.add(block[:fov_block_n])
-            t0 = time.perf_counter()
-            for _ in range(reps_fov):
-                _search_one_by_one(sq, q, k_windows)
-            rows.append({"panoramas": n_panos, "windows": fov_n,
-                         "index": f"SQfp16 (exhaustive, float16; the default), query FOV known: 1 of {n_fovs} FOVs",
-                         "search_ms_per_query": 1e3 * (time.perf_counter() - t0) / n_queries,
-                         "bytes_per_pano": 2 * dim * windows_per_pano,
-                         "note": "" if reps_fov == 1 else f"chunked: {reps_fov} x {fov_block_n} windows"})
-            del sq
+            # float32 Flat, and the service's default: exhaustive inner products over float16.
+            for label, exhaustive, bytes_per_dim in (
+                ("Flat (exact)", faiss.IndexFlatIP(dim), 4),
+                ("SQfp16 (exhaustive, float16; the default)",
+                 faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_fp16,
+                                            faiss.METRIC_INNER_PRODUCT), 2),
+            ):
+                exhaustive.add(block[:fov_block_n])
+                t0 = time.perf_counter()
+                for _ in range(reps_fov):
+                    _search_one_by_one(exhaustive, q, k_windows)
+                rows.append({"panoramas": n_panos, "windows": fov_n,
+                             "index": f"{label}, query FOV known: 1 of {n_fovs} FOVs",
+                             "search_ms_per_query": 1e3 * (time.perf_counter() - t0) / n_queries,
+                             "bytes_per_pano": bytes_per_dim * dim * windows_per_pano,
+                             "note": "" if reps_fov == 1 else f"chunked: {reps_fov} x {fov_block_n} windows"})
+                del exhaustive
 
         # IVF-PQ (trained and filled with the first block only when chunked)
         nlist = int(factory.split(",")[0].removeprefix("IVF")) if factory.startswith("IVF") else 0
