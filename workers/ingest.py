@@ -157,8 +157,9 @@ class Worker:
             ).scalar()
             return int(pid) if pid is not None else None
 
-    def renew_lease(self, panorama_id: int) -> bool:
-        """Extend our lease; False when it is no longer ours."""
+    def _update_while_leased(self, panorama_id: int, **values: Any) -> bool:
+        """Apply ``values`` in one transaction only while we still hold the lease; True when
+        it applied (a worker that lost its lease can never overwrite its successor)."""
         with self.engine.begin() as conn:
             result = conn.execute(
                 update(_table)
@@ -167,23 +168,20 @@ class Worker:
                     Panorama.lease_owner == self.worker_id,
                     Panorama.status == PanoramaStatus.PROCESSING.value,
                 )
-                .values(lease_expires_at=self._lease_until())
+                .values(**values)
             )
             return result.rowcount == 1
 
+    def renew_lease(self, panorama_id: int) -> bool:
+        """Extend our lease; False when it is no longer ours."""
+        return self._update_while_leased(panorama_id, lease_expires_at=self._lease_until())
+
     def _finish(self, panorama_id: int, **values: Any) -> bool:
-        """One guarded transaction: apply ``values`` only while we still hold the lease."""
-        with self.engine.begin() as conn:
-            result = conn.execute(
-                update(_table)
-                .where(
-                    Panorama.id == panorama_id,
-                    Panorama.lease_owner == self.worker_id,
-                    Panorama.status == PanoramaStatus.PROCESSING.value,
-                )
-                .values(lease_owner=None, lease_expires_at=None, updated_at=utcnow(), **values)
-            )
-            return result.rowcount == 1
+        """One guarded transaction: apply ``values`` and release the lease, only while we
+        still hold it."""
+        return self._update_while_leased(
+            panorama_id, lease_owner=None, lease_expires_at=None, updated_at=utcnow(), **values
+        )
 
     # --- processing ----------------------------------------------------------------------
     def _extract(self, panorama_id: int, lease_lost: threading.Event) -> tuple[str, str]:
