@@ -73,9 +73,9 @@ class Candidate:
 
 @dataclass(frozen=True)
 class RankOptions:
-    """Which stages run (see the module docstring). The field defaults switch every stage's
-    mechanism on for callers of this module; the SERVICE's defaults are the measured best and
-    come from `Settings` (spatial re-scoring on, rendered heading verification off:
+    """Which stages run (see the module docstring). The field defaults are this module's own
+    (heading verification on, spatial re-scoring off); the SERVICE's defaults are the measured
+    best and come from `Settings` (spatial re-scoring on, rendered heading verification off:
     `app.services.model.rank_options_from_settings`, docs/eval-sanity.md)."""
 
     spatial_rescoring: bool = False
