@@ -44,6 +44,7 @@ def test_sanity_queries_are_labelled_reproducible_and_within_ranges(db, tmp_path
     out1 = make_queries(db, tmp_path / "q1", config, sanity=True, progress=False)
     out2 = make_queries(db, tmp_path / "q2", config, sanity=True, progress=False)
     assert out1.read_text().startswith("# SANITY CHECK (same capture)")
+    assert out2.read_text() == out1.read_text()  # same seed, same ground truth
     ds = load_dataset(tmp_path / "q1")
     assert ds.sanity_check and len(ds.queries) == 6 and len(ds.panoramas) == 2
     assert [p.path.resolve() for p in ds.panoramas] == [db / "p0.png", db / "p1.png"]

@@ -7,7 +7,6 @@ accepted), and a client filename is never used as a path (images are stored by S
 
 from __future__ import annotations
 
-import io
 import time
 import tracemalloc
 from pathlib import Path

@@ -8,7 +8,6 @@ the API would turn into a 500.
 
 from __future__ import annotations
 
-import io
 
 import numpy as np
 import pytest

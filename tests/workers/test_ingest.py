@@ -12,9 +12,8 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-from sqlalchemy import select, update
+from sqlalchemy import update
 
 from app.core.db import make_engine, session_scope
 from app.index.store import PanoramaIndex
