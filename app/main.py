@@ -158,68 +158,6 @@ class BodySizeLimitMiddleware:
         await self.app(scope, limited_receive, send)
 
 
-# --- background index refresh -------------------------------------------------------------
-
-
-class IndexRefresher:
-    """A daemon thread: ``index.sync`` every ``interval_s``; a snapshot once the index has
-    been unchanged for ``snapshot_debounce_s`` after a change, and at stop."""
-
-    def __init__(self, app_state, interval_s: float, snapshot_debounce_s: float = 5.0):
-        self.state = app_state
-        self.interval_s = interval_s
-        self.snapshot_debounce_s = snapshot_debounce_s
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._dirty_since: float | None = None
-        self._lock = threading.Lock()
-
-    def refresh_now(self) -> bool:
-        """One sync pass (also called by tests and after DELETE); True when it changed."""
-        with self._lock:
-            changed = bool(self.state.index.sync(self.state.engine))
-            if changed and self._dirty_since is None:
-                self._dirty_since = time.monotonic()
-            return changed
-
-    def mark_dirty(self) -> None:
-        with self._lock:
-            if self._dirty_since is None:
-                self._dirty_since = time.monotonic()
-
-    def snapshot_if_due(self, force: bool = False) -> None:
-        with self._lock:
-            if self._dirty_since is None:
-                return
-            if not force and time.monotonic() - self._dirty_since < self.snapshot_debounce_s:
-                return
-            self._dirty_since = None
-        try:
-            self.state.index.snapshot()
-        except Exception:
-            logger.exception("writing the index snapshot failed (the index will be rebuilt "
-                             "from the descriptors at next start if needed)")
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            try:
-                self.refresh_now()
-                self.snapshot_if_due()
-            except Exception:
-                logger.exception("index refresh failed; retrying in %.1f s", self.interval_s)
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="panoloc-index-refresh",
-                                        daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=30)
-        self.snapshot_if_due(force=True)
-
-
 # --- the app ---------------------------------------------------------------------------------
 
 
@@ -251,7 +189,8 @@ def _index_size(state):
 
 def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     from app.core.db import make_engine, run_migrations
-    from app.index.store import PanoramaIndex
+    from app.index import PanoramaIndex
+    from app.index.refresher import IndexRefresher
     from app.services.model import VisionModel
     from app.services.views import PanoramaCache
     from app.storage import DescriptorStore, ImageStore
@@ -276,7 +215,7 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     logger.info("index %s: %d panoramas, %d windows (%.2f s)", how, state.index.n_panoramas,
                 len(state.index), time.perf_counter() - started)
     state.metrics.bind_state(_status_counts(state.engine), _index_size(state))
-    state.refresher = IndexRefresher(state, settings.index_refresh_s)
+    state.refresher = IndexRefresher(state.index, state.engine, settings.index_refresh_s)
     state.refresher.start()
     state.worker = None
     state.worker_stop = None

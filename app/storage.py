@@ -2,15 +2,19 @@
 
 - Images: ``<data_dir>/images/<sha256[:2]>/<sha256>.<ext>`` (the same bytes are stored once).
 - Descriptors: ``<data_dir>/descriptors/<panorama_id>.npz``, the source of truth from which the
-  FAISS index is derived; each file records the model fingerprint that made it.
+  FAISS index is derived; each file records the model fingerprint that made it. A
+  `DescriptorCache` keeps the recently read ones in memory for the ranking.
 
-Every write goes to ``<data_dir>/tmp`` first and is moved into place with ``os.replace``, so a
-reader never sees a half-written file, and an ``OSError`` (disk full, read-only directory)
-becomes a `StorageError` that says what failed, leaving nothing behind.
+Every write goes to ``<data_dir>/tmp`` first and is moved into place with ``os.replace``
+(`app.core.files.atomic_write`; an upload the API staged there is adopted by the rename alone,
+`ImageStore.adopt`), so a reader never sees a half-written file, and an ``OSError`` (disk
+full, read-only directory) becomes a `StorageError` that says what failed, leaving nothing
+behind.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import hashlib
 import io
@@ -18,6 +22,7 @@ import json
 import logging
 import os
 import tempfile
+import threading
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -27,6 +32,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 
 from app.core.config import Settings
+from app.core.files import atomic_write, fsync_file
 from app.exceptions import StorageError
 from app.vision.windows import WindowSet
 
@@ -42,29 +48,16 @@ DESCRIPTOR_FORMAT_VERSION = 1
 
 @contextlib.contextmanager
 def _atomic_file(final_path: Path, tmp_dir: Path, what: str) -> Iterator[IO[bytes]]:
-    """Yield a temporary file in ``tmp_dir``; on success fsync it and rename onto
-    ``final_path``. Any ``OSError`` becomes a `StorageError`; the temporary file is removed."""
-    tmp_path: Path | None = None
+    """`atomic_write` through ``tmp_dir``, with any ``OSError`` as a `StorageError` that says
+    what failed (the temporary file is removed)."""
     try:
-        tmp_dir.mkdir(parents=True, exist_ok=True)
-        final_path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(dir=tmp_dir, prefix=".", suffix=".part")
-        tmp_path = Path(tmp_name)
-        with os.fdopen(fd, "wb") as fh:
+        with atomic_write(final_path, tmp_dir) as fh:
             yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_path, final_path)
-        tmp_path = None
     except OSError as exc:
         raise StorageError(
             f"could not write {what} to {final_path}: {exc.strerror or exc} "
             f"(check free disk space and that PANOLOC_DATA_DIR={tmp_dir.parent} is writable)"
         ) from exc
-    finally:
-        if tmp_path is not None:
-            with contextlib.suppress(OSError):
-                tmp_path.unlink()
 
 
 class ImageStore:
@@ -83,8 +76,8 @@ class ImageStore:
     def save_stream(self, source: IO[bytes] | bytes | str | os.PathLike, ext: str) -> tuple[str, str]:
         """Store a file object, bytes or a file path; returns ``(sha256, relative_path)``.
 
-        The bytes are hashed while they are copied; if the same content is already stored the
-        copy is dropped and the existing file is kept.
+        The bytes are hashed while they are copied to ``tmp_dir``, then the copy is
+        `adopt`-ed (dropped if the same content is already stored).
         """
         if isinstance(source, (str, os.PathLike)):
             with open(source, "rb") as fh:
@@ -92,35 +85,53 @@ class ImageStore:
         if isinstance(source, (bytes, bytearray, memoryview)):
             source = io.BytesIO(bytes(source))
         digest = hashlib.sha256()
-        tmp_path: Path | None = None
         try:
             self.tmp_dir.mkdir(parents=True, exist_ok=True)
             fd, tmp_name = tempfile.mkstemp(dir=self.tmp_dir, prefix=".", suffix=".upload")
-            tmp_path = Path(tmp_name)
+        except OSError as exc:
+            raise self._error(exc) from exc
+        try:
             with os.fdopen(fd, "wb") as out:
                 while chunk := source.read(_CHUNK_BYTES):
                     digest.update(chunk)
                     out.write(chunk)
-                out.flush()
-                os.fsync(out.fileno())
-            sha256 = digest.hexdigest()
-            relative = self.relative_path(sha256, ext)
-            final_path = self.data_dir / relative
-            if final_path.exists():
-                return sha256, relative
-            final_path.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(tmp_path, final_path)
-            tmp_path = None
-            return sha256, relative
+        except BaseException as exc:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp_name)
+            if isinstance(exc, OSError):
+                raise self._error(exc) from exc
+            raise
+        sha256 = digest.hexdigest()
+        return sha256, self.adopt(Path(tmp_name), sha256, ext)
+
+    def adopt(self, staged_path: Path, sha256: str, ext: str) -> str:
+        """Rename a complete file from ``tmp_dir`` (the data directory's filesystem) into
+        place, no copy; returns its path relative to ``data_dir``. ``sha256`` is its hash, as
+        the caller computed it while writing it (not read again). The staged file is consumed:
+        renamed, or deleted when the same content is stored already (that file is kept) or
+        when storing fails (`StorageError`)."""
+        relative = self.relative_path(sha256, ext)
+        final_path = self.data_dir / relative
+        adopted = False
+        try:
+            if not final_path.exists():
+                final_path.parent.mkdir(parents=True, exist_ok=True)
+                fsync_file(staged_path)  # on disk before it gets its permanent name
+                os.replace(staged_path, final_path)
+                adopted = True
+            return relative
         except OSError as exc:
-            raise StorageError(
-                f"could not store the image in {self.images_dir}: {exc.strerror or exc} "
-                f"(check free disk space and that PANOLOC_DATA_DIR={self.data_dir} is writable)"
-            ) from exc
+            raise self._error(exc) from exc
         finally:
-            if tmp_path is not None:
+            if not adopted:
                 with contextlib.suppress(OSError):
-                    tmp_path.unlink()
+                    Path(staged_path).unlink()
+
+    def _error(self, exc: OSError) -> StorageError:
+        return StorageError(
+            f"could not store the image in {self.images_dir}: {exc.strerror or exc} "
+            f"(check free disk space and that PANOLOC_DATA_DIR={self.data_dir} is writable)"
+        )
 
     def path(self, relative: str) -> Path:
         """Absolute path of a stored image (``relative`` as saved in ``Panorama.image_path``)."""
@@ -177,17 +188,13 @@ class StoredDescriptors:
 
 
 class DescriptorStore:
-    """``<data_dir>/descriptors/<panorama_id>.npz``: windows, band and the model fingerprint.
+    """``<data_dir>/descriptors/<panorama_id>.npz``: windows (float32), band (float16 on disk,
+    float32 when read) and the model fingerprint."""
 
-    ``half_precision`` stores the window descriptors as float16 too (the band always is);
-    they are read back as float32 either way.
-    """
-
-    def __init__(self, settings: Settings, half_precision: bool = False):
+    def __init__(self, settings: Settings):
         self.data_dir = Path(settings.data_dir)
         self.descriptors_dir = Path(settings.descriptors_dir)
         self.tmp_dir = Path(settings.uploads_tmp_dir)
-        self.half_precision = half_precision
 
     @staticmethod
     def relative_path(panorama_id: int) -> str:
@@ -199,10 +206,9 @@ class DescriptorStore:
     def save(self, panorama_id: int, features: PanoramaFeatures, fingerprint: dict[str, Any]) -> str:
         """Write the descriptors atomically; returns the path relative to ``data_dir``."""
         windows = features.windows
-        desc_dtype = np.float16 if self.half_precision else np.float32
         arrays = {
             "format_version": np.int32(DESCRIPTOR_FORMAT_VERSION),
-            "descriptors": np.asarray(windows.descriptors, dtype=desc_dtype),
+            "descriptors": np.asarray(windows.descriptors, dtype=np.float32),
             "yaw_deg": np.asarray(windows.yaw_deg, dtype=np.float32),
             "fov_deg": np.asarray(windows.fov_deg, dtype=np.float32),
             "width_cells": np.asarray(windows.width_cells, dtype=np.int32),
@@ -253,3 +259,39 @@ class DescriptorStore:
         with contextlib.suppress(FileNotFoundError):
             self.path(panorama_id).unlink()
 
+
+
+class DescriptorCache:
+    """A thread-safe LRU of loaded `StoredDescriptors` in front of a `DescriptorStore`: the
+    ranking reads the same candidates' windows query after query. Whoever knows that a file
+    changed or went away calls `forget` (the index does when it drops a panorama)."""
+
+    def __init__(self, store: DescriptorStore, max_items: int = 512):
+        self.store = store
+        self.max_items = max_items
+        self._lock = threading.Lock()
+        self._items: collections.OrderedDict[int, StoredDescriptors] = collections.OrderedDict()
+
+    def load(self, panorama_id: int) -> StoredDescriptors:
+        """The stored descriptors of a panorama, from memory when cached (`StorageError` as
+        `DescriptorStore.load`)."""
+        pid = int(panorama_id)
+        with self._lock:
+            stored = self._items.get(pid)
+            if stored is not None:
+                self._items.move_to_end(pid)
+                return stored
+        stored = self.store.load(pid)  # outside the lock: file reads do not serialise
+        with self._lock:
+            self._items[pid] = stored
+            while len(self._items) > self.max_items:
+                self._items.popitem(last=False)
+        return stored
+
+    def forget(self, panorama_id: int) -> None:
+        with self._lock:
+            self._items.pop(int(panorama_id), None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()

@@ -1,4 +1,4 @@
-"""Content-addressed images and atomic descriptor files."""
+"""Content-addressed images (copied or adopted), atomic descriptor files, the descriptor cache."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.exceptions import StorageError
-from app.storage import DescriptorStore, ImageStore
+from app.storage import DescriptorCache, DescriptorStore, ImageStore
 from app.vision.panorama import PanoramaFeatures
 from app.vision.windows import WindowSet
 from tests.conftest import make_test_settings
@@ -55,6 +55,36 @@ def test_images_are_content_addressed_and_deduplicated(settings):
     store.delete(rel)  # missing is fine
 
 
+def test_adopt_renames_the_staged_file_into_place(settings):
+    store = ImageStore(settings)
+    data = b"\xff\xd8 staged jpeg bytes" * 1000
+    sha = hashlib.sha256(data).hexdigest()
+    settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
+    staged = settings.uploads_tmp_dir / "upload-1.part"
+    staged.write_bytes(data)
+    inode = staged.stat().st_ino
+    rel = store.adopt(staged, sha, "jpg")
+    assert rel == f"images/{sha[:2]}/{sha}.jpg" and not staged.exists()
+    assert store.path(rel).stat().st_ino == inode  # renamed, not copied
+    # The same content again: the stored file is kept, the staged one dropped.
+    again = settings.uploads_tmp_dir / "upload-2.part"
+    again.write_bytes(data)
+    assert store.adopt(again, sha, "jpg") == rel
+    assert not again.exists() and store.path(rel).stat().st_ino == inode
+
+
+def test_adopt_failure_is_a_storage_error_and_consumes_the_staged_file(settings):
+    store = ImageStore(settings)
+    settings.images_dir.parent.mkdir(parents=True, exist_ok=True)
+    settings.images_dir.write_bytes(b"a file where the images directory should be")
+    settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
+    staged = settings.uploads_tmp_dir / "upload.part"
+    staged.write_bytes(b"bytes")
+    with pytest.raises(StorageError, match="could not store the image.*PANOLOC_DATA_DIR"):
+        store.adopt(staged, hashlib.sha256(b"bytes").hexdigest(), "png")
+    assert not staged.exists()
+
+
 def test_image_paths_cannot_escape_the_data_dir(settings):
     with pytest.raises(StorageError):
         ImageStore(settings).path("../../etc/passwd")
@@ -79,15 +109,6 @@ def test_descriptors_round_trip(settings):
     store.delete(7)
     with pytest.raises(StorageError, match="missing"):
         store.load(7)
-
-
-def test_half_precision_descriptors(settings):
-    store = DescriptorStore(settings, half_precision=True)
-    features = fake_features()
-    store.save(1, features, {})
-    loaded = store.load(1)
-    assert loaded.windows.descriptors.dtype == np.float32
-    np.testing.assert_allclose(loaded.windows.descriptors, features.windows.descriptors, atol=1e-3)
 
 
 def test_corrupt_descriptor_file_is_a_storage_error(settings):
@@ -121,3 +142,23 @@ def test_disk_full_is_a_storage_error(settings, monkeypatch):
         store.save(2, fake_features(), {})
     assert not store.exists(2)
     assert os.listdir(settings.uploads_tmp_dir) == []
+
+
+def test_descriptor_cache_serves_from_memory_until_forgotten(settings):
+    store = DescriptorStore(settings)
+    store.save(1, fake_features(seed=1), {})
+    store.save(2, fake_features(seed=2), {})
+    cache = DescriptorCache(store, max_items=1)
+    first = cache.load(1)
+    assert cache.load(1) is first  # cached
+    store.save(1, fake_features(seed=3), {})
+    assert cache.load(1) is first  # the cache does not look at the file again...
+    cache.forget(1)
+    reread = cache.load(1)  # ...until told it changed
+    np.testing.assert_array_equal(reread.windows.descriptors, fake_features(seed=3).windows.descriptors)
+    cache.load(2)  # max_items=1: panorama 1 is evicted
+    assert cache.load(1) is not reread
+    cache.clear()
+    store.delete(2)
+    with pytest.raises(StorageError, match="missing"):
+        cache.load(2)

@@ -4,7 +4,8 @@ The upload is copied in chunks to ``<data_dir>/tmp`` while its SHA-256 is comput
 size checked against ``max_upload_bytes``; it is never held in memory whole. The header is
 then probed (format, size, 2:1 aspect) and the pixels test-decoded cheaply (JPEG at 1/8
 scale) so a truncated or corrupt file is refused now with a 4xx instead of failing later
-in the worker. A known SHA-256 returns the existing panorama instead of a duplicate.
+in the worker. A known SHA-256 returns the existing panorama instead of a duplicate; a new
+one is renamed into the image store (written once, `ImageStore.adopt`).
 
 Deleting a panorama that a worker is processing right now is allowed: the worker's final
 ``UPDATE ... WHERE id = ? AND lease_owner = ?`` then matches no row and its result is
@@ -186,10 +187,8 @@ def accept_panorama(
             )
         check_equirectangular_size(info.width, info.height, settings.aspect_tolerance)
         check_decodable(staged.path, info.format)
-        sha256, rel_path = image_store.save_stream(staged.path, EXTENSION_BY_FORMAT[info.format])
-        if sha256 != staged.sha256:  # the file changed under us: never store a wrong address
-            image_store.delete(rel_path)
-            raise StorageError(f"the staged upload {staged.path} changed while being stored")
+        # Hashed while it was staged: renamed into place, not copied and hashed again.
+        rel_path = image_store.adopt(staged.path, staged.sha256, EXTENSION_BY_FORMAT[info.format])
         panorama = Panorama(
             sha256=staged.sha256,
             status=PanoramaStatus.QUEUED.value,

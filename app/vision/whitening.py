@@ -9,12 +9,12 @@ scores stay comparable; it is saved beside the index as an ``.npz``.
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from app.core.files import atomic_write  # stdlib only: keeps the vision core pure
 from app.exceptions import StorageError
 from app.vision.pooling import l2_normalize
 
@@ -131,21 +131,13 @@ class PCAWhitening:
         )
 
     def save(self, path: str | Path) -> Path:
-        """Write an ``.npz`` atomically (a temporary file in the same folder, then rename)."""
+        """Write an ``.npz`` atomically (`app.core.files.atomic_write`: a temporary file in
+        the same folder, then rename); ``StorageError`` when it cannot be written."""
         path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(tmp, "wb") as f:
+            with atomic_write(path) as f:
                 np.savez(f, **self.to_arrays())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
         except OSError as exc:
-            try:
-                tmp.unlink(missing_ok=True)
-            except OSError:
-                pass  # the folder itself is unusable; nothing was left behind
             raise StorageError(f"cannot write whitening file {str(path)!r}: {exc}") from exc
         return path
 

@@ -57,7 +57,7 @@ def _upload_one(settings, seed: int = 1) -> int:
 
 def _fresh_index(settings):
     from app.core.db import get_engine
-    from app.index.store import PanoramaIndex
+    from app.index import PanoramaIndex
     from app.services.model import VisionModel
 
     index = PanoramaIndex(settings, VisionModel.from_settings(settings).fingerprint_hash)
@@ -157,7 +157,7 @@ _SNAPSHOT_LOOP = textwrap.dedent("""
     import sys
     from app.core.config import Settings
     from app.core.db import get_engine
-    from app.index.store import PanoramaIndex
+    from app.index import PanoramaIndex
     from app.services.model import VisionModel
 
     settings = Settings()
@@ -231,7 +231,7 @@ def test_damaged_snapshot_is_rebuilt_on_start(make_settings, data_dir, damage: s
         index.remove(ids[3])
         import faiss
 
-        index_file.write_bytes(faiss.serialize_index(index._indices[90.0]).tobytes())
+        index_file.write_bytes(faiss.serialize_index(index.windows_index.sub_indices[90.0]).tobytes())
     elif damage == "garbage manifest":
         manifest.write_bytes(b'{"version": 1, "panorama_ids": [1, 2')
     elif damage == "manifest missing":

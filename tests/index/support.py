@@ -1,0 +1,69 @@
+"""Helpers of the index tests: ready panoramas with random window descriptors, brute-force
+search to compare the index with."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.core.db import session_scope
+from app.models import Panorama, PanoramaStatus
+from app.storage import DescriptorStore
+from tests.test_storage import fake_features
+
+FP = "fp-test"
+DIM = 16
+N_WINDOWS = 12
+FOVS = (60.0, 90.0, 120.0)
+
+
+def fov_features(seed: int, fovs=FOVS, n_windows: int = N_WINDOWS):
+    """Random windows split evenly over ``fovs`` (in blocks, as `compute_windows` orders them)."""
+    feats = fake_features(n_windows=n_windows, dim=DIM, seed=seed)
+    feats.windows.fov_deg[:] = np.repeat(np.asarray(fovs, dtype=float), n_windows // len(fovs))
+    return feats
+
+
+def make_ready(settings, engine, seed: int, fingerprint_hash: str = FP, n_windows: int = N_WINDOWS,
+               fovs=(90.0,)) -> int:
+    """A ready panorama row with a descriptor file of random windows of ``fovs``."""
+    with session_scope(engine) as session:
+        row = Panorama(
+            sha256=f"{seed:064x}", status=PanoramaStatus.READY.value, lat=0.0, lon=0.0,
+            image_path="images/x.png", image_format="png", width_px=256, height_px=128,
+            model_fingerprint=fingerprint_hash,
+        )
+        session.add(row)
+        session.flush()
+        pid = row.id
+    rel = DescriptorStore(settings).save(
+        pid, fov_features(seed, fovs, n_windows), {"fp": fingerprint_hash}
+    )
+    with session_scope(engine) as session:
+        session.get(Panorama, pid).descriptor_path = rel
+    return pid
+
+
+def brute_force(settings, ids, q, top_n, fov_deg=None):
+    """Best window per panorama over all its windows, or only those of FOV ``fov_deg``."""
+    store = DescriptorStore(settings)
+    best = {}
+    for pid in ids:
+        windows = store.load(pid).windows
+        x = windows.descriptors if fov_deg is None else windows.descriptors[windows.fov_deg == fov_deg]
+        best[pid] = float((x @ q).max())
+    return sorted(best.items(), key=lambda kv: -kv[1])[:top_n]
+
+
+def queries(n: int = 5) -> np.ndarray:
+    q = np.random.default_rng(99).normal(size=(n, DIM)).astype(np.float32)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+#: The default index (SQfp16) stores vectors at float16: its exact inner products differ from
+#: float32 brute force by < 1e-4 on unit vectors (the ranking is the same).
+SCORE_ATOL = 2e-4
+
+
+def assert_same(a, b):
+    assert [p for p, _ in a] == [p for p, _ in b]
+    np.testing.assert_allclose([s for _, s in a], [s for _, s in b], rtol=0, atol=SCORE_ATOL)
