@@ -9,13 +9,11 @@ harness (`app.eval.cli`).
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import json
 import logging
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +52,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_reindex(args: argparse.Namespace) -> int:
     from app.core.config import get_settings
-    from workers.ingest import reindex
+    from app.index.maintenance import reindex
+    from app.jobs import default_worker_id
+    from workers.ingest import Worker
 
     settings = get_settings()
     _configure_logging(settings.log_level)
-    result = reindex(settings, re_extract=args.re_extract)
+    # Re-extraction runs here, in a worker of this process.
+    worker = Worker(settings, worker_id=f"reindex:{default_worker_id()}")
+    result = reindex(settings, worker.model.fingerprint_hash, engine=worker.engine,
+                     re_extract=args.re_extract, process_queue=worker.run_until_empty)
     print(json.dumps(result, default=str) if result is not None else "reindexed")
     return 0
 
@@ -66,43 +69,34 @@ def cmd_reindex(args: argparse.Namespace) -> int:
 # --- ingest ------------------------------------------------------------------------------
 
 
-def _first(row: dict[str, str], names: tuple[str, ...]) -> str | None:
-    for name in names:
-        value = (row.get(name) or "").strip()
-        if value:
-            return value
-    return None
-
-
 def read_manifest(path: Path) -> list[dict[str, Any]]:
     """Rows of a manifest CSV: ``file`` (or path/image/filename), ``lat``, ``lon`` and
-    optionally ``heading_deg``, ``captured_at``, ``external_id`` (or ``place_id``)."""
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.DictReader(f)
-        columns = set(reader.fieldnames or ())
-        missing = [c for c in ("lat", "lon") if c not in columns]
-        if missing or not columns & set(FILE_COLUMNS):
-            raise SystemExit(
-                f"error: manifest {path} needs the columns file, lat, lon "
-                f"(has: {', '.join(sorted(columns)) or 'none'})"
-            )
-        rows = []
-        for line_no, row in enumerate(reader, start=2):
-            file = _first(row, FILE_COLUMNS)
-            if not file:
-                continue
-            rows.append({
-                "line": line_no,
-                "file": file,
-                "fields": {
-                    "lat": (row.get("lat") or "").strip(),
-                    "lon": (row.get("lon") or "").strip(),
-                    "heading_deg": (row.get("heading_deg") or "").strip(),
-                    "captured_at": (row.get("captured_at") or "").strip(),
-                    "external_id": _first(row, EXTERNAL_ID_COLUMNS) or "",
-                },
-            })
-        return rows
+    optionally ``heading_deg``, ``captured_at``, ``external_id`` (or ``place_id``). A row
+    without a file is skipped; the values are checked by the service."""
+    from app.core.manifest import first_value, read_manifest_csv
+    from app.exceptions import InvalidInputError
+
+    try:
+        table = read_manifest_csv(path, (FILE_COLUMNS, "lat", "lon"))
+    except InvalidInputError as exc:
+        raise SystemExit(f"error: manifest {exc.message}") from None
+    rows = []
+    for line_no, row in table.rows:
+        file = first_value(row, FILE_COLUMNS)
+        if not file:
+            continue
+        rows.append({
+            "line": line_no,
+            "file": file,
+            "fields": {
+                "lat": row.get("lat", ""),
+                "lon": row.get("lon", ""),
+                "heading_deg": row.get("heading_deg", ""),
+                "captured_at": row.get("captured_at", ""),
+                "external_id": first_value(row, EXTERNAL_ID_COLUMNS) or "",
+            },
+        })
+    return rows
 
 
 def default_state_path(directory: Path) -> Path:
@@ -124,9 +118,9 @@ def _load_state(path: Path) -> dict[str, Any]:
 
 
 def _save_state(path: Path, state: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(state, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    from app.core.files import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(state, indent=1, sort_keys=True).encode())
 
 
 def _file_key(path: Path) -> str:
@@ -134,16 +128,12 @@ def _file_key(path: Path) -> str:
     return f"{stat.st_size}:{int(stat.st_mtime)}"
 
 
-def _detail(response) -> str:
-    try:
-        return str(response.json().get("detail", response.text))
-    except ValueError:
-        return response.text[:500]
-
-
 def cmd_ingest(args: argparse.Namespace) -> int:
     import httpx
     from tqdm import tqdm
+
+    from app.client import connect, error_detail, upload_panorama
+    from app.exceptions import ServiceUnavailableError
 
     directory: Path = args.directory
     if not directory.is_dir():
@@ -153,10 +143,9 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     rows = read_manifest(manifest)
     state_path = args.state or default_state_path(directory)
     state = _load_state(state_path)
-    headers = {"X-API-Key": args.api_key} if args.api_key else {}
     failures: list[tuple[str, str]] = []
     counts = {"uploaded": 0, "existing": 0, "skipped": 0}
-    with httpx.Client(base_url=args.api, headers=headers, timeout=args.timeout) as client:
+    with connect(args.api, args.api_key, args.timeout) as client:
         for row in tqdm(rows, desc="ingest", unit="pano", disable=args.no_progress):
             file_path = directory / row["file"]
             name = row["file"]
@@ -168,12 +157,8 @@ def cmd_ingest(args: argparse.Namespace) -> int:
             if done and done.get("key") == key and not args.force:
                 counts["skipped"] += 1
                 continue
-            data = {k: v for k, v in row["fields"].items() if v != ""}
             try:
-                with open(file_path, "rb") as fh:
-                    response = client.post(
-                        "/panoramas", data=data, files={"image": (file_path.name, fh)}
-                    )
+                response = upload_panorama(client, file_path, row["fields"])
             except httpx.HTTPError as exc:
                 failures.append((name, f"request failed: {exc}"))
                 continue
@@ -183,9 +168,12 @@ def cmd_ingest(args: argparse.Namespace) -> int:
                 state[name] = {"key": key, "id": body["id"], "status_url": body["status_url"]}
                 _save_state(state_path, state)
             else:
-                failures.append((name, f"HTTP {response.status_code}: {_detail(response)}"))
+                failures.append((name, f"HTTP {response.status_code}: {error_detail(response)}"))
         if args.wait:
-            failures += _wait_ready(client, state, [r["file"] for r in rows], args)
+            try:
+                failures += _wait_ready(client, state, [r["file"] for r in rows], args)
+            except ServiceUnavailableError as exc:
+                failures.append(("(--wait)", exc.message))
     print(
         f"ingest: {counts['uploaded']} uploaded, {counts['existing']} already in the "
         f"database, {counts['skipped']} skipped (done in an earlier run; state {state_path}), "
@@ -199,27 +187,20 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
 def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
     """Poll the uploaded panoramas until every one is ready or failed (or --wait-timeout)."""
-    pending = {n: state[n]["id"] for n in names if n in state}
+    from app.client import wait_until_settled
+
+    waiting = {n: state[n]["id"] for n in names if n in state}
+    outcomes = wait_until_settled(client, waiting.values(), args.wait_timeout, poll_s=1.0)
     failures: list[tuple[str, str]] = []
-    deadline = time.monotonic() + args.wait_timeout
-    while pending and time.monotonic() < deadline:
-        for name, pano_id in list(pending.items()):
-            response = client.get(f"/panoramas/{pano_id}")
-            if response.status_code == 404:
-                failures.append((name, f"panorama {pano_id} was deleted"))
-                state.pop(name, None)
-                pending.pop(name)
-                continue
-            body = response.json()
-            if body.get("status") == "ready":
-                pending.pop(name)
-            elif body.get("status") == "failed":
-                failures.append((name, f"processing failed: {body.get('error')}"))
-                pending.pop(name)
-        if pending:
-            time.sleep(1.0)
-    for name, pano_id in pending.items():
-        failures.append((name, f"panorama {pano_id} not ready after {args.wait_timeout:.0f} s"))
+    for name, pano_id in waiting.items():
+        outcome = outcomes[pano_id]
+        if outcome.status == "deleted":
+            failures.append((name, f"panorama {pano_id} was deleted"))
+            state.pop(name, None)
+        elif outcome.status == "failed":
+            failures.append((name, f"processing failed: {outcome.error}"))
+        elif outcome.status == "pending":
+            failures.append((name, f"panorama {pano_id} not ready after {args.wait_timeout:.0f} s"))
     return failures
 
 
@@ -228,6 +209,8 @@ def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
 
 def cmd_query(args: argparse.Namespace) -> int:
     import httpx
+
+    from app.client import error_detail
 
     data: dict[str, str] = {"top_n": str(args.top_n)}
     if args.fov is not None:
@@ -245,7 +228,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if response.status_code != 200:
-        print(f"error: HTTP {response.status_code}: {_detail(response)}", file=sys.stderr)
+        print(f"error: HTTP {response.status_code}: {error_detail(response)}", file=sys.stderr)
         return 1
     print(json.dumps(response.json(), indent=2))
     return 0

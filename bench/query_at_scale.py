@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.core.config import Settings
     from app.vision.imageio import encode_jpeg
     from app.vision.projection import render_perspective
-    from tests.reliability.support import seed_synthetic_panoramas
+    from tests.support import seed_synthetic_panoramas
 
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="panoloc-scale-"))
     settings = Settings(_env_file=None, data_dir=data_dir)

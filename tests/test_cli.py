@@ -11,12 +11,8 @@ import pytest
 
 from app.cli import build_parser, default_state_path, main
 from app.vision.projection import render_perspective
-from tests.api.conftest import (  # noqa: F401  (fixtures)
-    _fresh_engines,
-    encode,
-    live_server,
-    synthetic_panorama,
-)
+from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
+from tests.support.images import encode, synthetic_panorama
 
 PANO_H = 256
 
@@ -120,7 +116,7 @@ def test_worker_and_reindex_commands(settings_env, tmp_path, capsys):
 
     from app.core.config import get_settings
     from app.main import create_app
-    from tests.api.conftest import upload
+    from tests.support import upload
 
     with TestClient(create_app(get_settings())) as client:
         for i in range(2):

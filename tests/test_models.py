@@ -12,7 +12,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.core.db import get_engine, make_engine, ping, run_migrations, session_scope
 from app.models import Base, Panorama, PanoramaStatus
-from tests.conftest import make_test_settings
+from tests.support import make_test_settings
 
 
 def _row(sha: str = "a" * 64, **kw) -> Panorama:

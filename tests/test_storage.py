@@ -13,7 +13,7 @@ from app.exceptions import StorageError
 from app.storage import DescriptorStore, ImageStore
 from app.vision.panorama import PanoramaFeatures
 from app.vision.windows import WindowSet
-from tests.conftest import make_test_settings
+from tests.support import make_test_settings
 
 
 def fake_features(n_windows: int = 12, dim: int = 16, seed: int = 0) -> PanoramaFeatures:

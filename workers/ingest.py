@@ -1,17 +1,13 @@
 """The ingestion worker: claim a queued panorama, extract its descriptors, mark it ready.
 
-Run it as ``python -m workers.ingest`` or ``panoloc-worker``; several may run at once, on one
-SQLite file or one PostgreSQL database.
+Run it as ``python -m workers.ingest``, ``panoloc worker`` or ``panoloc-worker``; several may
+run at once, on one SQLite file or one PostgreSQL database. The queue's SQL (atomic claims,
+leases, guarded state changes) is `app.jobs`; this module is its consumer:
 
-- Claiming is atomic: PostgreSQL ``SELECT ... FOR UPDATE SKIP LOCKED`` then ``UPDATE``; SQLite
-  one guarded ``UPDATE ... RETURNING`` (SQLite lets one writer at a time in, so the guard is
-  re-checked by whoever wins). A claim takes a lease (``lease_owner``, ``lease_expires_at``)
-  that a background thread renews while the job runs.
-- A job whose worker died (its lease expired) is claimed again by another worker.
-- Every state change after the claim is guarded by ``lease_owner = me``: a worker that lost
-  its lease cannot overwrite the result of the one that took over, so each panorama ends
-  ``ready`` once. The descriptor file is keyed by panorama id and replaced atomically, so a
-  second extraction of the same panorama leaves exactly one file.
+- While a job runs a background thread renews its lease; a worker that lost the lease drops its
+  result (its successor's stands), so each panorama ends ``ready`` once. The descriptor file is
+  keyed by panorama id and replaced atomically, so a second extraction of the same panorama
+  leaves exactly one file.
 - Failures are retried (back to ``queued``) until ``Settings.worker_max_attempts`` claims, then
   recorded as ``failed`` with the reason; a bad image or an unwritable data directory fails at
   once, since retrying cannot help.
@@ -20,17 +16,13 @@ SQLite file or one PostgreSQL database.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import logging
-import os
 import signal
-import socket
 import threading
 import time
-import uuid
-from typing import Any
+from collections.abc import Callable
 
-from sqlalchemy import Engine, and_, or_, select, update
+from sqlalchemy import Engine
 
 from app.core.config import Settings, get_settings
 from app.core.db import get_engine, run_migrations, session_scope
@@ -41,30 +33,14 @@ from app.exceptions import (
     StorageError,
     UnsupportedMediaError,
 )
-from app.models import Panorama, PanoramaStatus, utcnow
+from app.jobs import JobQueue, default_worker_id
+from app.models import Panorama, PanoramaStatus
 from app.storage import DescriptorStore, ImageStore
 
 logger = logging.getLogger(__name__)
 
-#: Test-only hook: seconds to sleep inside processing (after the claim, before extraction), so
-#: a test can SIGKILL a worker mid-job. Never set it in production.
-SLOW_PROCESSING_ENV = "PANOLOC_TEST_SLOW_PROCESSING_S"
-
 #: Errors that another attempt cannot fix.
 PERMANENT_ERRORS = (UnsupportedMediaError, PayloadTooLargeError, InvalidInputError, StorageError)
-
-_table = Panorama.__table__
-
-
-def _claimable(now: dt.datetime):
-    return or_(
-        Panorama.status == PanoramaStatus.QUEUED.value,
-        and_(Panorama.status == PanoramaStatus.PROCESSING.value, Panorama.lease_expires_at < now),
-    )
-
-
-def default_worker_id() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
 
 class LeaseLost(Exception):
@@ -79,6 +55,8 @@ class Worker:
         self.settings = settings
         self.worker_id = worker_id or default_worker_id()
         self.engine = engine or get_engine(settings)
+        self.jobs = JobQueue(self.engine, self.worker_id, settings.worker_lease_s,
+                             settings.worker_max_attempts)
         self.images = ImageStore(settings)
         self.descriptors = DescriptorStore(settings)
         self._model = model
@@ -94,94 +72,13 @@ class Worker:
                 self._model = VisionModel.from_settings(self.settings)
             return self._model
 
-    # --- claiming ------------------------------------------------------------------------
-    def _lease_until(self) -> dt.datetime:
-        return utcnow() + dt.timedelta(seconds=self.settings.worker_lease_s)
-
-    def _fail_exhausted_stale(self, now: dt.datetime) -> None:
-        """Jobs whose worker died on every allowed attempt (e.g. an image that crashes the
-        process) are failed instead of being claimed forever."""
-        with self.engine.begin() as conn:
-            result = conn.execute(
-                update(_table)
-                .where(
-                    Panorama.status == PanoramaStatus.PROCESSING.value,
-                    Panorama.lease_expires_at < now,
-                    Panorama.attempts >= self.settings.worker_max_attempts,
-                )
-                .values(
-                    status=PanoramaStatus.FAILED.value,
-                    error=f"the worker processing it stopped {self.settings.worker_max_attempts} "
-                    "times without finishing (crashed or was killed)",
-                    lease_owner=None,
-                    lease_expires_at=None,
-                    updated_at=now,
-                )
-            )
-            if result.rowcount:
-                logger.warning("%d panorama(s) failed after their workers died repeatedly", result.rowcount)
-
     def claim(self) -> int | None:
-        """Atomically take one claimable panorama (queued, or processing with an expired
-        lease); returns its id or None."""
-        now = utcnow()
-        self._fail_exhausted_stale(now)
-        values = dict(
-            status=PanoramaStatus.PROCESSING.value,
-            lease_owner=self.worker_id,
-            lease_expires_at=self._lease_until(),
-            attempts=Panorama.attempts + 1,
-            updated_at=now,
-        )
-        with self.engine.begin() as conn:
-            if conn.dialect.name == "postgresql":
-                pid = conn.execute(
-                    select(Panorama.id)
-                    .where(_claimable(now))
-                    .order_by(Panorama.id)
-                    .limit(1)
-                    .with_for_update(skip_locked=True)
-                ).scalar()
-                if pid is None:
-                    return None
-                conn.execute(update(_table).where(Panorama.id == pid).values(**values))
-                return int(pid)
-            candidate = (
-                select(Panorama.id).where(_claimable(now)).order_by(Panorama.id).limit(1)
-            ).scalar_subquery()
-            pid = conn.execute(
-                update(_table)
-                .where(Panorama.id == candidate, _claimable(now))
-                .values(**values)
-                .returning(Panorama.id)
-            ).scalar()
-            return int(pid) if pid is not None else None
-
-    def _update_while_leased(self, panorama_id: int, **values: Any) -> bool:
-        """Apply ``values`` in one transaction only while we still hold the lease; True when
-        it applied (a worker that lost its lease can never overwrite its successor)."""
-        with self.engine.begin() as conn:
-            result = conn.execute(
-                update(_table)
-                .where(
-                    Panorama.id == panorama_id,
-                    Panorama.lease_owner == self.worker_id,
-                    Panorama.status == PanoramaStatus.PROCESSING.value,
-                )
-                .values(**values)
-            )
-            return result.rowcount == 1
+        """Take one claimable panorama (see `JobQueue.claim`); its id or None."""
+        return self.jobs.claim()
 
     def renew_lease(self, panorama_id: int) -> bool:
         """Extend our lease; False when it is no longer ours."""
-        return self._update_while_leased(panorama_id, lease_expires_at=self._lease_until())
-
-    def _finish(self, panorama_id: int, **values: Any) -> bool:
-        """One guarded transaction: apply ``values`` and release the lease, only while we
-        still hold it."""
-        return self._update_while_leased(
-            panorama_id, lease_owner=None, lease_expires_at=None, updated_at=utcnow(), **values
-        )
+        return self.jobs.renew(panorama_id)
 
     # --- processing ----------------------------------------------------------------------
     def _extract(self, panorama_id: int, lease_lost: threading.Event) -> tuple[str, str]:
@@ -193,9 +90,6 @@ class Worker:
             if row is None:
                 raise LeaseLost(f"panorama {panorama_id} was deleted")
             image_path = row.image_path
-        slow_s = float(os.environ.get(SLOW_PROCESSING_ENV, "0") or 0)
-        if slow_s > 0:
-            time.sleep(slow_s)
         try:
             data = self.images.read_bytes(image_path)
         except FileNotFoundError as exc:
@@ -238,7 +132,7 @@ class Worker:
         finally:
             done.set()
             renewer.join()
-        if self._finish(
+        if self.jobs.finish(
             panorama_id,
             status=PanoramaStatus.READY.value,
             error=None,
@@ -253,9 +147,7 @@ class Worker:
         return "lost"
 
     def _record_failure(self, panorama_id: int, exc: Exception) -> str:
-        with session_scope(self.engine) as session:
-            row = session.get(Panorama, panorama_id)
-            attempts = row.attempts if row is not None else 0
+        attempts = self.jobs.attempts(panorama_id)
         message = exc.message if isinstance(exc, PanolocError) else f"{type(exc).__name__}: {exc}"
         permanent = isinstance(exc, PERMANENT_ERRORS)
         if permanent or attempts >= self.settings.worker_max_attempts:
@@ -269,7 +161,7 @@ class Worker:
         else:
             logger.error("panorama %d attempt %d failed: %s", panorama_id, attempts, message,
                          exc_info=exc)
-        if not self._finish(panorama_id, status=status, error=message[:4000]):
+        if not self.jobs.finish(panorama_id, status=status, error=message[:4000]):
             logger.warning("panorama %d: lease lost before recording the failure", panorama_id)
             return "lost"
         return status
@@ -306,46 +198,9 @@ class Worker:
         logger.info("worker %s stopped", self.worker_id)
 
 
-def reindex(settings: Settings, re_extract: bool = False, engine: Engine | None = None) -> dict[str, Any]:
-    """``panoloc reindex``: rebuild the FAISS snapshot from the stored descriptors.
-
-    With ``re_extract`` first re-queue (and process here) every ready panorama whose
-    descriptors were made by another model, or whose descriptor file is missing; until they
-    are done they are not searchable.
-    """
-    from app.index.store import PanoramaIndex
-
-    engine = engine or get_engine(settings)
-    run_migrations(settings, engine)
-    worker = Worker(settings, worker_id=f"reindex:{default_worker_id()}", engine=engine)
-    fingerprint_hash = worker.model.fingerprint_hash
-    requeued = processed = 0
-    if re_extract:
-        with session_scope(engine) as session:
-            rows = session.scalars(
-                select(Panorama).where(Panorama.status == PanoramaStatus.READY.value)
-            ).all()
-            for row in rows:
-                if row.model_fingerprint != fingerprint_hash or not worker.descriptors.exists(row.id):
-                    row.status = PanoramaStatus.QUEUED.value
-                    row.attempts = 0
-                    row.error = None
-                    requeued += 1
-        processed = worker.run_until_empty()
-    index = PanoramaIndex(settings, fingerprint_hash)
-    index.rebuild(engine)
-    index.snapshot()
-    summary = {
-        "requeued": requeued,
-        "processed": processed,
-        "panoramas": index.n_panoramas,
-        "vectors": len(index),
-    }
-    logger.info("reindex done: %s", summary)
-    return summary
-
-
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, make_worker: Callable[..., Worker] = Worker) -> int:
+    """``panoloc-worker``; ``make_worker(settings, worker_id=...)`` builds the worker (a test
+    passes a subclass that sleeps mid-job, so that it can kill the process there)."""
     parser = argparse.ArgumentParser(prog="panoloc-worker", description=__doc__.split("\n")[0])
     parser.add_argument("--once", action="store_true", help="process at most one panorama and exit")
     parser.add_argument("--poll-s", type=float, default=None, help="idle poll interval (seconds)")
@@ -361,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     logging.getLogger("alembic").setLevel(logging.WARNING)
     run_migrations(settings)
-    worker = Worker(settings, worker_id=args.worker_id)
+    worker = make_worker(settings, worker_id=args.worker_id)
     if args.once:
         worker.run_once()
         return 0

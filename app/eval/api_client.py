@@ -13,6 +13,7 @@ import time
 import httpx
 from tqdm import tqdm
 
+from app.client import connect, error_detail, upload_panorama, wait_until_settled
 from app.eval.dataset import Dataset
 from app.eval.report import QueryOutcome
 from app.exceptions import ServiceUnavailableError
@@ -24,45 +25,35 @@ READY_TIMEOUT_S = 3600.0
 
 def _check(resp: httpx.Response, what: str) -> dict:
     if resp.status_code >= 400:
-        try:
-            detail = resp.json().get("detail")
-        except ValueError:
-            detail = resp.text[:200]
-        raise ServiceUnavailableError(f"{what} failed with HTTP {resp.status_code}: {detail}")
+        raise ServiceUnavailableError(
+            f"{what} failed with HTTP {resp.status_code}: {error_detail(resp)}"
+        )
     return resp.json()
 
 
 def evaluate_via_api(api_url: str, ds: Dataset, api_key: str | None, max_n: int,
                      progress: bool = True) -> tuple[list[QueryOutcome], float, str]:
     """-> (outcomes per query, seconds per panorama from upload to ready, row name)."""
-    headers = {"X-API-Key": api_key} if api_key else {}
-    with httpx.Client(base_url=api_url.rstrip("/"), headers=headers, timeout=120) as client:
+    with connect(api_url, api_key, timeout_s=120) as client:
         t0 = time.perf_counter()
         id_to_index: dict[str, int] = {}
         for i, p in enumerate(tqdm(ds.panoramas, desc="uploading", unit="pano", disable=not progress)):
-            data = {"lat": p.lat, "lon": p.lon}
-            if p.heading_deg is not None:
-                data["heading_deg"] = p.heading_deg
-            if p.captured_at:
-                data["captured_at"] = p.captured_at
-            with p.path.open("rb") as fh:
-                body = _check(client.post("/panoramas", files={"image": (p.path.name, fh)}, data=data),
-                              f"uploading {p.path.name}")
+            fields = {"lat": p.lat, "lon": p.lon, "heading_deg": p.heading_deg,
+                      "captured_at": p.captured_at}
+            body = _check(upload_panorama(client, p.path, fields), f"uploading {p.path.name}")
             id_to_index[str(body["id"])] = i
-        pending = set(id_to_index)
-        while pending:
-            for pid in list(pending):
-                status = _check(client.get(f"/panoramas/{pid}"), "panorama status")
-                if status["status"] == "ready":
-                    pending.discard(pid)
-                elif status["status"] == "failed":
-                    logger.warning("panorama %s failed: %s", pid, status.get("error"))
-                    pending.discard(pid)
-            if time.perf_counter() - t0 > READY_TIMEOUT_S:
-                raise ServiceUnavailableError(f"{len(pending)} panoramas not ready after "
-                                              f"{READY_TIMEOUT_S:.0f} s")
-            if pending:
-                time.sleep(0.5)
+        # The upload time counts against the same limit.
+        timeout_s = READY_TIMEOUT_S - (time.perf_counter() - t0)
+        outcomes = wait_until_settled(client, id_to_index, timeout_s, poll_s=0.5)
+        for pid, outcome in outcomes.items():
+            if outcome.status == "failed":
+                logger.warning("panorama %s failed: %s", pid, outcome.error)
+            elif outcome.status == "deleted":
+                raise ServiceUnavailableError(f"panorama {pid} was deleted while waiting for it")
+        pending = [pid for pid, outcome in outcomes.items() if outcome.status == "pending"]
+        if pending:
+            raise ServiceUnavailableError(f"{len(pending)} panoramas not ready after "
+                                          f"{READY_TIMEOUT_S:.0f} s")
         extract_s = (time.perf_counter() - t0) / len(ds.panoramas)
         time.sleep(2.0)  # the API refreshes its index from the DB within ~1 s
 

@@ -45,14 +45,13 @@ GPS (and heading/FOV where known), then ``panoloc eval run FOLDER``.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from app.core.manifest import line_error, read_manifest_csv
 from app.exceptions import InvalidInputError
 
 #: The comment line (and report label) of a same-capture query set.
@@ -111,57 +110,31 @@ class Dataset:
 # --- CSV reading ---------------------------------------------------------------------------
 
 
-def _read_rows(csv_path: Path) -> tuple[list[dict[str, str]], list[str]]:
-    """Rows (dicts) and the leading ``#`` comment lines of a CSV; InvalidInputError on
-    a missing file or missing required columns."""
-    if not csv_path.is_file():
-        raise InvalidInputError(f"{csv_path} does not exist (expected a CSV file)", field="file")
-    text = csv_path.read_text(encoding="utf-8-sig")
-    comments = [ln.strip() for ln in text.splitlines() if ln.lstrip().startswith("#")]
-    body = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("#"))
-    reader = csv.DictReader(io.StringIO(body))
-    columns = [c.strip() for c in (reader.fieldnames or [])]
-    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-    if missing:
-        raise InvalidInputError(
-            f"{csv_path}: missing required column(s) {missing}; found {columns}; "
-            f"required: {list(REQUIRED_COLUMNS)}"
-        )
-    rows = [{(k or "").strip(): (v or "").strip() for k, v in row.items()} for row in reader]
-    return rows, comments
-
-
 def _float(row: dict[str, str], key: str, csv_path: Path, line: int, required: bool,
            lo: float | None = None, hi: float | None = None) -> float | None:
     raw = row.get(key, "")
     if raw == "":
         if required:
-            raise InvalidInputError(f"{csv_path} line {line}: empty {key!r}", field=key)
+            raise line_error(csv_path, line, f"empty {key!r}", key)
         return None
     try:
         value = float(raw)
     except ValueError:
-        raise InvalidInputError(
-            f"{csv_path} line {line}: {key}={raw!r} is not a number", field=key
-        ) from None
+        raise line_error(csv_path, line, f"{key}={raw!r} is not a number", key) from None
     if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise InvalidInputError(
-            f"{csv_path} line {line}: {key}={raw!r} is outside [{lo}, {hi}]", field=key
-        )
+        raise line_error(csv_path, line, f"{key}={raw!r} is outside [{lo}, {hi}]", key)
     return value
 
 
 def _image_path(row: dict[str, str], csv_path: Path, line: int, check_exists: bool) -> Path:
     raw = row.get("file", "")
     if not raw:
-        raise InvalidInputError(f"{csv_path} line {line}: empty 'file'", field="file")
+        raise line_error(csv_path, line, "empty 'file'", "file")
     path = Path(raw)
     if not path.is_absolute():
         path = csv_path.parent / path
     if check_exists and not path.is_file():
-        raise InvalidInputError(
-            f"{csv_path} line {line}: image {raw!r} not found (looked at {path})", field="file"
-        )
+        raise line_error(csv_path, line, f"image {raw!r} not found (looked at {path})", "file")
     return path
 
 
@@ -173,9 +146,8 @@ def _csv_path(path: str | Path, default_name: str) -> Path:
 def load_panoramas(path: str | Path, check_files: bool = True) -> list[PanoramaRecord]:
     """Read a panoramas.csv (or a folder holding one; or the shared manifest.csv)."""
     csv_path = _csv_path(path, "panoramas.csv")
-    rows, _ = _read_rows(csv_path)
     records = []
-    for line, row in enumerate(rows, start=2):
+    for line, row in read_manifest_csv(csv_path, REQUIRED_COLUMNS).rows:
         records.append(
             PanoramaRecord(
                 path=_image_path(row, csv_path, line, check_files),
@@ -200,10 +172,10 @@ def load_manifest(path: str | Path, check_files: bool = True) -> list[PanoramaRe
 def load_queries(path: str | Path, check_files: bool = True) -> tuple[list[QueryRecord], bool]:
     """Read a queries.csv (or a folder holding one) -> (queries, is_sanity_check)."""
     csv_path = _csv_path(path, "queries.csv")
-    rows, comments = _read_rows(csv_path)
-    sanity = any(SANITY_LABEL in c for c in comments)
+    table = read_manifest_csv(csv_path, REQUIRED_COLUMNS)
+    sanity = any(SANITY_LABEL in c for c in table.comments)
     records = []
-    for line, row in enumerate(rows, start=2):
+    for line, row in table.rows:
         fov = _float(row, "fov_deg", csv_path, line, False, 1e-3, 179.9)
         records.append(
             QueryRecord(

@@ -1,0 +1,3 @@
+from app.index.store import PanoramaIndex
+
+__all__ = ["PanoramaIndex"]

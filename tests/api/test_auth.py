@@ -8,14 +8,15 @@ import logging
 
 import pytest
 
-from tests.api.conftest import synthetic_panorama, upload
+from tests.support import upload
+from tests.support.images import synthetic_panorama
 
 WRITE_KEY = "w-key-1234567890"
 QUERY_KEY = "q-key-0987654321"
 
 
 def _query(client, headers=None):
-    from tests.api.conftest import encode
+    from tests.support.images import encode
 
     return client.post("/query", files={"image": ("q.jpg", encode(synthetic_panorama(9)[:, :128]),
                                                   "image/jpeg")}, headers=headers or {})

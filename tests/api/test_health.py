@@ -8,7 +8,8 @@ from fastapi.testclient import TestClient
 
 from app import exceptions as exc
 from app.main import create_app, http_status_for
-from tests.api.conftest import make_settings, synthetic_panorama, upload
+from tests.support import make_api_settings, upload
+from tests.support.images import synthetic_panorama
 
 
 def test_healthz(client):
@@ -39,7 +40,7 @@ def test_readyz_503_names_the_failing_part(client):
 
 
 def test_readyz_503_before_start(tmp_path):
-    app = create_app(make_settings(tmp_path / "data"))
+    app = create_app(make_api_settings(tmp_path / "data"))
     r = TestClient(app).get("/readyz")  # no `with`: the lifespan never ran
     assert r.status_code == 503
     assert set(r.json()["checks"].values()) != {"ok"}
@@ -68,8 +69,8 @@ def test_metrics_counts_requests_by_route_and_reports_state(client, process_queu
 
 
 def test_two_apps_have_separate_metrics(tmp_path):
-    a = create_app(make_settings(tmp_path / "a"))
-    b = create_app(make_settings(tmp_path / "b"))
+    a = create_app(make_api_settings(tmp_path / "a"))
+    b = create_app(make_api_settings(tmp_path / "b"))
     assert a.state.metrics.registry is not b.state.metrics.registry
 
 

@@ -7,7 +7,8 @@ import io
 import numpy as np
 from PIL import Image
 
-from tests.api.conftest import PANO_H, encode, synthetic_panorama, upload
+from tests.support import PANO_HEIGHT_PX, upload
+from tests.support.images import encode, synthetic_panorama
 
 
 def test_upload_returns_202_with_status_url_and_queues(client):
@@ -28,7 +29,7 @@ def test_upload_returns_202_with_status_url_and_queues(client):
     assert pano["heading_deg"] == 330.0  # normalised to [0, 360)
     assert pano["captured_at"] == "2021-06-04"
     assert pano["external_id"] == "street-1"
-    assert (pano["width_px"], pano["height_px"]) == (2 * PANO_H, PANO_H)
+    assert (pano["width_px"], pano["height_px"]) == (2 * PANO_HEIGHT_PX, PANO_HEIGHT_PX)
     assert pano["error"] is None
 
 
@@ -76,14 +77,15 @@ def test_wrong_aspect_is_422_with_the_size_in_the_detail(client):
 
 def test_too_many_bytes_is_413(make_client):
     client = make_client(max_upload_bytes=10_000)
-    noise = np.random.default_rng(6).integers(0, 256, (PANO_H, 2 * PANO_H, 3), dtype=np.uint8)
+    noise = np.random.default_rng(6).integers(0, 256, (PANO_HEIGHT_PX, 2 * PANO_HEIGHT_PX, 3),
+                                              dtype=np.uint8)
     r = upload(client, encode(noise, "PNG"), filename="big.png", content_type="image/png")
     assert r.status_code == 413
     assert "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
 
 
 def test_too_many_pixels_is_413(make_client):
-    client = make_client(max_panorama_pixels=2 * PANO_H * PANO_H - 1)
+    client = make_client(max_panorama_pixels=2 * PANO_HEIGHT_PX * PANO_HEIGHT_PX - 1)
     r = upload(client, synthetic_panorama(7))
     assert r.status_code == 413
     assert "PANOLOC_MAX_PANORAMA_PIXELS" in r.json()["detail"]
@@ -177,7 +179,7 @@ def test_view_is_a_jpeg_of_the_requested_size_and_heading(client):
     view = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB"))
     assert view.shape == (120, 160, 3)
     # Heading 90 on a panorama whose centre column faces 90 looks at the centre column.
-    centre = rgb[PANO_H // 2, PANO_H].astype(float)
+    centre = rgb[PANO_HEIGHT_PX // 2, PANO_HEIGHT_PX].astype(float)
     assert np.abs(view[60, 80].astype(float) - centre).mean() < 40
     behind = client.get(f"/panoramas/{pano_id}/view",
                         params={"heading_deg": 270, "fov_deg": 60, "width": 160})

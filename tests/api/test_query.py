@@ -10,7 +10,8 @@ import pytest
 from PIL import Image
 
 from app.vision.projection import render_perspective
-from tests.api.conftest import encode, synthetic_panorama, upload
+from tests.support import upload
+from tests.support.images import encode, synthetic_panorama
 
 
 def query(client, rgb_or_bytes, headers=None, **fields):

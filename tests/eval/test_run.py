@@ -15,6 +15,7 @@ from app.eval.cli import main as eval_main
 from app.eval.make_queries import QueryRenderConfig, make_queries
 from app.eval.run import run_evaluation
 from app.services.model import VisionModel
+from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
 
 
 def _pano(seed: int, height: int = 128) -> np.ndarray:
@@ -65,6 +66,17 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path):
     meta = json.loads(summary.json_path.read_text())["meta"]
     assert meta["sanity_check"] and meta["n_queries"] == 3 and meta["backbone"] == "tiny-test"
     assert summary.plot_path.stat().st_size > 1000
+
+
+def test_the_service_row_through_the_api(dataset, live_server, tmp_path):
+    """``--api``: the panoramas are uploaded and waited for, then each query is sent."""
+    api = live_server(with_worker=True)
+    summary = run_evaluation(dataset, tmp_path / "out", api_url=api, progress=False)
+    (row,) = summary.results
+    assert row.name.startswith(f"service at {api} (") and row.n_queries == 3
+    assert row.extraction_s_per_pano > 0 and row.query_ms > 0
+    assert row.recall_at[20] == 1.0  # every one of the 3 panoramas was ranked
+    assert json.loads(summary.json_path.read_text())["meta"]["api_url"] == api
 
 
 def test_view_windows_are_the_view_yaws(dataset, settings):

@@ -1,4 +1,4 @@
-"""Fixtures of the reliability tests (helpers live in `tests/reliability/support.py`)."""
+"""Fixtures of the reliability tests (helpers live in `tests/support/`)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.support import open_client, settings_kwargs
+from tests.support import open_client, settings_kwargs
 
 
 @pytest.fixture

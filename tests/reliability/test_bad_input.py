@@ -15,16 +15,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.reliability.support import (
-    assert_error,
+from tests.support import assert_error, open_client, run_worker_until_idle
+from tests.support.images import (
     encode,
     image_in_mode,
     jpeg_with_orientation,
-    open_client,
     pano_jpeg,
     photo_jpeg,
     png_bomb_header,
-    run_worker_until_idle,
     textured_rgb,
 )
 
@@ -134,7 +132,7 @@ def test_upload_over_max_upload_bytes_is_413(make_settings, data_dir: Path, endp
                                              how: str) -> None:
     """Refused by Content-Length before reading, by the staging copy when only the file
     part is over, and by counting streamed bytes when no length is declared."""
-    from tests.reliability.support import multipart_body
+    from tests.support import multipart_body
 
     limit = 100_000
     settings = make_settings(max_upload_bytes=limit)

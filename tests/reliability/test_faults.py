@@ -19,18 +19,16 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.reliability.support import (
-    ServerProcess,
-    WorkerProcess,
+from tests.support import (
     assert_error,
     open_client,
-    pano_jpeg,
-    photo_jpeg,
     run_worker_until_idle,
     seed_synthetic_panoramas,
     settings_env,
     wait_for,
 )
+from tests.support.images import pano_jpeg, photo_jpeg
+from tests.support.processes import ServerProcess, WorkerProcess
 
 pytestmark = pytest.mark.slow
 
@@ -78,8 +76,7 @@ def test_worker_sigkilled_mid_job_is_reclaimed_and_ready_once(make_settings, dat
     pid = _upload_one(settings)
     env = settings_env(data_dir, worker_lease_s=2.0, worker_poll_s=0.1)
 
-    victim = WorkerProcess(env, tmp_path / "worker-a.log",
-                           extra_env={"PANOLOC_TEST_SLOW_PROCESSING_S": "120"})
+    victim = WorkerProcess(env, tmp_path / "worker-a.log", slow_s=120)
     survivor = None
     try:
         assert wait_for(lambda: _row(settings, pid).status == "processing", 90), victim.log()
@@ -122,8 +119,7 @@ def test_frozen_worker_that_lost_its_lease_cannot_overwrite(make_settings, data_
     pid = _upload_one(settings, seed=2)
     env = settings_env(data_dir, worker_lease_s=1.5, worker_poll_s=0.1)
 
-    frozen = WorkerProcess(env, tmp_path / "worker-frozen.log",
-                           extra_env={"PANOLOC_TEST_SLOW_PROCESSING_S": "4"})
+    frozen = WorkerProcess(env, tmp_path / "worker-frozen.log", slow_s=4)
     other = None
     try:
         assert wait_for(lambda: _row(settings, pid).status == "processing", 90), frozen.log()

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 from PIL import Image
 
-from tests.reliability.support import encode, image_in_mode, textured_rgb
+from tests.support.images import encode, image_in_mode, textured_rgb
 
 try:
     # schemathesis imports its OpenAPI machinery lazily, and pytest rewrites (re-parses) those
@@ -105,7 +105,8 @@ def test_openapi_schema_fuzz_no_server_errors_and_conforming_responses(settings)
         status_code_conformance,
     )
 
-    from tests.reliability.support import open_client, pano_jpeg, run_worker_until_idle
+    from tests.support import open_client, run_worker_until_idle
+    from tests.support.images import pano_jpeg
 
     with open_client(settings) as client:
         # Something to find: two ready panoramas, so /query, /view and GET by id have data.

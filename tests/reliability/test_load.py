@@ -16,14 +16,9 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.reliability.support import (
-    ServerProcess,
-    pano_jpeg,
-    photo_jpeg,
-    seed_synthetic_panoramas,
-    settings_env,
-    wait_for,
-)
+from tests.support import seed_synthetic_panoramas, settings_env, wait_for
+from tests.support.images import pano_jpeg, photo_jpeg
+from tests.support.processes import ServerProcess
 
 N_PANORAMAS = 1_000
 N_QUERIES = 300

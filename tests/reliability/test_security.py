@@ -14,15 +14,9 @@ import httpx
 import pytest
 import yaml
 
-from tests.reliability.support import (
-    REPO_ROOT,
-    ServerProcess,
-    multipart_body,
-    open_client,
-    pano_jpeg,
-    photo_jpeg,
-    settings_env,
-)
+from tests.support import REPO_ROOT, multipart_body, open_client, settings_env
+from tests.support.images import pano_jpeg, photo_jpeg
+from tests.support.processes import ServerProcess
 
 WRITE_KEY = "pk-write-3f9a1c7e5b2d4f60a8e1"
 QUERY_KEY = "pk-query-c0ffee5eed1234abcd99"
@@ -53,7 +47,7 @@ def keyed_client(make_settings):
 
 
 def test_write_endpoints_need_the_key(keyed_client) -> None:
-    from tests.reliability.support import assert_error
+    from tests.support import assert_error
 
     client = keyed_client
     detail = assert_error(_upload(client), 401)
@@ -76,7 +70,7 @@ def test_write_endpoints_need_the_key(keyed_client) -> None:
 
 
 def test_query_key_when_configured(keyed_client) -> None:
-    from tests.reliability.support import assert_error
+    from tests.support import assert_error
 
     client = keyed_client
     assert_error(_query(client), 401)

@@ -7,29 +7,25 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from sqlalchemy import update
 
 from app.core.db import make_engine, session_scope
+from app.index.maintenance import reindex
 from app.index.store import PanoramaIndex
 from app.models import Panorama, PanoramaStatus, utcnow
 from app.services.model import VisionModel
 from app.storage import DescriptorStore
-from tests.conftest import TEST_SETTINGS, insert_panorama
-from workers.ingest import SLOW_PROCESSING_ENV, Worker, reindex
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
+from tests.support import REPO_ROOT, TEST_SETTINGS, insert_panorama, make_test_settings
+from tests.support.processes import worker_command
+from workers.ingest import Worker
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from tests.conftest import make_test_settings
-
     return VisionModel.from_settings(make_test_settings(tmp_path_factory.mktemp("m")))
 
 
@@ -179,12 +175,14 @@ def test_reindex_re_extracts_other_models_descriptors_and_snapshots(
     db_settings, db_engine, queue_panorama, model
 ):
     ids = [queue_panorama(seed) for seed in range(3)]
-    Worker(db_settings, engine=db_engine, model=model).run_until_empty()
+    worker = Worker(db_settings, engine=db_engine, model=model)
+    worker.run_until_empty()
     with session_scope(db_engine) as session:
         session.execute(update(Panorama).where(Panorama.id == ids[0]).values(model_fingerprint="old"))
-    summary = reindex(db_settings, re_extract=False, engine=db_engine)
+    summary = reindex(db_settings, model.fingerprint_hash, engine=db_engine)
     assert summary["panoramas"] == 2  # the old model's descriptors are not served
-    summary = reindex(db_settings, re_extract=True, engine=db_engine)
+    summary = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True,
+                      process_queue=worker.run_until_empty)
     assert summary["requeued"] == 1 and summary["processed"] == 1 and summary["panoramas"] == 3
     assert row_of(db_engine, ids[0]).model_fingerprint == model.fingerprint_hash
     loaded = PanoramaIndex(db_settings, model.fingerprint_hash)
@@ -201,14 +199,13 @@ def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, d
         "PANOLOC_WORKER_LEASE_S": "1.0",
         "PANOLOC_LOG_LEVEL": "WARNING",
         "OMP_NUM_THREADS": "1",
-        SLOW_PROCESSING_ENV: "60",
     }
     env.pop("PANOLOC_DATABASE_URL", None)
     env.pop("DATABASE_URL", None)
     if db_url:
         env["PANOLOC_DATABASE_URL"] = db_url
     proc = subprocess.Popen(
-        [sys.executable, "-m", "workers.ingest", "--worker-id", "doomed", "--poll-s", "0.05"],
+        worker_command(["--worker-id", "doomed", "--poll-s", "0.05"], slow_s=60),
         cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )
     try:

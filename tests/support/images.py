@@ -1,0 +1,122 @@
+"""Synthetic images for the tests: panoramas, photos, and odd or malicious uploads.
+
+Small on purpose (panoramas 256 x 128): the tests are about the service, not about the model.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from tests.support import PANO_HEIGHT_PX
+
+
+def synthetic_panorama(seed: int, height_px: int = PANO_HEIGHT_PX) -> np.ndarray:
+    """A 2:1 colour panorama of random filled circles and rectangles on a plain background
+    (H x 2H x 3 uint8), different per seed: structure at the scale the CNN cells see."""
+    rng = np.random.default_rng(seed)
+    w = 2 * height_px
+    img = np.empty((height_px, w, 3), np.uint8)
+    img[:] = rng.integers(0, 256, 3)
+    for _ in range(60):
+        colour = tuple(int(v) for v in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, height_px))
+        r = int(rng.integers(height_px // 32, height_px // 6))
+        if rng.random() < 0.5:
+            cv2.circle(img, (x, y), r, colour, -1)
+        else:
+            cv2.rectangle(img, (x - r, y - r), (x + r, y + int(r * rng.uniform(0.3, 2))), colour, -1)
+    return img
+
+
+def textured_rgb(width: int, height: int, seed: int = 0) -> np.ndarray:
+    """Smooth random texture (so CNN features are not constant), ``H x W x 3`` uint8."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.integers(0, 256, size=(max(2, height // 8), max(2, width // 8), 3), dtype=np.uint8)
+    img = Image.fromarray(coarse).resize((width, height), Image.BILINEAR)
+    arr = np.asarray(img, dtype=np.int16)
+    arr = arr + rng.integers(-12, 13, size=arr.shape, dtype=np.int16)
+    return np.clip(arr, 0, 255).astype(np.uint8)
+
+
+def encode(image: np.ndarray | Image.Image, fmt: str = "JPEG", **params) -> bytes:
+    """``image`` (an RGB array or a PIL image) as a file of format ``fmt``; ``params`` go to
+    PIL's ``save`` (``quality=90``, ``exif=...``)."""
+    if isinstance(image, np.ndarray):
+        image = Image.fromarray(image)
+    buf = io.BytesIO()
+    image.save(buf, format=fmt, **params)
+    return buf.getvalue()
+
+
+def pano_jpeg(seed: int = 0, width: int = 2 * PANO_HEIGHT_PX, height: int = PANO_HEIGHT_PX,
+              **kwargs) -> bytes:
+    return encode(textured_rgb(width, height, seed), "JPEG", quality=90, **kwargs)
+
+
+def photo_jpeg(seed: int = 100, width: int = 160, height: int = 120, **kwargs) -> bytes:
+    return encode(textured_rgb(width, height, seed), "JPEG", quality=90, **kwargs)
+
+
+def image_in_mode(mode: str, width: int, height: int, seed: int = 0) -> tuple[bytes, str]:
+    """An image stored in an unusual mode -> (bytes, file suffix)."""
+    rgb = Image.fromarray(textured_rgb(width, height, seed))
+    if mode == "CMYK":
+        return encode(rgb.convert("CMYK"), "JPEG", quality=90), ".jpg"
+    if mode == "L":
+        return encode(rgb.convert("L"), "PNG"), ".png"
+    if mode == "I;16":
+        grey = np.asarray(rgb.convert("L"), dtype=np.uint16) * 257
+        return png_from_rows(grey, bit_depth=16, color_type=0), ".png"
+    if mode == "RGB16":
+        # 16 bits per channel RGB PNG: PIL cannot write it; build it by hand.
+        arr = np.asarray(rgb, dtype=np.uint16) * 257
+        return png_from_rows(arr, bit_depth=16, color_type=2), ".png"
+    if mode == "RGBA":
+        rgba = rgb.convert("RGBA")
+        rgba.putalpha(Image.fromarray(np.full((height, width), 128, dtype=np.uint8)))
+        return encode(rgba, "PNG"), ".png"
+    if mode == "LA":
+        return encode(rgb.convert("LA"), "PNG"), ".png"
+    if mode == "P":
+        return encode(rgb.convert("P", palette=Image.ADAPTIVE), "PNG"), ".png"
+    if mode == "WEBP-RGBA":
+        return encode(rgb.convert("RGBA"), "WEBP", quality=80), ".webp"
+    raise ValueError(f"unknown mode {mode!r}")
+
+
+def _png_chunk(kind: bytes, payload: bytes) -> bytes:
+    return (struct.pack(">I", len(payload)) + kind + payload
+            + struct.pack(">I", zlib.crc32(kind + payload) & 0xFFFFFFFF))
+
+
+def png_from_rows(arr: np.ndarray, bit_depth: int, color_type: int) -> bytes:
+    """A PNG from an ``H x W [x C]`` array (big-endian samples), filter 0 on every row."""
+    height, width = arr.shape[:2]
+    raw = arr.astype(">u2" if bit_depth == 16 else "u1").reshape(height, -1).tobytes()
+    row_len = len(raw) // height
+    rows = b"".join(b"\x00" + raw[i * row_len:(i + 1) * row_len] for i in range(height))
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, color_type, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr)
+            + _png_chunk(b"IDAT", zlib.compress(rows)) + _png_chunk(b"IEND", b""))
+
+
+def png_bomb_header(width: int = 40_000, height: int = 20_000) -> bytes:
+    """A tiny PNG whose header claims ``width x height`` RGB pixels (a decompression bomb:
+    its IDAT is a few rows of a zlib stream that would inflate to gigabytes)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    row = b"\x00" + b"\x00" * (3 * width)
+    idat = zlib.compress(row * 4, 9)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat)
+            + _png_chunk(b"IEND", b""))
+
+
+def jpeg_with_orientation(rgb: np.ndarray, orientation: int) -> bytes:
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    return encode(rgb, "JPEG", quality=92, exif=exif.tobytes())
