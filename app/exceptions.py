@@ -1,8 +1,8 @@
 """Every domain exception of panoloc, under one root.
 
 Each carries a message a person can act on (what is wrong and how to fix it). The HTTP layer
-maps them to status codes in ONE place (`app/main.py`, `http_status_for`); nothing else in the
-code base knows about HTTP codes. The vision core raises these too: they import nothing.
+maps them to status codes in ONE place (`app/api/errors.py`, `http_status_for`); nothing else
+in the code base knows about HTTP codes. The vision core raises these too: they import nothing.
 """
 
 from __future__ import annotations
@@ -14,10 +14,6 @@ class PanolocError(Exception):
     def __init__(self, message: str):
         super().__init__(message)
         self.message = message
-
-
-class BadRequestError(PanolocError):
-    """The request is malformed in a way not covered by a more specific class (400)."""
 
 
 class InvalidInputError(PanolocError):
@@ -43,10 +39,6 @@ class PayloadTooLargeError(PanolocError):
 
 class NotFoundError(PanolocError):
     """The addressed resource does not exist (404)."""
-
-
-class ConflictError(PanolocError):
-    """The request conflicts with the current state of a resource (409)."""
 
 
 class AuthenticationError(PanolocError):

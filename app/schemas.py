@@ -10,7 +10,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-PanoramaStatusName = Literal["queued", "processing", "ready", "failed"]
+from app.models import PanoramaStatus
+
+#: A panorama's status in the API: a string, one of the `PanoramaStatus` values. A Literal
+#: made from the enum (the names are written once, in the enum) rather than the enum itself,
+#: which would change the OpenAPI document (a schema component) and the validation errors'
+#: ``type`` ("enum" instead of "literal_error"); type checkers cannot read its members.
+PanoramaStatusName = Literal[tuple(s.value for s in PanoramaStatus)]  # type: ignore[valid-type]
 
 
 class PanoramaCreatedPublic(BaseModel):

@@ -1,9 +1,9 @@
 """FastAPI dependencies: settings, DB session, the loaded model and index, API-key checks.
 
-Everything the app loads at start lives on ``app.state`` (set by the lifespan in
-`app.main`); these aliases hand it to routes. `get_settings_dep` is the one override point
-for tests (``app.dependency_overrides[get_settings_dep] = ...``); `create_app(settings)` sets
-it too.
+Everything the app holds lives on ``app.state``: the settings given to `create_app` and
+what the lifespan in `app.main` loads; these typed aliases hand it to routes (until it is
+loaded, a 503 that says so). Tests choose settings by passing them to
+``create_app(settings)``.
 """
 
 from __future__ import annotations
@@ -16,17 +16,20 @@ from fastapi import Depends, Header, Request
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from app.core.config import Settings, get_settings
+from app.core.config import Settings
 from app.exceptions import (
     AuthenticationError,
     PermissionDeniedError,
     ServiceUnavailableError,
 )
+from app.index import PanoramaIndex
+from app.services.model import VisionModel
+from app.services.views import PanoramaCache
+from app.storage import DescriptorStore, ImageStore
 
 
 def get_settings_dep(request: Request) -> Settings:
-    settings = getattr(request.app.state, "settings", None)
-    return settings if settings is not None else get_settings()
+    return request.app.state.settings
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
@@ -61,31 +64,31 @@ def get_session(engine: EngineDep) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def get_index(request: Request):
+def get_index(request: Request) -> PanoramaIndex:
     return _state(request, "index", "search index")
 
 
-def get_model(request: Request):
+def get_model(request: Request) -> VisionModel:
     return _state(request, "model", "vision model")
 
 
-def get_image_store(request: Request):
+def get_image_store(request: Request) -> ImageStore:
     return _state(request, "image_store", "image store")
 
 
-def get_descriptor_store(request: Request):
+def get_descriptor_store(request: Request) -> DescriptorStore:
     return _state(request, "descriptor_store", "descriptor store")
 
 
-def get_view_cache(request: Request):
+def get_view_cache(request: Request) -> PanoramaCache:
     return _state(request, "view_cache", "view cache")
 
 
-IndexDep = Annotated[Any, Depends(get_index)]  # app.index.store.PanoramaIndex
-ModelDep = Annotated[Any, Depends(get_model)]  # app.services.model.VisionModel
-ImageStoreDep = Annotated[Any, Depends(get_image_store)]  # app.storage.ImageStore
-DescriptorStoreDep = Annotated[Any, Depends(get_descriptor_store)]
-ViewCacheDep = Annotated[Any, Depends(get_view_cache)]  # app.services.views.PanoramaCache
+IndexDep = Annotated[PanoramaIndex, Depends(get_index)]
+ModelDep = Annotated[VisionModel, Depends(get_model)]
+ImageStoreDep = Annotated[ImageStore, Depends(get_image_store)]
+DescriptorStoreDep = Annotated[DescriptorStore, Depends(get_descriptor_store)]
+ViewCacheDep = Annotated[PanoramaCache, Depends(get_view_cache)]
 
 
 # --- API keys --------------------------------------------------------------------------------

@@ -2,8 +2,11 @@
 
 Every setting is read from a `PANOLOC_<NAME>` environment variable or a `.env` file in the
 working directory (`DATABASE_URL` is accepted without the prefix too). Code reaches settings
-through `get_settings()` (the API through the `SettingsDep` dependency, so tests can override
-it); nothing reads the environment anywhere else.
+through `get_settings()` (the API through the `SettingsDep` dependency, fed by
+`create_app(settings)`, so tests pass their own); nothing reads the environment anywhere else.
+
+Where a setting means the same as an option of the vision core (panorama size, windows,
+pooling, ranking), its default is read from that option's own default, written once there.
 """
 
 from __future__ import annotations
@@ -14,6 +17,15 @@ from typing import Literal
 
 from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from app.vision.localize import RankOptions
+from app.vision.panorama import PanoramaConfig
+from app.vision.pooling import GeM
+from app.vision.query import DEFAULT_QUERY_FOV_DEG
+from app.vision.whitening import DEFAULT_DIM as DEFAULT_WHITENING_DIM
+from app.vision.windows import WindowConfig
+
+_PANORAMA, _WINDOWS, _RANK = PanoramaConfig(), WindowConfig(), RankOptions()
 
 
 class Settings(BaseSettings):
@@ -56,22 +68,33 @@ class Settings(BaseSettings):
     )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
     pooling: Literal["gem", "mac", "rmac"] = Field("gem", description="Window pooling: gem, mac or rmac.")
-    gem_p: float = Field(3.0, gt=0, description="GeM exponent p.")
+    gem_p: float = Field(
+        GeM.default_conf["p"], gt=0,
+        description="GeM exponent p; not set: the checkpoint's learned p when it has one.",
+    )
 
     # --- panorama feature map and windows --------------------------------------------------
     pano_height_px: int = Field(
-        768, ge=64, description="Panoramas are resized to H x 2H (a multiple of the stride)."
+        _PANORAMA.height_px, ge=64,
+        description="Panoramas are resized to H x 2H (a multiple of the stride).",
     )
     band_lat_deg: float = Field(
-        55.0, gt=0, le=90, description="CNN runs on the band within ±this latitude."
+        _PANORAMA.band_lat_deg, gt=0, le=90,
+        description="CNN runs on the band within ±this latitude.",
     )
-    window_fovs_deg: list[float] = Field([60.0, 90.0, 120.0], description="Window widths as FOVs.")
-    window_stride_cells: int = Field(1, ge=1, description="Step between windows, in map cells.")
-    window_wrap: bool = Field(True, description="Windows cross the ±180° seam.")
+    window_fovs_deg: list[float] = Field(
+        list(_WINDOWS.fovs_deg), description="Window widths as FOVs."
+    )
+    window_stride_cells: int = Field(
+        _WINDOWS.stride_cells, ge=1, description="Step between windows, in map cells."
+    )
+    window_wrap: bool = Field(_WINDOWS.wrap, description="Windows cross the ±180° seam.")
 
     # --- ranking -------------------------------------------------------------------------
     whitening: bool = Field(False, description="PCA-whiten descriptors (learned from the DB).")
-    whitening_dim: int = Field(256, ge=8, description="Dimension kept by PCA-whitening.")
+    whitening_dim: int = Field(
+        DEFAULT_WHITENING_DIM, ge=8, description="Dimension kept by PCA-whitening."
+    )
     # SQfp16: every window is compared (exhaustive, exact inner products) with the vectors
     # stored at float16: scores within 4e-5 of float32, half the memory, ~1.9x faster at 10k
     # panoramas (measured: bench/speed.py). "Flat" = float32; IVF/PQ strings = approximate.
@@ -80,18 +103,25 @@ class Settings(BaseSettings):
     )
     index_nprobe: int = Field(16, ge=1, description="IVF lists visited per search.")
     default_query_fov_deg: float = Field(
-        90.0, gt=0, lt=180, description="Query FOV when neither the request nor EXIF gives one."
+        DEFAULT_QUERY_FOV_DEG, gt=0, lt=180,
+        description="Query FOV when neither the request nor EXIF gives one.",
     )
     # Defaults chosen by `panoloc eval run` (docs/eval-sanity.md): spatial re-scoring gave
     # the best R@1 and heading for ~5 ms; rendered verification cost ~230 ms for no gain there.
+    # So these two differ from RankOptions' own defaults on purpose; the others are its.
     spatial_rescoring: bool = Field(
         True, description="Re-score the top rerank_k by feature-map correlation (and heading)."
     )
     heading_verify: bool = Field(False, description="Verify top headings by rendered views.")
-    heading_verify_results: int = Field(1, ge=0, description="How many top results to verify.")
-    rerank_k: int = Field(10, ge=1, description="Candidates considered by re-ranking stages.")
+    heading_verify_results: int = Field(
+        _RANK.heading_verify_results, ge=0, description="How many top results to verify."
+    )
+    rerank_k: int = Field(
+        _RANK.rerank_k, ge=1, description="Candidates considered by re-ranking stages."
+    )
     rerank_blend: float = Field(
-        0.0, ge=0, le=1, description="0 = window score only, 1 = rendered-view score only."
+        _RANK.rerank_blend, ge=0, le=1,
+        description="0 = window score only, 1 = rendered-view score only.",
     )
     position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
 

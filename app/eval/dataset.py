@@ -232,17 +232,6 @@ def load_dataset(root: str | Path, check_files: bool = True) -> Dataset:
 
 # --- geometry --------------------------------------------------------------------------------
 
-EARTH_RADIUS_M = 6_371_008.8
-
-
-def haversine_m(lat1, lon1, lat2, lon2):
-    """Great-circle distance in metres (numpy-broadcasting)."""
-    p1, p2 = np.radians(lat1), np.radians(lat2)
-    dp, dl = p2 - p1, np.radians(np.asarray(lon2) - np.asarray(lon1))
-    a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
-    return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
-
-
 def heading_error_deg(a_deg, b_deg):
     """Circular absolute difference of two headings, in [0, 180]."""
     d = np.abs((np.asarray(a_deg, dtype=float) - np.asarray(b_deg, dtype=float)) % 360.0)

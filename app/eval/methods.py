@@ -20,11 +20,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from app.vision.localize import Candidate, RankOptions, rank_candidates
+from app.services.model import VisionModel
+from app.vision.localize import Candidate, RankOptions
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize
 from app.vision.projection import gnomonic_views
-from app.vision.query import query_size_px
+from app.vision.query import QueryFeatures, query_size_px
+from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowConfig, WindowSet, compute_windows, width_cells_for_fov
 
 logger = logging.getLogger(__name__)
@@ -62,7 +64,8 @@ def _stages_off(options: RankOptions) -> RankOptions:
     return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0)
 
 
-def method_specs(model, whitening_default: bool, keys: tuple[str, ...] | None = None) -> list[MethodSpec]:
+def method_specs(model: VisionModel, whitening_default: bool,
+                 keys: tuple[str, ...] | None = None) -> list[MethodSpec]:
     """The rows for ``model`` (a ``VisionModel``); ``keys`` selects some (table order kept)."""
     wc = model.window_config
     base = _stages_off(model.rank_options)
@@ -119,7 +122,7 @@ def method_specs(model, whitening_default: bool, keys: tuple[str, ...] | None = 
     return [s for s in specs if s.key in keys]
 
 
-def paper_pano_config(model) -> PanoramaConfig:
+def paper_pano_config(model: VisionModel) -> PanoramaConfig:
     """The paper's CNN pass: the whole panorama at the same size, no seam padding."""
     return PanoramaConfig(height_px=model.pano_config.height_px, band_lat_deg=90.0,
                           seam_pad_cells=0)
@@ -133,7 +136,7 @@ class SlidingPass:
     seconds_per_pano: float
 
 
-def extract_sliding_pass(model, images: list[np.ndarray], pano_config: PanoramaConfig,
+def extract_sliding_pass(model: VisionModel, images: list[np.ndarray], pano_config: PanoramaConfig,
                          progress=None) -> SlidingPass:
     """The band of every panorama (windows of the model's config, recomputed per row)."""
     features = []
@@ -146,7 +149,8 @@ def extract_sliding_pass(model, images: list[np.ndarray], pano_config: PanoramaC
     return SlidingPass(features, (time.perf_counter() - t0) / max(len(images), 1))
 
 
-def windows_for(sliding: SlidingPass, model, config: WindowConfig) -> tuple[list[WindowSet], float]:
+def windows_for(sliding: SlidingPass, model: VisionModel,
+                config: WindowConfig) -> tuple[list[WindowSet], float]:
     """Each panorama's windows for ``config`` from the shared band -> (sets, s per pano)."""
     t0 = time.perf_counter()
     sets = [compute_windows(f.band, f.band_top_cell, f.map_height_cells, model.pooling, config)
@@ -154,7 +158,7 @@ def windows_for(sliding: SlidingPass, model, config: WindowConfig) -> tuple[list
     return sets, (time.perf_counter() - t0) / max(len(sets), 1)
 
 
-def view_windows(model, image: np.ndarray, n_views: int) -> WindowSet:
+def view_windows(model: VisionModel, image: np.ndarray, n_views: int) -> WindowSet:
     """The paper's baseline: ``n_views`` gnomonic 90° views, each described like a query
     (at the panoramas' pixels per degree), as a WindowSet whose yaws are the view yaws."""
     stride = int(model.backbone.output_stride)
@@ -182,19 +186,6 @@ class WindowMatrix:
         self.pano_of_row = np.concatenate([np.full(len(s), i) for i, s in enumerate(sets)])
         self.n_panos = len(sets)
 
-    def best_per_panorama(self, query_descriptor: np.ndarray) -> np.ndarray:
-        """(n_panos,) best window score of each panorama (-inf for one without windows)."""
-        scores = self.matrix @ query_descriptor.astype(np.float32)
-        best = np.full(self.n_panos, -np.inf, dtype=np.float32)
-        np.maximum.at(best, self.pano_of_row, scores)
-        return best
-
-
-def whiten_sets(sets: list[WindowSet], whitening) -> list[WindowSet]:
-    """The same windows with whitened descriptors (``whitening.apply``)."""
-    return [WindowSet(whitening.apply(s.descriptors), s.yaw_deg, s.fov_deg, s.width_cells,
-                      s.start_cell) for s in sets]
-
 
 class Ranker:
     """One row's ranking: brute-force candidate retrieval over all windows (numpy), then
@@ -205,12 +196,13 @@ class Ranker:
     gives the same top ``max_n`` as ranking them all.
     """
 
-    def __init__(self, model, spec: MethodSpec, sets: list[WindowSet], sliding: SlidingPass | None,
-                 images: list[np.ndarray], pano_headings_deg: list[float | None], whitening=None):
+    def __init__(self, model: VisionModel, spec: MethodSpec, sets: list[WindowSet],
+                 sliding: SlidingPass | None, images: list[np.ndarray],
+                 pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None):
         self.model = model
         self.spec = spec
         self.whitening = whitening
-        self.sets = whiten_sets(sets, whitening) if whitening is not None else sets
+        self.sets = [replace(s, descriptors=self.to_search_space(s.descriptors)) for s in sets]
         self.matrix = WindowMatrix(self.sets)
         self.candidates = []
         for i, ws in enumerate(self.sets):
@@ -225,19 +217,23 @@ class Ranker:
             ))
         self._fovs = np.unique(np.concatenate([s.fov_deg for s in self.sets]))
 
-    def _window_mask(self, query) -> np.ndarray | None:
-        """Mirror of localize's ``match_query_fov``: only the nearest FOV's windows compete."""
-        opts = self.spec.rank_options
-        if not (opts.match_query_fov and query.fov_source != "default") or len(self._fovs) < 2:
+    def to_search_space(self, X: np.ndarray) -> np.ndarray:
+        """Raw descriptors -> the space this row's windows are compared in (its whitening's,
+        if any), as `PanoramaIndex.to_search_space` does for the service."""
+        return X if self.whitening is None else self.whitening.apply(X)
+
+    def _window_mask(self, query: QueryFeatures) -> np.ndarray | None:
+        """Only the windows that localize scores compete (`RankOptions.scoring_fov_deg`)."""
+        fov_deg = self.spec.rank_options.scoring_fov_deg(query)
+        if fov_deg is None or len(self._fovs) < 2:
             return None
-        nearest = self._fovs[int(np.argmin(np.abs(self._fovs - query.fov_deg)))]
+        nearest = self._fovs[int(np.argmin(np.abs(self._fovs - fov_deg)))]
         return np.concatenate([s.fov_deg == nearest for s in self.sets])
 
-    def rank(self, query, max_n: int) -> tuple[list[int], float | None]:
+    def rank(self, query: QueryFeatures, max_n: int) -> tuple[list[int], float | None]:
         """-> (panorama indices best first, at most ``max_n``; compass heading of the first)."""
-        q = np.asarray(query.descriptor, dtype=np.float32)
-        if self.whitening is not None:
-            q = self.whitening.apply(q[None])[0]
+        query = replace(query, search_descriptor=self.to_search_space(query.descriptor[None])[0])
+        q = np.asarray(query.window_descriptor, dtype=np.float32)
         scores = self.matrix.matrix @ q
         mask = self._window_mask(query)
         if mask is not None:
@@ -246,8 +242,6 @@ class Ranker:
         np.maximum.at(best, self.matrix.pano_of_row, scores)
         n_cand = min(len(best), max_n + self.spec.rank_options.rerank_k + 10)
         top = np.argsort(-best, kind="stable")[:n_cand]
-        ranked = self.model.run(rank_candidates, query, [self.candidates[i] for i in top],
-                                self.spec.rank_options, self.model.backbone, self.model.pooling,
-                                self.model.pano_width_px, whitening=self.whitening)
+        ranked = self.model.rank(query, [self.candidates[i] for i in top], self.spec.rank_options)
         keys = [int(r.key) for r in ranked[:max_n]]
         return keys, (ranked[0].heading_deg if ranked else None)

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.eval.dataset import SANITY_LABEL, haversine_m, heading_error_deg
+from app.core.geo import haversine_m
+from app.eval.dataset import SANITY_LABEL, heading_error_deg
 
 logger = logging.getLogger(__name__)
 

@@ -242,11 +242,15 @@ class PanoramaIndex:
             ivf.nprobe = self.settings.index_nprobe
         return index
 
-    def _vectors(self, stored: StoredDescriptors) -> np.ndarray:
-        x = stored.windows.descriptors
+    def to_search_space(self, X: np.ndarray) -> np.ndarray:
+        """Raw descriptors ``(N, D)`` -> the space the index's vectors are in (whitened when
+        the index whitens), float32: what the ranking's windows and query are compared in."""
         if self.whitening is not None:
-            x = self.whitening.apply(x)
-        return np.ascontiguousarray(x, dtype=np.float32)
+            X = self.whitening.apply(X)
+        return np.ascontiguousarray(X, dtype=np.float32)
+
+    def _vectors(self, stored: StoredDescriptors) -> np.ndarray:
+        return self.to_search_space(stored.windows.descriptors)
 
     def _fit_whitening(self, loaded: dict[int, StoredDescriptors]) -> None:
         self.whitening = None
@@ -417,8 +421,7 @@ class PanoramaIndex:
                 raise ValueError(
                     f"query descriptor has {q.shape[1]} dims, the index holds {self._input_dim}"
                 )
-            if self.whitening is not None:
-                q = np.ascontiguousarray(self.whitening.apply(q), dtype=np.float32)
+            q = self.to_search_space(q)
             if fov_deg is not None:
                 keys = [float(nearest_fov(keys, float(fov_deg)))]
             allowed = selector = None

@@ -38,7 +38,9 @@ from app.exceptions import (
     StorageError,
     UnsupportedMediaError,
 )
+from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
+from app.storage import DescriptorStore, ImageStore
 from app.vision.imageio import probe_image
 
 logger = logging.getLogger(__name__)
@@ -154,7 +156,7 @@ def find_by_sha256(session: Session, sha256: str) -> Panorama | None:
 def accept_panorama(
     session: Session,
     settings: Settings,
-    image_store,
+    image_store: ImageStore,
     staged: StagedUpload,
     *,
     lat: float,
@@ -243,7 +245,11 @@ def list_panoramas(
 
 
 def delete_panorama(
-    session: Session, panorama_id: int, index, image_store, descriptor_store
+    session: Session,
+    panorama_id: int,
+    index: PanoramaIndex,
+    image_store: ImageStore,
+    descriptor_store: DescriptorStore,
 ) -> None:
     """Remove a panorama from the index (at once), the DB, and its image and descriptor
     files. The image file is kept if another row still references it (never, with the

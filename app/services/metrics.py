@@ -1,29 +1,42 @@
 """Prometheus metrics of one app instance (its own ``CollectorRegistry``, so two apps in one
 process, e.g. in tests, never share counters).
 
-Request counts and latency are recorded by an ASGI middleware, labelled by the route
-*template* (``/panoramas/{panorama_id}``, never the raw path: bounded label cardinality).
-Gauges that describe state (panoramas by status, queue depth, index size) are computed at
-scrape time by a collector that calls the functions it was given.
+Request counts and latency are recorded by `app.api.middleware.MetricsMiddleware` through
+`Metrics.observe`. Gauges that describe state (panoramas by status, queue depth, index size)
+are computed at scrape time by a collector that calls the functions it was given
+(`status_counts` is the panoramas' one).
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable, Iterable, Mapping
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram
 from prometheus_client import generate_latest
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session
+
+from app.models import Panorama, PanoramaStatus
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CONTENT_TYPE_LATEST", "Metrics", "MetricsMiddleware"]
+__all__ = ["CONTENT_TYPE_LATEST", "Metrics", "status_counts"]
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+#: The statuses that count as the ingestion queue's depth.
+QUEUE_STATUSES = (PanoramaStatus.QUEUED, PanoramaStatus.PROCESSING)
+
+
+def status_counts(engine: Engine) -> dict[str, int]:
+    """Panoramas per status value (statuses without any are absent)."""
+    with Session(engine) as session:
+        rows = session.execute(
+            select(Panorama.status, func.count()).group_by(Panorama.status)
+        ).all()
+    return {str(status): int(n) for status, n in rows}
 
 
 class _StateCollector(Collector):
@@ -47,13 +60,13 @@ class _StateCollector(Collector):
                 by_status = GaugeMetricFamily(
                     "panoloc_panoramas", "Panoramas by processing status", labels=["status"]
                 )
-                for status in ("queued", "processing", "ready", "failed"):
-                    by_status.add_metric([status], counts.get(status, 0))
+                for status in PanoramaStatus:
+                    by_status.add_metric([status.value], counts.get(status.value, 0))
                 yield by_status
                 yield GaugeMetricFamily(
                     "panoloc_queue_depth",
                     "Panoramas waiting for or under processing (queued + processing)",
-                    value=counts.get("queued", 0) + counts.get("processing", 0),
+                    value=sum(counts.get(s.value, 0) for s in QUEUE_STATUSES),
                 )
         if self.index_size is not None:
             try:
@@ -110,40 +123,3 @@ class Metrics:
     def render(self) -> bytes:
         """The Prometheus text exposition of everything in the registry."""
         return generate_latest(self.registry)
-
-
-def _route_template(scope: Scope) -> str:
-    route = scope.get("route")
-    path = getattr(route, "path", None)
-    # Unmatched paths (404s, static files) share one label: raw paths are unbounded.
-    return path if isinstance(path, str) else "<unmatched>"
-
-
-class MetricsMiddleware:
-    """Pure ASGI middleware (no BaseHTTPMiddleware: it would buffer streamed responses)."""
-
-    def __init__(self, app: ASGIApp, metrics: Metrics):
-        self.app = app
-        self.metrics = metrics
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        started = time.perf_counter()
-        status_holder = {"status": 500}
-
-        async def send_wrapper(message: Message) -> None:
-            if message["type"] == "http.response.start":
-                status_holder["status"] = message["status"]
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_wrapper)
-        finally:
-            self.metrics.observe(
-                scope.get("method", "GET"),
-                _route_template(scope),
-                status_holder["status"],
-                time.perf_counter() - started,
-            )

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any, TypeVar
@@ -21,7 +21,7 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
-from app.vision.localize import RankOptions
+from app.vision.localize import Candidate, RankedCandidate, RankOptions, rank_candidates
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama
 from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query
@@ -53,8 +53,18 @@ def backbone_conf_from_settings(settings: Settings) -> dict[str, Any]:
     return conf
 
 
-def pooling_conf_from_settings(settings: Settings) -> dict[str, Any]:
-    return {"p": settings.gem_p} if settings.pooling == "gem" else {}
+def pooling_conf_from_settings(
+    settings: Settings, backbone: Backbone | None = None
+) -> dict[str, Any]:
+    """GeM's exponent: PANOLOC_GEM_P when it is set, else the one the backbone's checkpoint
+    learned with its weights (cnnimageretrieval-pytorch trains p; its descriptors are made
+    with it), else the default."""
+    if settings.pooling != "gem":
+        return {}
+    learned_p = backbone.learned_gem_p if backbone is not None else None
+    if learned_p is not None and "gem_p" not in settings.model_fields_set:
+        return {"p": learned_p}
+    return {"p": settings.gem_p}
 
 
 def rank_options_from_settings(settings: Settings) -> RankOptions:
@@ -93,7 +103,8 @@ class VisionModel:
             create_backbone, settings.backbone, backbone_conf_from_settings(settings),
             device=settings.device,
         ).result()
-        pooling = create_pooling(settings.pooling, pooling_conf_from_settings(settings))
+        pooling_conf = pooling_conf_from_settings(settings, backbone)
+        pooling = create_pooling(settings.pooling, pooling_conf)
         pano_config = PanoramaConfig(
             height_px=settings.pano_height_px, band_lat_deg=settings.band_lat_deg
         )
@@ -107,7 +118,7 @@ class VisionModel:
             "backbone_conf": {k: v for k, v in backbone.conf.items() if k != "weights_path"},
             "weights": _weights_identity(settings),
             "pooling": settings.pooling,
-            "pooling_conf": pooling_conf_from_settings(settings),
+            "pooling_conf": pooling_conf,
             "pano_config": asdict(pano_config),
             "window_config": asdict(window_config),
         }
@@ -157,4 +168,18 @@ class VisionModel:
         return self.run(
             describe_query, image, self.backbone, self.pooling, fov_deg, self.pano_width_px,
             fov_source=fov_source,
+        )
+
+    def rank(
+        self,
+        query: QueryFeatures,
+        candidates: Sequence[Candidate],
+        options: RankOptions | None = None,
+    ) -> list[RankedCandidate]:
+        """`app.vision.localize.rank_candidates` with this model's backbone, pooling and
+        panorama width, and its rank options unless ``options`` are given, on the torch
+        thread (the rendering stages run the CNN)."""
+        return self.run(
+            rank_candidates, query, candidates, self.rank_options if options is None else options,
+            self.backbone, self.pooling, self.pano_width_px,
         )

@@ -16,21 +16,24 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.config import Settings
+from app.core.geo import EARTH_RADIUS_M, haversine_m
 from app.exceptions import StorageError
+from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
+from app.services.model import VisionModel
 from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image
-from app.vision.localize import Candidate, RankedCandidate, rank_candidates
+from app.vision.localize import Candidate, RankedCandidate
 from app.vision.query import choose_fov
 
 logger = logging.getLogger(__name__)
 
-EARTH_RADIUS_M = 6_371_008.8
 #: How many times the candidate list is widened when grouping merged too many of them.
 MAX_WIDENINGS = 3
 
@@ -40,14 +43,6 @@ class GpsPrior:
     lat: float
     lon: float
     radius_m: float
-
-
-def haversine_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Great-circle distance in metres (WGS84 mean radius)."""
-    p1, p2 = math.radians(lat1), math.radians(lat2)
-    dp, dl = p2 - p1, math.radians(lon2 - lon1)
-    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
-    return 2 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(a)))
 
 
 def ids_within(session: Session, prior: GpsPrior) -> set[int]:
@@ -68,11 +63,13 @@ def ids_within(session: Session, prior: GpsPrior) -> set[int]:
             # haversine below is exact anyway).
             if lo >= -180 and hi <= 180:
                 query = query.where(Panorama.lon >= lo, Panorama.lon <= hi)
-    return {
-        int(pid)
-        for pid, lat, lon in session.execute(query).all()
-        if haversine_m(prior.lat, prior.lon, lat, lon) <= prior.radius_m
-    }
+    rows = session.execute(query).all()
+    if not rows:
+        return set()
+    lats = np.array([lat for _, lat, _ in rows], dtype=float)
+    lons = np.array([lon for _, _, lon in rows], dtype=float)
+    inside = haversine_m(prior.lat, prior.lon, lats, lons) <= prior.radius_m
+    return {int(pid) for (pid, _, _), keep in zip(rows, inside) if keep}
 
 
 @dataclass
@@ -86,24 +83,27 @@ def group_positions(ranked: list[RankedCandidate], rows: dict[int, Panorama], me
     """Best-first ranked panoramas -> best-first positions: a panorama within ``merge_m`` of
     an earlier (better) position's best panorama joins it."""
     positions: list[_Position] = []
+    lats: list[float] = []  # of each position's best panorama
+    lons: list[float] = []
     for result in ranked:
         row = rows.get(int(result.key))
         if row is None:  # deleted while we searched
             continue
-        for position in positions:
-            if haversine_m(position.panorama.lat, position.panorama.lon, row.lat, row.lon) < merge_m:
-                position.members.append(row.id)
-                break
+        near = np.flatnonzero(haversine_m(row.lat, row.lon, np.array(lats), np.array(lons)) < merge_m)
+        if len(near):
+            positions[near[0]].members.append(row.id)
         else:
             positions.append(_Position(best=result, panorama=row, members=[row.id]))
+            lats.append(row.lat)
+            lons.append(row.lon)
     return positions
 
 
 def locate(
     session: Session,
     settings: Settings,
-    model,
-    index,
+    model: VisionModel,
+    index: PanoramaIndex,
     cache: PanoramaCache,
     image_path: Path,
     *,
@@ -126,17 +126,19 @@ def locate(
     fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
     t = lap("decode", t)
     query = model.describe_query(decoded.rgb, fov, fov_source)
+    # The ranking compares the query with windows in the index's space (whitened or not).
+    query = replace(query, search_descriptor=index.to_search_space(query.descriptor[None])[0])
     t = lap("cnn", t)
 
     allowed = ids_within(session, prior) if prior is not None else None
     positions: list[_Position] = []
     if index.n_panoramas and (allowed is None or allowed):
         n_candidates = max(top_n * 3, model.rank_options.rerank_k)
-        # A known FOV: the ranking scores only the nearest FOV's windows, so search only those.
-        known_fov = model.rank_options.match_query_fov and fov_source in ("request", "exif")
+        # The ranking scores only the windows of this FOV (when known): search only those.
+        scoring_fov_deg = model.rank_options.scoring_fov_deg(query)
         for _ in range(MAX_WIDENINGS + 1):
             hits = index.search(query.descriptor, n_candidates, allowed_ids=allowed,
-                                fov_deg=fov if known_fov else None)
+                                fov_deg=scoring_fov_deg)
             t = lap("search", t)
             rows = _rows(session, [pid for pid, _ in hits])
             candidates = [
@@ -145,11 +147,7 @@ def locate(
             ]
             candidates = [c for c in candidates if c is not None]
             t = lap("load", t)
-            # On the model's torch thread: the rendering stages run the CNN.
-            ranked = model.run(
-                rank_candidates, query, candidates, model.rank_options, model.backbone, model.pooling,
-                model.pano_width_px, whitening=index.whitening,
-            )
+            ranked = model.rank(query, candidates)
             t = lap("rank", t)
             positions = group_positions(ranked, rows, settings.position_merge_m)
             # Enough positions, or nothing more to fetch: done.
@@ -175,16 +173,15 @@ def _rows(session: Session, ids: list[int]) -> dict[int, Panorama]:
     return {p.id: p for p in session.scalars(select(Panorama).where(Panorama.id.in_(ids)))}
 
 
-def _candidate(index, cache: PanoramaCache, row: Panorama, pano_width_px: int) -> Candidate | None:
+def _candidate(
+    index: PanoramaIndex, cache: PanoramaCache, row: Panorama, pano_width_px: int
+) -> Candidate | None:
     try:
         stored = index.windows_of(row.id)
     except StorageError as exc:  # deleted (or its file lost) between search and now
         logger.warning("panorama %s left out of this answer: %s", row.id, exc.message)
         return None
-    windows = stored.windows
-    if index.whitening is not None:
-        # The ranking compares the whitened query with windows whitened the same way.
-        windows = replace(windows, descriptors=index.whitening.apply(windows.descriptors))
+    windows = replace(stored.windows, descriptors=index.to_search_space(stored.windows.descriptors))
     image_path = row.image_path
     try:
         has_image = cache.image_store.path(image_path).is_file()
@@ -218,6 +215,6 @@ def _result(position: _Position, prior: GpsPrior | None, query_fov_deg: float) -
         view_url=view_url(row.id, heading, query_fov_deg),
         yaw_deg=round(float(best.yaw_deg), 2),
         member_panorama_ids=position.members,
-        distance_m=(round(haversine_m(prior.lat, prior.lon, row.lat, row.lon), 2)
+        distance_m=(round(float(haversine_m(prior.lat, prior.lon, row.lat, row.lon)), 2)
                     if prior is not None else None),
     )

@@ -6,8 +6,8 @@ Stages (each a small function, switched by ``RankOptions``):
 a. ``score_windows``: every candidate's score is its best window's cosine with the query
    (``heading.window_scores`` + ``heading.estimate_heading``: parabola-refined yaw, margin
    confidence). Candidates are sorted by it. With ``match_query_fov`` and a known query FOV
-   (``fov_source`` "request" or "exif"), only the windows of the nearest FOV are scored: the
-   scale is known, and wider windows otherwise win by pooling more generic content (measured
+   (``QueryFeatures.fov_known``; the rule is ``RankOptions.scoring_fov_deg``), only the windows
+   of the nearest FOV are scored: the scale is known, and wider windows otherwise win by pooling more generic content (measured
    on 6 real panoramas, Lite0: known-FOV 9/9 right scale, median heading error 6.4° against
    6/9 and 13.7° with every FOV competing). Multi-FOV windows are for queries of unknown FOV.
 b. ``spatial_stage`` (``spatial_rescoring``): for the top ``rerank_k`` candidates with a stored
@@ -27,9 +27,9 @@ d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_r
 Stages b and c re-order only the top ``rerank_k`` block: the candidates below it keep their
 window order and stay below it (their scores are on the window scale only).
 
-Whitening (optional) is applied to the query descriptor for the window stage; the stored
-windows are assumed whitened with the same transform. Rendered views are compared with the
-RAW query descriptor (they are raw pooled descriptors too).
+The window stage compares ``query.window_descriptor`` with the candidates' windows: the
+caller hands both in the same space (raw, or both whitened by the index's transform). Rendered
+views are compared with the RAW ``query.descriptor`` (they are raw pooled descriptors too).
 """
 
 from __future__ import annotations
@@ -37,23 +37,21 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from app.vision import heading, rerank
-from app.vision.backbones.base import Backbone
 from app.vision.heading import HeadingEstimate
 from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
 from app.vision.verify import cosine_to, describe_views, render_views
 from app.vision.windows import WindowSet, nearest_fov
 
+if TYPE_CHECKING:  # a type only: the backbones load torch, and Settings import RankOptions
+    from app.vision.backbones.base import Backbone
+
 logger = logging.getLogger(__name__)
-
-
-class _Whitening(Protocol):
-    def apply(self, X: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass
@@ -87,7 +85,7 @@ class RankOptions:
     #: Distinct headings compared by the heading verification.
     verify_candidates: int = 3
     #: Headings closer than this (degrees) count as one, for candidates and confidence.
-    min_sep_deg: float = 30.0
+    min_sep_deg: float = heading.DEFAULT_MIN_SEP_DEG
     #: When the query's FOV is known (source "request" or "exif"), score only the windows of
     #: the FOV nearest to it; with the default FOV every window FOV competes (unknown scale).
     match_query_fov: bool = True
@@ -95,6 +93,12 @@ class RankOptions:
     refine_max_steps: int = 3
     #: Then one more parabola at a quarter stride (3 renders).
     refine_fine: bool = True
+
+    def scoring_fov_deg(self, query: QueryFeatures) -> float | None:
+        """The FOV whose windows alone are scored for ``query`` (the search may look at those
+        only): the query's own when it is known and ``match_query_fov`` is on; None when
+        every window FOV competes."""
+        return query.fov_deg if self.match_query_fov and query.fov_known else None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.rerank_blend <= 1.0:
@@ -177,7 +181,7 @@ def nearest_fov_windows(windows: WindowSet, fov_deg: float) -> WindowSet:
 def score_windows(
     query_descriptor: np.ndarray,
     candidates: Sequence[Candidate],
-    min_sep_deg: float = 30.0,
+    min_sep_deg: float = heading.DEFAULT_MIN_SEP_DEG,
     fov_deg: float | None = None,
 ) -> list[_Work]:
     """Stage a: best-window score, yaw and confidence of every candidate, best first.
@@ -348,19 +352,15 @@ def rank_candidates(
     backbone: Backbone,
     pooling: Pooling,
     pano_width_px: int,
-    whitening: _Whitening | None = None,
 ) -> list[RankedCandidate]:
     """Rank ``candidates`` for ``query`` through the stages ``options`` switch on; best first.
 
     ``pano_width_px`` is the width panoramas were resized to for their feature band (the
-    rendering stages render at that resolution). ``whitening`` (with ``.apply(X)``), when
-    given, whitens the query descriptor for the window stage.
+    rendering stages render at that resolution). The candidates' windows must be in the space
+    of ``query.window_descriptor`` (see the module docstring).
     """
-    q = np.asarray(query.descriptor, dtype=np.float32)
-    if whitening is not None:
-        q = np.asarray(whitening.apply(q[None]), dtype=np.float32)[0]
-    known_fov = options.match_query_fov and query.fov_source != "default"
-    work = score_windows(q, candidates, options.min_sep_deg, query.fov_deg if known_fov else None)
+    q = np.asarray(query.window_descriptor, dtype=np.float32)
+    work = score_windows(q, candidates, options.min_sep_deg, options.scoring_fov_deg(query))
     renderer = _Renderer(backbone, pooling, pano_width_px, query)
     if options.spatial_rescoring:
         work = spatial_stage(work, query, options)

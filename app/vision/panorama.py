@@ -17,14 +17,17 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from app.exceptions import ConfigurationError, InvalidInputError
-from app.vision.backbones.base import Backbone
 from app.vision.pooling import Pooling
 from app.vision.windows import WindowConfig, WindowSet, compute_windows
+
+if TYPE_CHECKING:  # a type only: the backbones load torch, and Settings import PanoramaConfig
+    from app.vision.backbones.base import Backbone
 
 logger = logging.getLogger(__name__)
 

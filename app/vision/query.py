@@ -11,35 +11,57 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from app.exceptions import InvalidInputError
-from app.vision.backbones.base import Backbone
 from app.vision.pooling import Pooling
+
+if TYPE_CHECKING:  # a type only: the backbones load torch (Settings import localize, and so this)
+    from app.vision.backbones.base import Backbone
 
 logger = logging.getLogger(__name__)
 
 #: EXIF FOVs outside this range (degrees) are treated as absent: a fisheye or a broken tag.
 EXIF_FOV_RANGE_DEG = (10.0, 150.0)
+#: The FOV assumed when neither the request nor EXIF gives one (``Settings`` default too).
+DEFAULT_QUERY_FOV_DEG = 90.0
 
 
 @dataclass
 class QueryFeatures:
     """A described query: ``descriptor (K,)`` L2-normalised (NOT whitened), ``fmap (K x h x
-    w)``, the ``fov_deg`` it was resized for and where that came from, and its ``size_px``
-    ``(width, height)`` after the resize."""
+    w)``, the ``fov_deg`` it was resized for and where that came from (``fov_source``:
+    "request", "exif" or "default", see `choose_fov`), and its ``size_px`` ``(width,
+    height)`` after the resize."""
 
     descriptor: np.ndarray
     fmap: np.ndarray
     fov_deg: float
     fov_source: str
     size_px: tuple[int, int]
+    #: The descriptor in the space of the windows it is ranked against, set by whoever put
+    #: the windows there (a whitened index: ``PanoramaIndex.to_search_space``); None: the
+    #: windows are raw and so is ``descriptor``. Rendered views are always compared raw.
+    search_descriptor: np.ndarray | None = None
+
+    @property
+    def fov_known(self) -> bool:
+        """True when the FOV came from the request or the photo's EXIF, not the default."""
+        return self.fov_source != "default"
+
+    @property
+    def window_descriptor(self) -> np.ndarray:
+        """What the candidates' windows are compared with (see ``search_descriptor``)."""
+        return self.descriptor if self.search_descriptor is None else self.search_descriptor
 
 
 def choose_fov(
-    request_fov_deg: float | None, exif_fov_deg: float | None, default_fov_deg: float = 90.0
+    request_fov_deg: float | None,
+    exif_fov_deg: float | None,
+    default_fov_deg: float = DEFAULT_QUERY_FOV_DEG,
 ) -> tuple[float, str]:
     """The query's horizontal FOV and its source: the request's value, else EXIF, else default.
 

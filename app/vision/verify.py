@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from app.vision.backbones.base import Backbone
 from app.vision.pooling import Pooling
 from app.vision.projection import render_perspective
-from app.vision.query import query_size_px
+
+if TYPE_CHECKING:  # a type only: the backbones load torch (Settings import localize, and so this)
+    from app.vision.backbones.base import Backbone
 
 logger = logging.getLogger(__name__)
 
@@ -56,31 +58,3 @@ def cosine_to(query_descriptor: np.ndarray, descriptors: np.ndarray) -> np.ndarr
     q = np.asarray(query_descriptor, dtype=np.float32).reshape(-1)
     q = q / max(float(np.linalg.norm(q)), 1e-12)
     return (np.asarray(descriptors, dtype=np.float32) @ q).astype(np.float32)
-
-
-def verify_by_rendering(
-    query_descriptor: np.ndarray,
-    pano_image: np.ndarray,
-    yaws_deg: Sequence[float],
-    fov_deg: float,
-    backbone: Backbone,
-    pooling: Pooling,
-    pano_width_px: int,
-    pitch_deg: float = 0.0,
-    aspect: float = 4 / 3,
-    size_px: tuple[int, int] | None = None,
-) -> np.ndarray:
-    """Cosine score ``(len(yaws),)`` of ``query_descriptor`` with the view rendered at each yaw.
-
-    Views are rendered at the size a query of ``fov_deg`` and ``aspect`` (width / height) is
-    resized to (``query_size_px``), or at ``size_px`` ``(width, height)`` when given (the
-    query's own size), and described in ONE batched backbone call. ``query_descriptor`` must
-    be the raw pooled descriptor (not whitened), like the rendered ones.
-    """
-    yaws = [float(y) for y in yaws_deg]
-    if not yaws:
-        return np.zeros(0, dtype=np.float32)
-    if size_px is None:
-        size_px = query_size_px(fov_deg, aspect * 1000.0, 1000.0, pano_width_px, backbone.output_stride)
-    views = render_views(pano_image, yaws, fov_deg, pano_width_px, size_px, pitch_deg)
-    return cosine_to(query_descriptor, describe_views(views, backbone, pooling))

@@ -21,6 +21,8 @@ from app.vision.pooling import l2_normalize
 logger = logging.getLogger(__name__)
 
 _KEYS = ("mean", "components", "eigenvalues", "whiten", "eps")
+#: Dimensions kept by default (``Settings.whitening_dim`` too).
+DEFAULT_DIM = 256
 
 
 class PCAWhitening:
@@ -64,7 +66,7 @@ class PCAWhitening:
 
     @classmethod
     def fit(
-        cls, X: np.ndarray, dim: int | None = 256, whiten: bool = True, eps: float = 1e-9
+        cls, X: np.ndarray, dim: int | None = DEFAULT_DIM, whiten: bool = True, eps: float = 1e-9
     ) -> PCAWhitening:
         """Learn from descriptors ``X (N, D)``; ``dim`` is clipped to ``min(N - 1, D)`` (the
         rank of centred data), None = that maximum."""

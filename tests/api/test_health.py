@@ -7,7 +7,8 @@ import logging
 from fastapi.testclient import TestClient
 
 from app import exceptions as exc
-from app.main import create_app, http_status_for
+from app.api.errors import http_status_for
+from app.main import create_app
 from tests.api.conftest import make_settings, synthetic_panorama, upload
 
 
@@ -75,14 +76,17 @@ def test_two_apps_have_separate_metrics(tmp_path):
 
 def test_http_status_for_every_domain_error():
     expected = {
-        exc.BadRequestError("x"): 400, exc.AuthenticationError("x"): 401,
+        exc.AuthenticationError("x"): 401,
         exc.PermissionDeniedError("x"): 403, exc.NotFoundError("x"): 404,
-        exc.ConflictError("x"): 409, exc.PayloadTooLargeError("x"): 413,
+        exc.PayloadTooLargeError("x"): 413,
         exc.UnsupportedMediaError("x"): 415, exc.InvalidInputError("x"): 422,
-        exc.ServiceUnavailableError("x"): 503, exc.PanolocError("x"): 500,
+        exc.ServiceUnavailableError("x"): 503, exc.ConfigurationError("x"): 503,
+        exc.StorageError("x"): 503, exc.PanolocError("x"): 500,
     }
     for error, status in expected.items():
         assert http_status_for(error) == status, error
+    # Every class of the exception module is in the map (a new one must be added there).
+    assert {type(e) for e in expected} == set(exc.PanolocError.__subclasses__()) | {exc.PanolocError}
 
 
 def test_unexpected_error_is_500_internal_error_and_logged(client, caplog, monkeypatch):
@@ -92,7 +96,7 @@ def test_unexpected_error_is_500_internal_error_and_logged(client, caplog, monke
         raise RuntimeError("secret internals")
 
     monkeypatch.setattr(ingest, "list_panoramas", boom)
-    with caplog.at_level(logging.ERROR, logger="app.main"):
+    with caplog.at_level(logging.ERROR, logger="app.api.errors"):
         r = client.get("/panoramas")
     assert r.status_code == 500 and r.json() == {"detail": "internal error"}
     assert any("unhandled error" in rec.message for rec in caplog.records)

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.core.geo import haversine_m
 from app.eval.dataset import (
     SANITY_COMMENT,
-    haversine_m,
     heading_error_deg,
     load_dataset,
     load_manifest,

@@ -226,14 +226,10 @@ def test_vgg16_loads_both_layouts_with_stride_16(vgg_files, layout):
         assert fmap.shape == (512, h // 16, w // 16)
         assert (fmap >= 0).all() and fmap.max() > 0  # ends with conv5_3's ReLU
     if layout == "torchvision":
-        assert model.checkpoint_meta is None and model.learned_gem_p is None
-        assert model.checkpoint_whitening is None
+        assert model.learned_gem_p is None
         assert model.input_mean == pytest.approx((123.675, 116.28, 103.53))
     else:
-        assert model.checkpoint_meta["architecture"] == "vgg16"
         assert model.learned_gem_p == pytest.approx(2.7)
-        assert model.checkpoint_whitening["weight"].shape == (16, 512)
-        assert model.checkpoint_whitening["bias"][3] == 3.0
         assert model.input_mean == pytest.approx((127.5, 102.0, 76.5))  # meta mean x 255
         assert model.input_std == pytest.approx((51.0, 63.75, 76.5))
 
@@ -346,5 +342,5 @@ def test_cirtorch_checkpoint_with_numpy_whitening_in_meta(tmp_path):
     path = tmp_path / "vgg16_lw.pth"
     torch.save(ckpt, path)
     model = create_backbone("vgg16", {"weights_path": path})
-    assert model.checkpoint_meta["Lw"]["retrieval-SfM-120k"]["ss"]["P"].shape == (512, 512)
     assert model.learned_gem_p == pytest.approx(2.7)
+    assert model.input_mean == pytest.approx((127.5, 102.0, 76.5))  # the meta was read

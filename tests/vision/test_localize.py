@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,7 @@ from app.vision.panorama import PanoramaConfig, extract_panorama
 from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import describe_query
-from app.vision.verify import verify_by_rendering
+from app.vision.verify import cosine_to, describe_views, render_views
 from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowConfig
 from tests.vision.test_acceptance import synthetic_panorama
@@ -57,8 +59,8 @@ def test_heading_verification_refines_the_heading(db):
     assert {"verify", "verify_margin", "refine_offset_deg"} <= set(top.stages)
     # (Accuracy is the acceptance test's, with the real backbone.) The refinement climbs:
     # the rendered score at the final yaw is at least the verified window heading's.
-    final = verify_by_rendering(q.descriptor, images[1], [top.yaw_deg], top.fov_deg, backbone,
-                                pooling, WIDTH, size_px=q.size_px)[0]
+    view = render_views(images[1], [top.yaw_deg], top.fov_deg, WIDTH, q.size_px)
+    final = cosine_to(q.descriptor, describe_views(view, backbone, pooling))[0]
     assert final >= top.stages["verify"] - 1e-4
     half_stride_deg = 360.0 / 16 / 2
     assert abs(top.stages["refine_offset_deg"]) <= 4.5 * half_stride_deg
@@ -101,17 +103,31 @@ def test_unknown_fov_searches_every_window_fov(db):
     assert set(w.fov_deg) == {90.0} and len(w) == 16
 
 
-def test_whitening_is_applied_to_the_query(db):
+def test_the_window_stage_compares_the_query_in_the_windows_space(db):
     backbone, pooling, _, cands = db
     white = PCAWhitening.fit(np.concatenate([c.windows.descriptors for c in cands]), dim=32)
-    whitened = [Candidate(c.key, type(c.windows)(white.apply(c.windows.descriptors), c.windows.yaw_deg,
-                c.windows.fov_deg, c.windows.width_cells, c.windows.start_cell)) for c in cands]
+    whitened = [Candidate(c.key, replace(c.windows, descriptors=white.apply(c.windows.descriptors)))
+                for c in cands]
     q = _query(db, 1, 37.0)
-    ranked = rank_candidates(q, whitened, RankOptions(heading_verify=False), backbone, pooling, WIDTH,
-                             whitening=white)
+    assert q.window_descriptor is q.descriptor  # raw until someone puts it in another space
+    qw = replace(q, search_descriptor=white.apply(q.descriptor[None])[0])
+    ranked = rank_candidates(qw, whitened, RankOptions(heading_verify=False), backbone, pooling, WIDTH)
     assert len(ranked) == 3 and all(-1.0 <= r.score <= 1.0 for r in ranked)
-    with pytest.raises(ValueError):  # an un-whitened query against whitened windows
+    for r in ranked:  # known FOV: the best whitened 90° window, scored against the whitened query
+        windows = whitened[r.key].windows
+        best = (windows.descriptors[windows.fov_deg == 90.0] @ qw.search_descriptor).max()
+        assert r.window_score == pytest.approx(float(best), abs=1e-5)
+    with pytest.raises(ValueError):  # the raw query against whitened windows
         rank_candidates(q, whitened, RankOptions(heading_verify=False), backbone, pooling, WIDTH)
+
+
+def test_the_known_fov_rule(db):
+    q = _query(db, 1, 37.0, fov_deg=75.0)
+    assert q.fov_known and RankOptions().scoring_fov_deg(q) == 75.0
+    assert RankOptions(match_query_fov=False).scoring_fov_deg(q) is None
+    guessed = replace(q, fov_source="default")
+    assert not guessed.fov_known and RankOptions().scoring_fov_deg(guessed) is None
+    assert replace(q, fov_source="exif").fov_known
 
 
 def test_bad_options():

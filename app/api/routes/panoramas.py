@@ -4,7 +4,7 @@ service function, return a schema."""
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
@@ -25,6 +25,7 @@ from app.schemas import (
     PanoramaCreatedPublic,
     PanoramaListPublic,
     PanoramaPublic,
+    PanoramaStatusName,
 )
 from app.services import ingest, views
 
@@ -124,7 +125,7 @@ async def upload_panorama(
 def list_panoramas(
     session: SessionDep,
     status_filter: Annotated[
-        Literal["queued", "processing", "ready", "failed"] | None,
+        PanoramaStatusName | None,
         Query(alias="status", description="Only panoramas in this state"),
     ] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,

@@ -39,12 +39,10 @@ class Backbone(nn.Module):
     input_std: tuple[float, float, float] = (1.0, 1.0, 1.0)
     #: "rgb" or "bgr": channel order the weights expect.
     channel_order: str = "rgb"
-    #: From a cnnimageretrieval-pytorch checkpoint (else None): its ``meta`` dict, its learned
-    #: GeM exponent (``pool.p``) and its learned whitening ``{"weight": D x K, "bias": D}``
-    #: (``whiten.*``, applied as ``weight @ descriptor + bias``), for the service to use.
-    checkpoint_meta: dict[str, Any] | None = None
+    #: The GeM exponent learned with the weights (``pool.p`` of a cnnimageretrieval-pytorch
+    #: checkpoint; else None): the service pools with it unless PANOLOC_GEM_P is set
+    #: (`app.services.model.pooling_conf_from_settings`).
     learned_gem_p: float | None = None
-    checkpoint_whitening: dict[str, np.ndarray] | None = None
 
     def __init__(self, conf: dict[str, Any] | None = None):
         super().__init__()
@@ -230,17 +228,17 @@ _RETRIEVAL_EXTRA_PREFIXES = ("whiten.", "lwhiten.", "pool.", "rpool.")
 def take_retrieval_extras(
     backbone: Backbone, state: dict[str, torch.Tensor], meta: dict[str, Any]
 ) -> dict[str, torch.Tensor]:
-    """Keep the non-backbone parts of a cnnimageretrieval-pytorch checkpoint on ``backbone``
-    and return the state dict without them.
+    """Take the non-backbone parts of a cnnimageretrieval-pytorch checkpoint out of its state
+    dict and return the rest.
 
-    Sets ``checkpoint_meta`` (when ``meta`` is not empty), ``learned_gem_p`` (``pool.p``, one
-    value), ``checkpoint_whitening`` (``whiten.weight``/``whiten.bias`` as numpy) and, when
-    ``meta`` has ``mean``/``std`` (on 0..1 in that code base), ``input_mean``/``input_std``.
+    Sets ``learned_gem_p`` (``pool.p``, one value) and, when ``meta`` has ``mean``/``std`` (on
+    0..1 in that code base), ``input_mean``/``input_std``. The checkpoint's learned whitening
+    (``whiten.*``, ``meta["Lw"]``) is not used: the service learns its own from the database
+    (``PANOLOC_WHITENING``), which its windows and queries are compared in.
     """
     extras = {k: v for k, v in state.items() if k.startswith(_RETRIEVAL_EXTRA_PREFIXES)}
     state = {k: v for k, v in state.items() if k not in extras}
     if meta:
-        backbone.checkpoint_meta = meta
         for attr, key in (("input_mean", "mean"), ("input_std", "std")):
             values = meta.get(key)
             if values is not None:
@@ -255,13 +253,7 @@ def take_retrieval_extras(
     p = extras.get("pool.p")
     if p is not None and p.numel() == 1:
         backbone.learned_gem_p = float(p.item())
-    if "whiten.weight" in extras:
-        weight = extras["whiten.weight"].float().numpy()
-        bias = extras.get("whiten.bias")
-        backbone.checkpoint_whitening = {
-            "weight": weight,
-            "bias": bias.float().numpy() if bias is not None else np.zeros(len(weight), np.float32),
-        }
     if extras:
-        logger.info("checkpoint extras kept on %s: %s", backbone.name, sorted(extras))
+        logger.info("checkpoint extras of %s: %s (learned GeM p: %s)", backbone.name,
+                    sorted(extras), backbone.learned_gem_p)
     return state

@@ -3,8 +3,8 @@ paper's backbone. No bundled weights: conf ``weights_path`` is required.
 
 Loads a torchvision-layout state dict (``features.0.weight`` ... ``features.28.bias``;
 ``classifier.*`` is ignored) or a cnnimageretrieval-pytorch checkpoint (``{"state_dict":
-{"features.*", "whiten.*"?, "pool.p"?}, "meta": {...}}``); the extras of the latter are kept
-on the backbone (see ``base.take_retrieval_extras``) for the service to use.
+{"features.*", "whiten.*"?, "pool.p"?}, "meta": {...}}``), whose learned GeM p and input
+normalisation are kept (see ``base.take_retrieval_extras``).
 """
 
 from __future__ import annotations

@@ -1,0 +1,91 @@
+"""Every error response of the API is made here: the domain exceptions' HTTP status map (the
+only place that knows HTTP codes) and the exception handler.
+
+Every error body is ``{"detail": "..."}`` (request validation adds ``errors``, the fields
+FastAPI found wrong). Starlette picks a handler by the class of the exception, so the
+handler is registered once for each root the framework can raise — our `PanolocError`, FastAPI's
+`RequestValidationError`, Starlette's `HTTPException` (404 and 405 for unknown routes,
+413 from the body-size limit) and `Exception` (anything unexpected: 500) — and it is the
+same function for all four.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app import exceptions as exc
+
+logger = logging.getLogger(__name__)
+
+#: Domain exception -> HTTP status; the first matching class wins (subclasses first).
+STATUS_BY_CLASS: list[tuple[type[exc.PanolocError], int]] = [
+    (exc.AuthenticationError, 401),
+    (exc.PermissionDeniedError, 403),
+    (exc.NotFoundError, 404),
+    (exc.PayloadTooLargeError, 413),
+    (exc.UnsupportedMediaError, 415),
+    (exc.InvalidInputError, 422),
+    (exc.ServiceUnavailableError, 503),
+    (exc.ConfigurationError, 503),
+    (exc.StorageError, 503),
+]
+
+
+def http_status_for(error: exc.PanolocError) -> int:
+    """The HTTP status of a domain error; 500 for one the table does not list."""
+    for cls, status in STATUS_BY_CLASS:
+        if isinstance(error, cls):
+            return status
+    return 500
+
+
+def _validation_detail(errors: list[dict]) -> str:
+    """FastAPI's validation errors as one readable line: ``lat: ...; image: field required``."""
+    parts = []
+    for error in errors:
+        loc = [str(p) for p in error.get("loc", ()) if p not in ("body", "query", "path", "header")]
+        field = ".".join(loc) or "request"
+        if error.get("type") == "missing":
+            parts.append(f"{field}: field required")
+        else:
+            parts.append(f"{field}: {error.get('msg', 'invalid value')}")
+    return "; ".join(parts) or "the request is invalid"
+
+
+async def handle_error(request: Request, error: Exception) -> JSONResponse:
+    """The one exception handler (see the module docstring)."""
+    where = f"{request.method} {request.url.path}"
+    if isinstance(error, exc.PanolocError):
+        status = http_status_for(error)
+        if status == 503:  # expected while starting or when the disk is full: not a bug
+            logger.warning("503 on %s: %s", where, error.message)
+        elif status >= 500:
+            logger.error("%s on %s: %s", type(error).__name__, where, error.message)
+        return JSONResponse({"detail": error.message}, status_code=status)
+    if isinstance(error, RequestValidationError):
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}
+            for e in error.errors()
+        ]
+        return JSONResponse({"detail": _validation_detail(error.errors()), "errors": errors},
+                            status_code=422)
+    if isinstance(error, StarletteHTTPException):
+        detail = error.detail if isinstance(error.detail, str) else str(error.detail)
+        if error.status_code == 404 and detail == "Not Found":
+            detail = f"no such endpoint: {where} (see /docs)"
+        elif error.status_code == 405:
+            detail = f"method {request.method} is not allowed on {request.url.path} (see /docs)"
+        return JSONResponse({"detail": detail}, status_code=error.status_code,
+                            headers=getattr(error, "headers", None))
+    logger.error("unhandled error on %s", where, exc_info=error)
+    return JSONResponse({"detail": "internal error"}, status_code=500)
+
+
+def install_exception_handlers(app: FastAPI) -> None:
+    for cls in (exc.PanolocError, RequestValidationError, StarletteHTTPException, Exception):
+        app.add_exception_handler(cls, handle_error)

@@ -1,0 +1,25 @@
+import math
+
+import numpy as np
+import pytest
+
+from app.core.geo import EARTH_RADIUS_M, haversine_m
+
+
+def test_known_distances():
+    # 0.001° of latitude is 111.19 m on the mean-radius sphere.
+    assert haversine_m(47.0, 8.0, 47.001, 8.0) == pytest.approx(111.19, rel=1e-3)
+    assert haversine_m(47.0, 8.0, 47.0, 8.0) == 0.0
+    # A quarter of the equator, and antipodes (where rounding pushes the argument past 1).
+    assert haversine_m(0.0, 0.0, 0.0, 90.0) == pytest.approx(math.pi / 2 * EARTH_RADIUS_M)
+    assert haversine_m(10.0, 20.0, -10.0, -160.0) == pytest.approx(math.pi * EARTH_RADIUS_M)
+    # Across the antimeridian: 1° of longitude at the equator, not 359°.
+    assert haversine_m(0.0, 179.5, 0.0, -179.5) == pytest.approx(math.pi / 180 * EARTH_RADIUS_M)
+
+
+def test_broadcasts_over_arrays():
+    lats = np.array([47.0, 47.001, 47.002])
+    d = haversine_m(47.0, 8.0, lats, np.full(3, 8.0))
+    assert d.shape == (3,)
+    np.testing.assert_allclose(d, [0.0, 111.19, 222.39], rtol=1e-3, atol=1e-9)
+    assert d[2] == pytest.approx(haversine_m(47.0, 8.0, 47.002, 8.0))
