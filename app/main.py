@@ -26,8 +26,14 @@ from fastapi_offline import FastAPIOffline
 
 from app.api.errors import install_exception_handlers
 from app.api.middleware import install_middleware
+from app.api.routes import api_router
 from app.core.config import Settings, get_settings
+from app.core.db import make_engine, run_migrations
+from app.index import PanoramaIndex
 from app.services.metrics import Metrics, status_counts
+from app.services.model import VisionModel
+from app.services.views import PanoramaCache
+from app.storage import DescriptorStore, ImageStore
 
 logger = logging.getLogger(__name__)
 
@@ -100,12 +106,6 @@ class IndexRefresher:
 
 
 def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
-    from app.core.db import make_engine, run_migrations
-    from app.index import PanoramaIndex
-    from app.services.model import VisionModel
-    from app.services.views import PanoramaCache
-    from app.storage import DescriptorStore, ImageStore
-
     state = app.state
     if settings.api_key is None:
         logger.warning("PANOLOC_API_KEY is not set: anyone who can reach this service can "
@@ -189,8 +189,6 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
     for name in ("engine", "model", "index", "image_store", "descriptor_store", "view_cache",
                  "refresher", "worker", "worker_stop"):
         setattr(app.state, name, None)
-
-    from app.api.routes import api_router
 
     install_exception_handlers(app)
     app.include_router(api_router)

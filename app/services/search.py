@@ -64,8 +64,6 @@ def ids_within(session: Session, prior: GpsPrior) -> set[int]:
             if lo >= -180 and hi <= 180:
                 query = query.where(Panorama.lon >= lo, Panorama.lon <= hi)
     rows = session.execute(query).all()
-    if not rows:
-        return set()
     lats = np.array([lat for _, lat, _ in rows], dtype=float)
     lons = np.array([lon for _, _, lon in rows], dtype=float)
     inside = haversine_m(prior.lat, prior.lon, lats, lons) <= prior.radius_m
@@ -89,7 +87,8 @@ def group_positions(ranked: list[RankedCandidate], rows: dict[int, Panorama], me
         row = rows.get(int(result.key))
         if row is None:  # deleted while we searched
             continue
-        near = np.flatnonzero(haversine_m(row.lat, row.lon, np.array(lats), np.array(lons)) < merge_m)
+        distances_m = haversine_m(row.lat, row.lon, np.array(lats), np.array(lons))
+        near = np.flatnonzero(distances_m < merge_m)
         if len(near):
             positions[near[0]].members.append(row.id)
         else:
@@ -181,6 +180,7 @@ def _candidate(
     except StorageError as exc:  # deleted (or its file lost) between search and now
         logger.warning("panorama %s left out of this answer: %s", row.id, exc.message)
         return None
+    # In the index's space, like the query's search_descriptor (see `locate`).
     windows = replace(stored.windows, descriptors=index.to_search_space(stored.windows.descriptors))
     image_path = row.image_path
     try:

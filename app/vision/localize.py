@@ -7,9 +7,10 @@ a. ``score_windows``: every candidate's score is its best window's cosine with t
    (``heading.window_scores`` + ``heading.estimate_heading``: parabola-refined yaw, margin
    confidence). Candidates are sorted by it. With ``match_query_fov`` and a known query FOV
    (``QueryFeatures.fov_known``; the rule is ``RankOptions.scoring_fov_deg``), only the windows
-   of the nearest FOV are scored: the scale is known, and wider windows otherwise win by pooling more generic content (measured
-   on 6 real panoramas, Lite0: known-FOV 9/9 right scale, median heading error 6.4° against
-   6/9 and 13.7° with every FOV competing). Multi-FOV windows are for queries of unknown FOV.
+   of the nearest FOV are scored: the scale is known, and wider windows otherwise win by
+   pooling more generic content (measured on 6 real panoramas, Lite0: known-FOV 9/9 right
+   scale, median heading error 6.4° against 6/9 and 13.7° with every FOV competing).
+   Multi-FOV windows are for queries of unknown FOV.
 b. ``spatial_stage`` (``spatial_rescoring``): for the top ``rerank_k`` candidates with a stored
    band, score = mean(window score, ``rerank.spatial_rescore`` score); the yaw becomes the
    spatial one.

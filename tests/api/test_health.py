@@ -86,7 +86,8 @@ def test_http_status_for_every_domain_error():
     for error, status in expected.items():
         assert http_status_for(error) == status, error
     # Every class of the exception module is in the map (a new one must be added there).
-    assert {type(e) for e in expected} == set(exc.PanolocError.__subclasses__()) | {exc.PanolocError}
+    classes = set(exc.PanolocError.__subclasses__()) | {exc.PanolocError}
+    assert {type(e) for e in expected} == classes
 
 
 def test_unexpected_error_is_500_internal_error_and_logged(client, caplog, monkeypatch):
