@@ -202,14 +202,13 @@ class PanoramaIndex:
                 raise ValueError(
                     f"query descriptor has {q.shape[1]} dims, the index holds {self._input_dim}"
                 )
-            if self.whitening is not None:
-                q = np.ascontiguousarray(self.whitening.apply(q), dtype=np.float32)
+            q = vectors.to_search_space(q, self.whitening)
             return self.windows_index.search(q, top_n, allowed_ids, fov_deg)
 
-    def windows_of(self, panorama_id: int) -> StoredDescriptors:
-        """The stored descriptors (windows, band) of a panorama, cached in memory (delegates to
-        `descriptor_cache`; callers may use that directly)."""
-        return self.descriptor_cache.load(panorama_id)
+    def to_search_space(self, X: np.ndarray) -> np.ndarray:
+        """Raw descriptors ``(N, D)`` -> the space the index compares in (whitened when the
+        index whitens), float32: what the ranking's windows and query must be in too."""
+        return vectors.to_search_space(X, self.whitening)
 
     # --- snapshot ------------------------------------------------------------------------
     @property

@@ -44,10 +44,15 @@ def fit_whitening(loaded: dict[int, StoredDescriptors], dim: int) -> PCAWhitenin
     return whitening
 
 
-def index_vectors(stored: StoredDescriptors, whitening: PCAWhitening | None) -> np.ndarray:
-    """A panorama's window descriptors as the index stores them: ``(N, dim)`` float32,
-    whitened when ``whitening`` is given."""
-    x = stored.windows.descriptors
+def to_search_space(X: np.ndarray, whitening: PCAWhitening | None) -> np.ndarray:
+    """Raw descriptors ``(N, D)`` -> the space the index's vectors are in: ``(N, dim)``
+    float32, whitened when ``whitening`` is given. The ONE place the whitening is applied
+    (index vectors, queries, and the windows the ranking compares)."""
     if whitening is not None:
-        x = whitening.apply(x)
-    return np.ascontiguousarray(x, dtype=np.float32)
+        X = whitening.apply(X)
+    return np.ascontiguousarray(X, dtype=np.float32)
+
+
+def index_vectors(stored: StoredDescriptors, whitening: PCAWhitening | None) -> np.ndarray:
+    """A panorama's window descriptors as the index stores them (`to_search_space`)."""
+    return to_search_space(stored.windows.descriptors, whitening)

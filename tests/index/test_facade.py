@@ -1,5 +1,5 @@
 """`PanoramaIndex`: rebuild from the DB and the descriptor files, incremental sync, remove,
-whitening, the descriptor cache behind `windows_of`."""
+whitening, the descriptor cache (`descriptor_cache`)."""
 
 from __future__ import annotations
 
@@ -90,15 +90,15 @@ def test_missing_descriptor_file_is_left_out_not_fatal(db_settings, db_engine):
     assert index.panorama_ids == {good}
 
 
-def test_windows_of_returns_the_stored_windows(db_settings, db_engine):
+def test_descriptor_cache_returns_the_stored_windows(db_settings, db_engine):
     pid = make_ready(db_settings, db_engine, 4)
     index = PanoramaIndex(db_settings, FP)
     index.rebuild(db_engine)
-    stored = index.windows_of(pid)
+    stored = index.descriptor_cache.load(pid)
     assert len(stored.windows) == N_WINDOWS and stored.map_width_cells == 8
-    assert index.windows_of(pid) is stored  # cached
+    assert index.descriptor_cache.load(pid) is stored  # cached
     index.remove(pid)  # a dropped panorama's descriptors may change (re-extraction): re-read
-    assert index.windows_of(pid) is not stored
+    assert index.descriptor_cache.load(pid) is not stored
 
 
 def test_query_of_the_wrong_dimension_is_a_clear_error(db_settings, db_engine):
