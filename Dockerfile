@@ -14,9 +14,11 @@ RUN apt-get update \
 
 WORKDIR /app
 
-# The CPU torch wheel comes from PyTorch's CPU index: PyPI's default build of the same
-# version (pinned exactly in pyproject.toml) would pull several GB of CUDA libraries.
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+# The CPU torch wheel comes from PyTorch's CPU index: the default index's Linux build of the
+# same version (pinned exactly in pyproject.toml) would pull several GB of CUDA libraries.
+# A GPU image: --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128 (as `make`).
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+RUN pip install --index-url "$TORCH_INDEX" torch==2.13.0
 
 COPY pyproject.toml README.md alembic.ini ./
 COPY app ./app
