@@ -101,6 +101,12 @@ class Settings(BaseSettings):
     worker_max_attempts: int = Field(3, ge=1, description="Tries before a panorama is failed.")
     index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
 
+    map_tile_url: str | None = Field(
+        None,
+        description="Base-map tile URL of the web page, e.g. "
+        "https://tile.openstreetmap.org/{z}/{x}/{y}.png; unset: none (the page works offline).",
+    )
+
     log_level: str = Field("INFO", description="Python logging level.")
 
     @field_validator("window_fovs_deg")

@@ -1,5 +1,6 @@
-// panoloc web page: locate a photo, see all panoramas on a local map, upload panoramas.
-// Plain JS, no dependencies: talks to the JSON API of the same server (relative URLs).
+// panoloc web page: locate a photo, see the panoramas and the results on a map, upload
+// panoramas. Plain JS; the one library is Leaflet, vendored under vendor/ (no CDN: the page
+// works offline). It talks to the JSON API of the same server (relative URLs).
 "use strict";
 
 const $ = (sel) => document.querySelector(sel);
@@ -7,8 +8,28 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 const KEY_STORAGE = "panoloc.apiKey";
 const VIEW_WIDTH_PX = 480;
 const POLL_MS = 1000;
+// How often the page checks for panoramas added or removed elsewhere (CLI, other pages).
+const REFRESH_MS = 5000;
+// The view cone of the best result, in screen pixels; the map keeps this much margin around
+// the results so that the cone stays inside the frame.
+const CONE_RADIUS_PX = 42;
+const FIT_PADDING_PX = CONE_RADIUS_PX + 8;
+const MAX_ZOOM = 21;
+const FIT_MAX_ZOOM = 18;
+// Above this many panoramas the dots go on a canvas: thousands of SVG nodes make panning slow.
+const SVG_DOTS_MAX = 5000;
+// The manifest columns `panoloc ingest` reads (app/cli.py), first match wins.
+const FILE_COLUMNS = ["file", "path", "image", "filename"];
+const EXTERNAL_ID_COLUMNS = ["external_id", "place_id"];
+const TIMING_ORDER = ["decode", "cnn", "search", "load", "rank", "verify"];
+const TIMING_LABELS = { cnn: "CNN" };
+const FOV_SOURCES = { request: "as given", exif: "from the photo's EXIF", default: "unknown, so the default" };
 
-const state = { panoramas: [], results: [], queryUrl: null, queryFile: null };
+const state = {
+  panoramas: [], results: [], queryFovDeg: null, queryUrl: null, queryFile: null,
+  listingSignature: null, loading: null, manifest: null,
+};
+const map = { leaflet: null, dots: null, hits: null, svg: null, canvas: null, fitted: false };
 
 // ---------------------------------------------------------------- helpers
 
@@ -79,6 +100,7 @@ function showError(node, message) {
 }
 
 const fmt = (x, digits) => (x === null || x === undefined ? "—" : Number(x).toFixed(digits));
+const plural = (n, word) => `${n} ${word}${n === 1 ? "" : "s"}`;
 
 function compass(headingDeg, sizePx = 44) {
   const svg = el("svg:svg", {
@@ -103,6 +125,8 @@ function selectTab(tab) {
     t.tabIndex = on ? 0 : -1;
     document.getElementById(t.getAttribute("aria-controls")).hidden = !on;
   }
+  // Leaflet measures its box when it draws: a map that was hidden must measure again.
+  if (tab.id === "tab-locate" && map.leaflet) map.leaflet.invalidateSize();
 }
 
 function initTabs() {
@@ -121,72 +145,167 @@ function initTabs() {
 
 // ---------------------------------------------------------------- map
 
-async function loadPanoramas() {
-  const items = [];
-  for (let offset = 0; ; offset += 500) {
-    const page = await api(`panoramas?status=ready&limit=500&offset=${offset}`);
-    items.push(...page.items);
-    if (!page.items.length || items.length >= page.total) break;
-  }
-  state.panoramas = items;
-  drawMap();
-}
+// Faint squares that pan and zoom with the map: a sense of movement and scale without tiles.
+const PaperLayer = L.GridLayer.extend({
+  createTile() { return el("div", { class: "paper-tile" }); },
+});
 
-// Equirectangular projection over the data's bounding box: x = lon * cos(mid lat), y = -lat.
-function makeProjection(points, widthPx, heightPx, marginPx) {
-  const lats = points.map((p) => p.lat), lons = points.map((p) => p.lon);
-  const midLat = (Math.min(...lats) + Math.max(...lats)) / 2;
-  const k = Math.cos((midLat * Math.PI) / 180);
-  const xs = lons.map((l) => l * k), ys = lats.map((l) => -l);
-  let [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
-  const minSpan = 0.0005; // ~50 m, so a single panorama sits in the middle
-  if (x1 - x0 < minSpan) { const c = (x0 + x1) / 2; x0 = c - minSpan / 2; x1 = c + minSpan / 2; }
-  if (y1 - y0 < minSpan) { const c = (y0 + y1) / 2; y0 = c - minSpan / 2; y1 = c + minSpan / 2; }
-  const scale = Math.min((widthPx - 2 * marginPx) / (x1 - x0), (heightPx - 2 * marginPx) / (y1 - y0));
-  const ox = (widthPx - scale * (x1 - x0)) / 2, oy = (heightPx - scale * (y1 - y0)) / 2;
-  return (lat, lon) => [ox + (lon * k - x0) * scale, oy + (-lat - y0) * scale];
-}
-
-function drawMap() {
-  const svg = $("#map");
-  const [w, h, margin] = [400, 300, 24];
-  for (const node of [...svg.children]) if (node.tagName !== "title") node.remove();
-  const pts = [...state.panoramas, ...state.results];
-  const caption = $("#map-caption");
-  if (!pts.length) {
-    caption.textContent = "No panoramas indexed yet: add some on the Upload tab.";
-    return;
-  }
-  const project = makeProjection(pts, w, h, margin);
-  svg.append(el("svg:rect", { x: 0, y: 0, width: w, height: h, class: "map-bg" }));
-  const dots = el("svg:g", { class: "dots" });
-  for (const p of state.panoramas) {
-    const [x, y] = project(p.lat, p.lon);
-    const dot = el("svg:circle", { cx: x, cy: y, r: 3.5, class: "pano", "data-id": p.id });
-    const label = p.external_id ? `${p.id} (${p.external_id})` : p.id;
-    dot.append(el("svg:title", { text: `${label}\n${fmt(p.lat, 6)}, ${fmt(p.lon, 6)}` }));
-    dots.append(dot);
-  }
-  svg.append(dots);
-  const hits = el("svg:g", { class: "hits" });
-  state.results.forEach((r, i) => {
-    const [x, y] = project(r.lat, r.lon);
-    if (i === 0) {
-      hits.append(el("svg:path", {
-        d: "M0,-30 L6,-16 L-6,-16 Z M-1.5,-16 L1.5,-16 L1.5,-9 L-1.5,-9 Z", class: "hit-arrow",
-        transform: `translate(${x},${y}) rotate(${r.heading_deg})`,
-      }));
-    }
-    const g = el("svg:g", { class: i === 0 ? "hit top" : "hit", "data-id": r.panorama_id });
-    const c = el("svg:circle", { cx: x, cy: y, r: 8, class: "hit-dot" });
-    c.append(el("svg:title", { text: `#${i + 1} ${r.panorama_id} score ${fmt(r.score, 3)}` }));
-    g.append(c, el("svg:text", { x, y: y + 3.5, "text-anchor": "middle", text: String(i + 1) }));
-    hits.append(g);
+function initMap(config) {
+  const leaflet = L.map("map", {
+    zoomSnap: 0.25, maxZoom: MAX_ZOOM, minZoom: 1, worldCopyJump: true, zoomControl: true,
   });
-  svg.append(hits);
+  leaflet.attributionControl.setPrefix('<a href="https://leafletjs.com">Leaflet</a>');
+  leaflet.setView([20, 0], 1);
+  new PaperLayer({ tileSize: 128 }).addTo(leaflet);
+  if (config.map_tile_url) addBaseLayer(leaflet, config.map_tile_url);
+  L.control.scale({ imperial: false, maxWidth: 130, position: "bottomleft" }).addTo(leaflet);
+  const FitControl = L.Control.extend({
+    onAdd() {
+      const button = el("button", {
+        type: "button", class: "map-fit", title: "Show all panoramas", "aria-label": "Show all panoramas",
+        text: "⤢",
+      });
+      L.DomEvent.disableClickPropagation(button);
+      button.addEventListener("click", () => fitAll());
+      return el("div", { class: "leaflet-bar" }, button);
+    },
+  });
+  new FitControl({ position: "topleft" }).addTo(leaflet);
+  map.leaflet = leaflet;
+  map.svg = L.svg();
+  map.canvas = L.canvas();
+  map.dots = L.layerGroup().addTo(leaflet);
+  map.hits = L.layerGroup().addTo(leaflet);
+}
+
+function addBaseLayer(leaflet, url) {
+  let host = url;
+  try { host = new URL(url.replace(/\{[a-z]+\}/g, "0"), document.baseURI).host; } catch (_) { /* shown as given */ }
+  const credit = el("span", { text: `base map: ${host}` });
+  const layer = L.tileLayer(url, {
+    maxNativeZoom: 19, maxZoom: MAX_ZOOM, attribution: credit.outerHTML, className: "base-tiles",
+  });
+  let failed = false;
+  layer.on("tileerror", () => {
+    if (failed) return;
+    failed = true;
+    $("#map-note").textContent = `The base map (${host}) does not load here; the panoramas are drawn anyway.`;
+  });
+  layer.addTo(leaflet);
+}
+
+async function loadPanoramas() {
+  // One listing at a time: the periodic check and an upload may both ask for one.
+  if (state.loading) return state.loading;
+  state.loading = (async () => {
+    const byId = new Map();
+    let signature = null;
+    for (let offset = 0; ; offset += 500) {
+      const page = await api(`panoramas?status=ready&limit=500&offset=${offset}`);
+      if (offset === 0) signature = listingSignature(page);
+      for (const p of page.items) byId.set(p.id, p);
+      if (!page.items.length || offset + page.items.length >= page.total) break;
+    }
+    state.panoramas = [...byId.values()];
+    state.listingSignature = signature;
+    drawPanoramas();
+  })();
+  try { await state.loading; } finally { state.loading = null; }
+}
+
+// Newest first: a change shows in the count or in the newest id (one small request).
+const listingSignature = (page) => `${page.total}:${page.items.length ? page.items[0].id : ""}`;
+
+async function refreshIfChanged() {
+  if (document.hidden || state.loading) return;
+  const page = await api("panoramas?status=ready&limit=1");
+  if (listingSignature(page) !== state.listingSignature) await loadPanoramas();
+}
+
+function fitAll() {
+  const points = [...state.panoramas, ...state.results].map((p) => [p.lat, p.lon]);
+  if (!points.length) return false;
+  map.leaflet.fitBounds(L.latLngBounds(points), {
+    padding: [FIT_PADDING_PX, FIT_PADDING_PX], maxZoom: FIT_MAX_ZOOM, animate: false,
+  });
+  map.fitted = true;
+  return true;
+}
+
+function drawPanoramas() {
   const n = state.panoramas.length;
-  caption.textContent = `${n} indexed panorama${n === 1 ? "" : "s"}` +
-    (state.results.length ? `; numbered: the results, arrow: heading of the best` : "");
+  if (!map.fitted) fitAll();
+  map.dots.clearLayers();
+  const renderer = n > SVG_DOTS_MAX ? map.canvas : map.svg;
+  for (const p of state.panoramas) {
+    const label = p.external_id ? `${p.id} (${p.external_id})` : String(p.id);
+    const dot = L.circleMarker([p.lat, p.lon], {
+      renderer, radius: 5, className: "pano", color: "#ffffff", weight: 1.5,
+      fillColor: "#2f6fc4", fillOpacity: 1,
+    }).bindPopup(() => el("div", {}, el("strong", { text: `panorama ${label}` }), el("br"),
+      `${fmt(p.lat, 6)}, ${fmt(p.lon, 6)}`));  // elements, not HTML: external ids are anyone's text
+    dot.addTo(map.dots);
+    const path = renderer === map.svg && dot.getElement();
+    if (path) {
+      path.setAttribute("data-id", p.id);
+      path.append(el("svg:title", { text: `${label}\n${fmt(p.lat, 6)}, ${fmt(p.lon, 6)}` }));
+    }
+  }
+  drawResults();
+  $("#map-caption").textContent = n
+    ? `${plural(n, "indexed panorama")} · drag to pan, scroll or ± to zoom` +
+      (state.results.length ? ` · numbered: the results; cone: the best one's heading and your photo's ${fmt(state.queryFovDeg, 0)}° FOV` : "")
+    : "No panoramas indexed yet: add some on the Upload tab.";
+}
+
+// A wedge from the position towards headingDeg, fovDeg wide (north up, clockwise).
+function coneSvg(headingDeg, fovDeg) {
+  const r = CONE_RADIUS_PX, rad = (deg) => (deg * Math.PI) / 180;
+  const at = (deg) => `${(r * Math.sin(rad(deg))).toFixed(2)},${(-r * Math.cos(rad(deg))).toFixed(2)}`;
+  const half = Math.min(fovDeg, 359) / 2;
+  const wedge = `M0,0 L${at(headingDeg - half)} A${r},${r} 0 ${2 * half > 180 ? 1 : 0} 1 ${at(headingDeg + half)} Z`;
+  return `<svg viewBox="${-r} ${-r} ${2 * r} ${2 * r}" width="${2 * r}" height="${2 * r}" aria-hidden="true">` +
+    `<path class="cone" d="${wedge}"/><path class="heading-line" d="M0,0 L${at(headingDeg)}"/></svg>`;
+}
+
+function drawResults() {
+  map.hits.clearLayers();
+  state.results.forEach((r, i) => {
+    if (i === 0) {
+      const fov = state.queryFovDeg || r.fov_deg;
+      const cone = L.marker([r.lat, r.lon], {
+        icon: L.divIcon({
+          className: "view-cone", html: coneSvg(r.heading_deg, fov),
+          iconSize: [2 * CONE_RADIUS_PX, 2 * CONE_RADIUS_PX],
+        }),
+        interactive: false, keyboard: false, zIndexOffset: -1000,
+      }).addTo(map.hits);
+      cone.getElement().setAttribute("data-heading-deg", r.heading_deg);
+      cone.getElement().setAttribute("data-fov-deg", fov);
+    }
+    const hit = L.marker([r.lat, r.lon], {
+      icon: L.divIcon({ className: i === 0 ? "hit best" : "hit", html: `<span>${i + 1}</span>`, iconSize: [20, 20] }),
+      title: `#${i + 1} panorama ${r.panorama_id} · score ${fmt(r.score, 3)}`,
+      zIndexOffset: 1000 - i, keyboard: false,
+    }).addTo(map.hits);
+    hit.getElement().setAttribute("data-id", r.panorama_id);
+    hit.on("click", () => {
+      const item = document.querySelector(`#results .result[data-panorama-id="${r.panorama_id}"]`);
+      if (item) item.scrollIntoView({ behavior: "smooth", block: "nearest" });
+    });
+  });
+}
+
+// The results (with the best one's cone) inside the frame; else the view that shows all.
+function showResults() {
+  if (!state.results.length) return;
+  const size = map.leaflet.getSize();
+  const inside = state.results.every((r) => {
+    const p = map.leaflet.latLngToContainerPoint([r.lat, r.lon]);
+    return p.x >= FIT_PADDING_PX && p.y >= FIT_PADDING_PX &&
+      p.x <= size.x - FIT_PADDING_PX && p.y <= size.y - FIT_PADDING_PX;
+  });
+  if (!inside) fitAll();
 }
 
 // ---------------------------------------------------------------- locate
@@ -223,6 +342,13 @@ function viewSrc(viewUrl) {
   return url.toString();
 }
 
+function timingsText(timings) {
+  const t = timings || {};
+  const names = [...TIMING_ORDER.filter((k) => k in t),
+    ...Object.keys(t).filter((k) => k !== "total" && !TIMING_ORDER.includes(k)), "total"];
+  return names.map((k) => `${TIMING_LABELS[k] || k} ${fmt(t[k], 0)} ms`).join(" · ");
+}
+
 function renderResults(data) {
   const list = $("#results");
   list.replaceChildren();
@@ -244,16 +370,30 @@ function renderResults(data) {
         el("h2", { class: "pano-id", text: title }),
         el("dl", {},
           el("dt", { text: "score" }), el("dd", { class: "score", text: fmt(r.score, 3) }),
-          el("dt", { text: "confidence" }), el("dd", { class: "confidence", text: fmt(r.confidence, 3) }),
+          el("dt", {
+            text: "heading margin",
+            title: "How much better the best heading scores than the best one at least 30° away " +
+              "(not a probability)",
+          }),
+          el("dd", { class: "heading-margin", text: fmt(r.confidence, 3) }),
           el("dt", { text: "position" }), el("dd", { class: "latlon", text: `${fmt(r.lat, 6)}, ${fmt(r.lon, 6)}` }),
           el("dt", { text: "heading" }),
-          el("dd", { class: "heading" }, compass(r.heading_deg), ` ${fmt(r.heading_deg, 1)}° · FOV ${fmt(r.fov_deg, 0)}°`),
+          el("dd", { class: "heading" }, compass(r.heading_deg), ` ${fmt(r.heading_deg, 1)}°`),
+          el("dt", { text: "FOV" }),
+          el("dd", { class: "fov", text: `your photo ${fmt(data.fov_deg, 0)}° · window ${fmt(r.fov_deg, 0)}°` }),
           ...(members.length ? [el("dt", { text: "same spot" }), el("dd", { class: "members", text: members.join(", ") })] : []))));
     list.append(li);
   });
-  const t = data.timings_ms || {};
-  $("#timings").textContent = `decode ${fmt(t.decode, 0)} ms · CNN ${fmt(t.cnn, 0)} ms · ` +
-    `search ${fmt(t.search, 0)} ms · total ${fmt(t.total, 0)} ms · model ${data.model || "?"}`;
+  $("#timings").textContent = `${timingsText(data.timings_ms)} · model ${data.model || "?"} · ` +
+    `${plural(data.n_panoramas, "panorama")} searched`;
+}
+
+function clearResults() {
+  state.results = [];
+  state.queryFovDeg = null;
+  $("#results").replaceChildren();
+  $("#timings").textContent = "";
+  drawPanoramas();
 }
 
 async function onLocate(e) {
@@ -271,12 +411,17 @@ async function onLocate(e) {
   try {
     const data = await api("query", { method: "POST", body: form });
     state.results = data.results;
+    state.queryFovDeg = data.fov_deg;
     renderResults(data);
+    const fovNote = `your photo's FOV ${fmt(data.fov_deg, 0)}° (${FOV_SOURCES[data.fov_source] || data.fov_source})`;
     status.textContent = data.results.length
-      ? `${data.results.length} result${data.results.length === 1 ? "" : "s"}, best first.`
+      ? `${plural(data.results.length, "result")}, best first · ${fovNote}.`
       : "No results: the database has no ready panoramas yet.";
-    drawMap();
+    drawPanoramas();
+    showResults();
   } catch (err) {
+    // The old answer is not the answer to this photo: take it away.
+    clearResults();
     status.textContent = "";
     showError(errorNode, err.message);
   } finally {
@@ -285,6 +430,120 @@ async function onLocate(e) {
 }
 
 // ---------------------------------------------------------------- upload
+
+const ROW_FIELDS = [
+  { name: "lat", label: "Latitude", type: "number", min: -90, max: 90, required: true },
+  { name: "lon", label: "Longitude", type: "number", min: -180, max: 180, required: true },
+  { name: "heading_deg", label: "Heading", type: "number" },
+  { name: "captured_at", label: "Captured on", type: "text", placeholder: "YYYY-MM-DD" },
+  { name: "external_id", label: "External id", type: "text", maxlength: 200 },
+];
+
+const baseName = (path) => path.split(/[\\/]/).pop();
+
+// RFC 4180 CSV: quoted fields may hold commas, quotes ("") and line breaks.
+function parseCsv(text) {
+  const rows = [];
+  let row = [], field = "", quoted = false;
+  text = text.replace(/^\uFEFF/, "");
+  for (let i = 0; i < text.length; i++) {
+    const c = text[i];
+    if (quoted) {
+      if (c === '"' && text[i + 1] === '"') { field += '"'; i++; } else if (c === '"') quoted = false; else field += c;
+    } else if (c === '"') quoted = true;
+    else if (c === ",") { row.push(field); field = ""; } else if (c === "\n" || c === "\r") {
+      if (c === "\r" && text[i + 1] === "\n") i++;
+      row.push(field); rows.push(row); row = []; field = "";
+    } else field += c;
+  }
+  if (field || row.length) { row.push(field); rows.push(row); }
+  return rows.filter((r) => r.some((v) => v.trim()));
+}
+
+// The manifest as a Map: file name (without folders) -> {lat, lon, heading_deg, ...}.
+function readManifest(text) {
+  const [head, ...rows] = parseCsv(text);
+  const columns = (head || []).map((c) => c.trim().toLowerCase());
+  const col = (names) => names.map((n) => columns.indexOf(n)).find((i) => i >= 0);
+  const fileCol = col(FILE_COLUMNS), extCol = col(EXTERNAL_ID_COLUMNS);
+  if (fileCol === undefined || !columns.includes("lat") || !columns.includes("lon")) {
+    throw new Error(`the manifest needs the columns file, lat, lon (has: ${columns.join(", ") || "none"})`);
+  }
+  const value = (row, i) => (i === undefined || i < 0 ? "" : (row[i] || "").trim());
+  const entries = new Map();
+  for (const row of rows) {
+    const file = value(row, fileCol);
+    if (!file) continue;
+    entries.set(baseName(file), {
+      lat: value(row, columns.indexOf("lat")), lon: value(row, columns.indexOf("lon")),
+      heading_deg: value(row, columns.indexOf("heading_deg")),
+      captured_at: value(row, columns.indexOf("captured_at")), external_id: value(row, extCol),
+    });
+  }
+  return entries;
+}
+
+function rowValues(tr) {
+  const values = {};
+  for (const f of ROW_FIELDS) values[f.name] = tr.querySelector(`input[name="${f.name}"]`).value.trim();
+  return values;
+}
+
+// One table row per chosen file; what was typed for a file name is kept when the choice changes.
+function renderRows() {
+  const tbody = $("#pano-rows tbody");
+  const typed = new Map([...tbody.rows].map((tr) => [tr.dataset.file, rowValues(tr)]));
+  const files = [...$("#pano-files").files];
+  tbody.replaceChildren();
+  for (const file of files) {
+    const values = typed.get(file.name) || (state.manifest && state.manifest.get(file.name)) || {};
+    const tr = el("tr", { "data-file": file.name }, el("th", { scope: "row", class: "file", text: file.name }));
+    for (const f of ROW_FIELDS) {
+      const input = el("input", {
+        name: f.name, type: f.type, step: f.type === "number" ? "any" : null, min: f.min, max: f.max,
+        maxlength: f.maxlength, placeholder: f.placeholder, required: f.required ? "" : null,
+        "aria-label": `${f.label} of ${file.name}`,
+      });
+      input.value = values[f.name] || "";
+      input.addEventListener("input", () => input.removeAttribute("aria-invalid"));
+      tr.append(el("td", {}, input));
+    }
+    tbody.append(tr);
+  }
+  $("#pano-rows").hidden = !files.length;
+  noteManifest();
+}
+
+function noteManifest() {
+  const note = $("#manifest-note");
+  if (!state.manifest) { note.textContent = ""; return; }
+  const names = [...$("#pano-files").files].map((f) => f.name);
+  const missing = names.filter((n) => !state.manifest.has(n));
+  note.textContent = `Manifest: ${plural(state.manifest.size, "row")}` +
+    (names.length ? `; ${names.length - missing.length} of ${plural(names.length, "chosen file")} found in it` : "") +
+    (missing.length ? `; fill in the others below (${missing.join(", ")})` : "") + ".";
+}
+
+async function onManifest() {
+  const file = $("#pano-manifest").files[0];
+  showError($("#upload-error"), "");
+  if (!file) { state.manifest = null; noteManifest(); return; }
+  try {
+    state.manifest = readManifest(await file.text());
+  } catch (err) {
+    state.manifest = null;
+    showError($("#upload-error"), `${file.name}: ${err.message}`);
+    noteManifest();
+    return;
+  }
+  // The manifest overrides the table for the files it names.
+  for (const tr of $("#pano-rows tbody").rows) {
+    const values = state.manifest.get(tr.dataset.file);
+    if (!values) continue;
+    for (const f of ROW_FIELDS) if (values[f.name]) tr.querySelector(`input[name="${f.name}"]`).value = values[f.name];
+  }
+  noteManifest();
+}
 
 function uploadRow(file) {
   const li = el("li", { class: "upload" });
@@ -321,23 +580,30 @@ async function onUpload(e) {
   const errorNode = $("#upload-error");
   showError(errorNode, "");
   const files = [...$("#pano-files").files];
-  const lat = $("#pano-lat").value.trim(), lon = $("#pano-lon").value.trim();
-  const missing = [!files.length && "a panorama file", !lat && "latitude", !lon && "longitude"].filter(Boolean);
-  if (missing.length) { showError(errorNode, `Please give ${missing.join(", ")}.`); return; }
-  const optional = { heading_deg: "#pano-heading", captured_at: "#pano-captured", external_id: "#pano-external" };
+  if (!files.length) { showError(errorNode, "Please choose a panorama file."); return; }
+  const rows = [...$("#pano-rows tbody").rows];
+  const incomplete = [];
+  for (const tr of rows) {
+    let missing = false;
+    for (const name of ["lat", "lon"]) {
+      const input = tr.querySelector(`input[name="${name}"]`);
+      if (!input.value.trim()) { input.setAttribute("aria-invalid", "true"); missing = true; }
+    }
+    if (missing) incomplete.push(tr.dataset.file);
+  }
+  if (incomplete.length) {
+    showError(errorNode, `Please give the latitude and longitude of ${incomplete.join(", ")}.`);
+    return;
+  }
   const button = $("#upload");
   button.disabled = true;
   try {
     for (const file of files) {
+      const tr = rows.find((r) => r.dataset.file === file.name);
       const li = uploadRow(file);
       const form = new FormData();
       form.append("image", file, file.name);
-      form.append("lat", lat);
-      form.append("lon", lon);
-      for (const [name, sel] of Object.entries(optional)) {
-        const v = $(sel).value.trim();
-        if (v) form.append(name, v);
-      }
+      for (const [name, value] of Object.entries(rowValues(tr))) if (value) form.append(name, value);
       try {
         const res = await api("panoramas", { method: "POST", body: form });
         li.dataset.id = res.id;
@@ -356,7 +622,7 @@ async function onUpload(e) {
 
 // ---------------------------------------------------------------- start
 
-function init() {
+async function init() {
   const key = $("#api-key");
   key.value = localStorage.getItem(KEY_STORAGE) || "";
   key.addEventListener("input", () => localStorage.setItem(KEY_STORAGE, key.value.trim()));
@@ -364,7 +630,17 @@ function init() {
   initDropZone();
   $("#locate-form").addEventListener("submit", onLocate);
   $("#upload-form").addEventListener("submit", onUpload);
-  loadPanoramas().catch((err) => { $("#map-caption").textContent = `Cannot load panoramas: ${err.message}`; });
+  $("#pano-files").addEventListener("change", renderRows);
+  $("#pano-manifest").addEventListener("change", onManifest);
+  // A server without the page settings (or one that cannot answer) just gets no base layer.
+  const config = await api("page-config").catch(() => ({}));
+  initMap(config || {});
+  try {
+    await loadPanoramas();
+  } catch (err) {
+    $("#map-caption").textContent = `Cannot load panoramas: ${err.message}`;
+  }
+  setInterval(() => refreshIfChanged().catch(() => {}), REFRESH_MS);
 }
 
 document.addEventListener("DOMContentLoaded", init);

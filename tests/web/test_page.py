@@ -3,17 +3,26 @@
 The app runs in a uvicorn thread on a free 127.0.0.1 port with a temporary data directory;
 a few shared CC0 panoramas are uploaded through the API and processed by the ingestion
 worker in-process. A query rendered from one of them is then located through the page.
+Base-map tiles, where a test wants them, come from a small tile server of the test's own on
+127.0.0.1: the page must not reach the internet.
 """
 
 from __future__ import annotations
 
+import csv
+import http.server
+import io
+import math
 import os
+import re
 import shutil
 import socket
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from xml.etree import ElementTree
 
 import httpx
 import numpy as np
@@ -38,9 +47,15 @@ PANORAMA_FILES = [
 ]
 #: Uploaded through the page's upload tab.
 EXTRA_FILE = "ph_noon_grass.jpg"
-QUERY_FILE = "ph_venice_sunset.jpg"
+#: Uploaded through the upload tab, one placed by a manifest, one by its table row.
+MANIFEST_FILE, TYPED_FILE = "ph_quarry_01.jpg", "ph_snowy_field.jpg"
+#: Uploaded through the API while the page is open (another client's ingest).
+ELSEWHERE_FILE = "ph_spree_bank.jpg"
+#: At the right end of the panoramas' extent: the map must keep its view cone in the frame.
+QUERY_FILE = "ph_leadenhall_market.jpg"
 QUERY_YAW_DEG = 40.0
-QUERY_FOV_DEG = 90.0
+#: Between the window FOVs (60, 90, 120), so the page can tell the photo's FOV from the window's.
+QUERY_FOV_DEG = 75.0
 WAIT_S = 60
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
@@ -55,6 +70,7 @@ if not PANORAMAS_DIR.is_dir():
 pytest.importorskip("selenium", reason="selenium is not installed (pip install '.[test]')")
 from selenium import webdriver  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
+from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
@@ -66,8 +82,6 @@ def _free_port() -> int:
 
 
 def _manifest_coords() -> dict[str, tuple[float, float]]:
-    import csv
-
     with open(PANORAMAS_DIR / "manifest.csv", newline="") as f:
         return {row["file"]: (float(row["lat"]), float(row["lon"])) for row in csv.DictReader(f)}
 
@@ -178,6 +192,56 @@ def query_path(tmp_dir) -> Path:
     return path
 
 
+
+class TileServer:
+    """A base-map tile server on 127.0.0.1: a plain PNG for ``/tiles/{z}/{x}/{y}.png``, 404
+    elsewhere; remembers the paths asked for."""
+
+    def __init__(self):
+        buf = io.BytesIO()
+        Image.new("RGB", (256, 256), (196, 226, 196)).save(buf, "PNG")
+        png, requested = buf.getvalue(), []
+        self.requested = requested
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self):  # noqa: N802 (the stdlib's name)
+                requested.append(self.path)
+                if not self.path.startswith("/tiles/"):
+                    self.send_error(404)
+                    return
+                self.send_response(200)
+                self.send_header("Content-Type", "image/png")
+                self.send_header("Content-Length", str(len(png)))
+                self.end_headers()
+                self.wfile.write(png)
+
+            def log_message(self, *args):
+                pass
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}"
+        threading.Thread(target=self.httpd.serve_forever, name="web-test-tiles", daemon=True).start()
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+@contextmanager
+def _page_settings(live, **changes):
+    """The live app answers with these settings changed (through the settings dependency)."""
+    from app.api.deps import get_settings_dep
+
+    overrides = live.app.dependency_overrides
+    before = overrides[get_settings_dep]
+    changed = live.settings.model_copy(update=changes)
+    overrides[get_settings_dep] = lambda: changed
+    try:
+        yield
+    finally:
+        overrides[get_settings_dep] = before
+
+
 def _wait(driver, condition, what: str):
     try:
         return WebDriverWait(driver, WAIT_S).until(lambda d: condition(d))
@@ -193,16 +257,77 @@ def _wait_css(driver, css: str, what: str):
 
 def _open(driver, live) -> None:
     driver.get(live.url + "/")
-    _wait_css(driver, "#map circle.pano", "map dots")
+    _wait_css(driver, "#map path.pano", "map dots")
+
+
+def _rect(driver, element) -> dict[str, float]:
+    return driver.execute_script(
+        "const b = arguments[0].getBoundingClientRect();"
+        "return {left: b.left, top: b.top, right: b.right, bottom: b.bottom};", element)
+
+
+def _centre(driver, element) -> tuple[float, float]:
+    r = _rect(driver, element)
+    return (r["left"] + r["right"]) / 2, (r["top"] + r["bottom"]) / 2
+
+
+def _inside(inner: dict[str, float], outer: dict[str, float]) -> bool:
+    return (inner["left"] >= outer["left"] and inner["top"] >= outer["top"]
+            and inner["right"] <= outer["right"] and inner["bottom"] <= outer["bottom"])
+
+
+def _distance_m(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Great-circle distance on Leaflet's sphere (radius 6,371 km)."""
+    (lat1, lon1), (lat2, lon2) = (tuple(map(math.radians, p)) for p in (a, b))
+    h = (math.sin((lat2 - lat1) / 2) ** 2
+         + math.cos(lat1) * math.cos(lat2) * math.sin((lon2 - lon1) / 2) ** 2)
+    return 2 * 6_371_000 * math.asin(math.sqrt(h))
+
+
+def _dot(driver, pano_id: str):
+    return driver.find_element(By.CSS_SELECTOR, f'#map path.pano[data-id="{pano_id}"]')
+
+
+def _scale_bar_m_per_px(driver) -> float:
+    bar = driver.find_element(By.CSS_SELECTOR, "#map .leaflet-control-scale-line")
+    value, unit = bar.text.split()
+    metres = float(value) * {"m": 1, "km": 1000}[unit]
+    rect = _rect(driver, bar)
+    return metres / (rect["right"] - rect["left"])
+
+
+def _locate(driver, photo: Path, fov_deg: float | None = None) -> None:
+    driver.find_element(By.ID, "query-file").send_keys(str(photo))
+    fov = driver.find_element(By.ID, "fov")
+    fov.clear()
+    if fov_deg is not None:
+        fov.send_keys(f"{fov_deg:g}")
+    driver.find_element(By.ID, "locate").click()
+
+
+def _row_input(driver, file_name: str, field: str):
+    return driver.find_element(By.CSS_SELECTOR, f'#pano-rows tr[data-file="{file_name}"] '
+                                                f'input[name="{field}"]')
+
+
+def _choose_files(driver, input_id: str, *paths: Path) -> None:
+    chooser = driver.find_element(By.ID, input_id)
+    driver.execute_script("arguments[0].value = '';", chooser)
+    chooser.send_keys("\n".join(str(p) for p in paths))
+
+
+def _set_key(driver, value: str) -> None:
+    key = driver.find_element(By.ID, "api-key")
+    key.clear()
+    if value:
+        key.send_keys(value)
 
 
 def test_locate_shows_the_right_panorama_first(live, browser, query_path):
     _open(browser, live)
-    dots = browser.find_elements(By.CSS_SELECTOR, "#map circle.pano")
+    dots = browser.find_elements(By.CSS_SELECTOR, "#map path.pano")
     assert sorted(d.get_attribute("data-id") for d in dots) == sorted(live.ids.values())
-    browser.find_element(By.ID, "query-file").send_keys(str(query_path))
-    browser.find_element(By.ID, "fov").send_keys(str(QUERY_FOV_DEG))
-    browser.find_element(By.ID, "locate").click()
+    _locate(browser, query_path, QUERY_FOV_DEG)
     results = _wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#results .result"),
                     "results")
     assert not browser.find_element(By.ID, "error").is_displayed()
@@ -223,25 +348,97 @@ def test_locate_shows_the_right_panorama_first(live, browser, query_path):
     assert f"{heading_deg:.1f}°" in heading_text
     # ... and it is the heading the photo was taken at (the panorama's heading is unknown: 0).
     assert abs((heading_deg - QUERY_YAW_DEG + 180) % 360 - 180) < 10.0, heading_deg
-    # The map highlights the results, numbered, with the best one on top of its dot.
+    # The photo's FOV is shown beside the matching window's, and in the status line.
+    fov_text = results[0].find_element(By.CSS_SELECTOR, ".fov").text
+    assert fov_text.startswith(f"your photo {QUERY_FOV_DEG:.0f}° · window ")
+    assert f"FOV {QUERY_FOV_DEG:.0f}° (as given)" in browser.find_element(By.ID, "status").text
+    # The window-score margin is labelled for what it is, not as a confidence.
+    labels = [dt.text for dt in results[0].find_elements(By.CSS_SELECTOR, "dt")]
+    assert "heading margin" in labels and "confidence" not in labels
+    float(results[0].find_element(By.CSS_SELECTOR, ".heading-margin").text)
+    # Every stage's time, the total last.
+    timings = browser.find_element(By.ID, "timings").text
+    for stage in ("decode", "CNN", "search", "load", "rank"):
+        assert re.search(rf"\b{stage} \d+ ms · ", timings), (stage, timings)
+    assert re.search(r"· total \d+ ms · model ", timings), timings
+
+    # The map numbers the results, the best one on top of its dot ...
     hits = browser.find_elements(By.CSS_SELECTOR, "#map .hit")
     assert len(hits) == len(results)
     assert hits[0].get_attribute("data-id") == expected_id
-    assert hits[0].find_element(By.TAG_NAME, "text").text == "1"
-    top_dot = browser.find_element(By.CSS_SELECTOR, f'#map circle.pano[data-id="{expected_id}"]')
-    hit_dot = hits[0].find_element(By.TAG_NAME, "circle")
-    assert float(top_dot.get_attribute("cx")) == pytest.approx(float(hit_dot.get_attribute("cx")))
-    assert float(top_dot.get_attribute("cy")) == pytest.approx(float(hit_dot.get_attribute("cy")))
-    assert "model" in browser.find_element(By.ID, "timings").text
+    assert "best" in hits[0].get_attribute("class") and hits[0].text == "1"
+    assert _centre(browser, hits[0]) == pytest.approx(_centre(browser, _dot(browser, expected_id)),
+                                                      abs=0.6)
+    # ... with a cone of the best heading and the photo's FOV, all of it inside the frame
+    # (the best panorama lies on the right edge of the panoramas' extent, the cone points
+    # to the right).
+    (cone,) = browser.find_elements(By.CSS_SELECTOR, "#map .view-cone")
+    assert float(cone.get_attribute("data-heading-deg")) == pytest.approx(heading_deg, abs=0.01)
+    assert float(cone.get_attribute("data-fov-deg")) == QUERY_FOV_DEG
+    assert _centre(browser, cone) == pytest.approx(_centre(browser, hits[0]), abs=0.6)
+    frame = _rect(browser, browser.find_element(By.ID, "map"))
+    assert _inside(_rect(browser, cone), frame)
+    assert all(_inside(_rect(browser, h), frame) for h in hits)
 
     ARTIFACTS_DIR.mkdir(exist_ok=True)
     shot = ARTIFACTS_DIR / "web-locate.png"
+    # (docs/screenshot.png is made the same way from all 49 panoramas: see the README.)
     assert browser.save_screenshot(str(shot))
-    if os.environ.get("PANOLOC_UPDATE_SCREENSHOT") == "1":
-        shutil.copyfile(shot, REPO / "docs" / "screenshot.png")
 
 
-def test_api_error_is_shown_readably(live, browser, tmp_dir):
+def test_map_has_a_true_scale_bar_and_pans_and_zooms(live, browser):
+    _open(browser, live)
+    # One column, two rows apart, near the middle: both stay in view when zoomed in.
+    names = "ph_venice_sunset.jpg", "ph_spruit_sunrise.jpg"
+    coords = _manifest_coords()
+    metres = _distance_m(coords[names[0]], coords[names[1]])
+
+    def dots_m_per_px() -> float:
+        (xa, ya), (xb, yb) = (_centre(browser, _dot(browser, live.ids[n])) for n in names)
+        return metres / math.hypot(xb - xa, yb - ya)
+
+    # The scale bar says what the map shows.
+    before = dots_m_per_px()
+    assert _scale_bar_m_per_px(browser) == pytest.approx(before, rel=0.02)
+    # Zoom in by one step: twice the pixels per metre, and the scale bar follows.
+    browser.find_element(By.CSS_SELECTOR, "#map .leaflet-control-zoom-in").click()
+    _wait(browser, lambda d: abs(dots_m_per_px() / before - 0.5) < 0.01, "the map to zoom in")
+    assert _scale_bar_m_per_px(browser) == pytest.approx(dots_m_per_px(), rel=0.02)
+    # Pan by dragging the map: the dots follow the mouse.
+    dot = _dot(browser, live.ids[names[0]])
+    x0, y0 = _centre(browser, dot)
+    map_el = browser.find_element(By.ID, "map")
+    ActionChains(browser).move_to_element_with_offset(map_el, 10, 10).click_and_hold() \
+        .move_by_offset(30, 20).move_by_offset(30, 20).release().perform()
+    _wait(browser, lambda d: _centre(d, dot)[0] - x0 >= 55, "the map to pan")
+    x1, y1 = _centre(browser, dot)
+    assert y1 - y0 >= 35 and abs((y1 - y0) / (x1 - x0) - 40 / 60) < 0.15
+    # "Show all" brings every panorama back inside the frame.
+    browser.find_element(By.CSS_SELECTOR, "#map .map-fit").click()
+    frame = _rect(browser, map_el)
+    _wait(browser, lambda d: all(_inside(_rect(d, p), frame)
+                                 for p in d.find_elements(By.CSS_SELECTOR, "#map path.pano")),
+          "all dots inside the frame")
+    assert _scale_bar_m_per_px(browser) == pytest.approx(before, rel=0.02)
+
+
+def test_fov_and_results_inputs_have_the_apis_limits(live, browser):
+    spec = httpx.get(live.url + "/openapi.json").json()
+    body = spec["paths"]["/query"]["post"]["requestBody"]["content"]["multipart/form-data"]
+    schema = spec["components"]["schemas"][body["schema"]["$ref"].rsplit("/", 1)[1]]["properties"]
+
+    def limits(prop: dict) -> tuple[float, float]:
+        number = next(s for s in prop.get("anyOf", [prop]) if s.get("type") in ("number", "integer"))
+        return float(number["minimum"]), float(number["maximum"])
+
+    _open(browser, live)
+    for input_id, field in (("fov", "fov_deg"), ("top-n", "top_n")):
+        box = browser.find_element(By.ID, input_id)
+        shown = float(box.get_attribute("min")), float(box.get_attribute("max"))
+        assert shown == limits(schema[field]), field
+
+
+def test_failed_query_clears_the_old_results(live, browser, query_path, tmp_dir):
     not_an_image = tmp_dir / "notes.txt"
     not_an_image.write_text("this is not a photo\n")
     with open(not_an_image, "rb") as f:
@@ -249,36 +446,113 @@ def test_api_error_is_shown_readably(live, browser, tmp_dir):
     assert resp.status_code == 415
     detail = resp.json()["detail"]
     _open(browser, live)
-    browser.find_element(By.ID, "query-file").send_keys(str(not_an_image))
-    browser.find_element(By.ID, "locate").click()
+    _locate(browser, query_path)
+    _wait_css(browser, "#results .result", "results")
+    _wait_css(browser, "#map .view-cone", "the cone")
+    assert browser.find_element(By.ID, "timings").text
+
+    _locate(browser, not_an_image)
     error = browser.find_element(By.ID, "error")
     _wait(browser, lambda d: error.is_displayed(), "the error message")
     assert error.get_attribute("role") == "alert"
     assert error.text == detail
+    # Nothing of the previous answer is left, on the list or on the map.
     assert not browser.find_elements(By.CSS_SELECTOR, "#results .result")
+    assert not browser.find_elements(By.CSS_SELECTOR, "#map .hit, #map .view-cone")
+    assert browser.find_element(By.ID, "timings").text == ""
+    assert browser.find_element(By.ID, "status").text == ""
+
+
+def test_page_works_offline_without_a_base_layer(live, browser):
+    assert httpx.get(live.url + "/page-config").json() == {"map_tile_url": None}
+    _open(browser, live)
+    assert browser.execute_script("return typeof L === 'object' && typeof L.map === 'function'")
+    assert not browser.find_elements(By.CSS_SELECTOR, "#map img.leaflet-tile")
+    assert browser.find_elements(By.CSS_SELECTOR, "#map .paper-tile")
+    # Every file the page loaded came from this server (nothing from a CDN).
+    loaded = browser.execute_script(
+        "return performance.getEntriesByType('resource').map((e) => e.name)")
+    assert any(u.endswith("/vendor/leaflet/leaflet.js") for u in loaded)
+    assert [u for u in loaded if not u.startswith(live.url + "/")] == []
+
+
+def test_base_layer_from_the_tile_url_setting(live, browser):
+    tiles = TileServer()
+    try:
+        with _page_settings(live, map_tile_url=tiles.url + "/tiles/{z}/{x}/{y}.png"):
+            _open(browser, live)
+            tile = _wait_css(browser, "#map img.leaflet-tile", "base-map tiles")[0]
+            _wait(browser, lambda d: d.execute_script(
+                "return arguments[0].complete && arguments[0].naturalWidth === 256", tile),
+                "a tile to load")
+            assert tile.get_attribute("src").startswith(tiles.url + "/tiles/")
+            # The tile under the first panorama was asked for (slippy-map tile numbers).
+            lat, lon = _manifest_coords()[PANORAMA_FILES[0]]
+            z = int(tile.get_attribute("src").split("/")[-3])
+            n = 2 ** z
+            x = int((lon + 180) / 360 * n)
+            y = int((1 - math.asinh(math.tan(math.radians(lat))) / math.pi) / 2 * n)
+            assert f"/tiles/{z}/{x}/{y}.png" in tiles.requested
+            credit = browser.find_element(By.CSS_SELECTOR, "#map .leaflet-control-attribution")
+            assert f"base map: {tiles.url.removeprefix('http://')}" in credit.text
+            assert browser.find_element(By.ID, "map-note").text == ""
+
+        # Tiles that do not load: the page says so and still draws the panoramas.
+        with _page_settings(live, map_tile_url=tiles.url + "/missing/{z}/{x}/{y}.png"):
+            _open(browser, live)
+            note = browser.find_element(By.ID, "map-note")
+            _wait(browser, lambda d: "does not load" in note.text, "the note on the base map")
+            assert browser.find_elements(By.CSS_SELECTOR, "#map path.pano")
+    finally:
+        tiles.close()
+
+
+def test_map_refreshes_after_an_ingest_elsewhere(live, browser):
+    _open(browser, live)
+    before = len(browser.find_elements(By.CSS_SELECTOR, "#map path.pano"))
+    lat, lon = _manifest_coords()[ELSEWHERE_FILE]
+    with open(PANORAMAS_DIR / ELSEWHERE_FILE, "rb") as f:
+        resp = httpx.post(live.url + "/panoramas", headers={"X-API-Key": API_KEY},
+                          files={"image": (ELSEWHERE_FILE, f, "image/jpeg")},
+                          data={"lat": lat, "lon": lon})
+    assert resp.status_code == 202, resp.text
+    live.process_queue()
+    # No reload: the page notices the new panorama by itself.
+    _wait_css(browser, f'#map path.pano[data-id="{resp.json()["id"]}"]', "the new dot")
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#map path.pano")) == before + 1
+    assert browser.find_element(By.ID, "map-caption").text.startswith(
+        f"{before + 1} indexed panoramas")
 
 
 def test_upload_tab_polls_until_ready(live, browser):
     name = "ph_potsdamer_platz.jpg"
+    external_id = "web-upload <b>not markup</b>"
     _open(browser, live)
     browser.find_element(By.ID, "tab-upload").click()
     assert browser.find_element(By.ID, "panel-upload").is_displayed()
     assert not browser.find_element(By.ID, "panel-locate").is_displayed()
 
+    # A file without its position is not sent; the page names it.
+    _set_key(browser, "")
+    _choose_files(browser, "pano-files", PANORAMAS_DIR / EXTRA_FILE)
+    browser.find_element(By.ID, "upload").click()
+    error = browser.find_element(By.ID, "upload-error")
+    _wait(browser, lambda d: error.is_displayed(), "the missing-position error")
+    assert EXTRA_FILE in error.text and "latitude and longitude" in error.text
+    assert _row_input(browser, EXTRA_FILE, "lat").get_attribute("aria-invalid") == "true"
+    assert not browser.find_elements(By.CSS_SELECTOR, "#upload-list .upload")
+
     # Without the API key the server refuses, and the page says so.
-    key = browser.find_element(By.ID, "api-key")
-    key.clear()
-    browser.find_element(By.ID, "pano-files").send_keys(str(PANORAMAS_DIR / EXTRA_FILE))
-    browser.find_element(By.ID, "pano-lat").send_keys("47.01")
-    browser.find_element(By.ID, "pano-lon").send_keys("8.01")
+    _row_input(browser, EXTRA_FILE, "lat").send_keys("47.01")
+    _row_input(browser, EXTRA_FILE, "lon").send_keys("8.01")
     browser.find_element(By.ID, "upload").click()
     row = _wait_css(browser, '#upload-list .upload[data-status="rejected"]', "the rejection")[0]
     assert "API key" in row.text
     assert browser.find_element(By.ID, "upload-error").is_displayed()
 
     # With the key: queued, then ready once the worker ran; the key stays in localStorage.
-    key.send_keys(API_KEY)
-    browser.find_element(By.ID, "pano-external").send_keys("web-upload")
+    _set_key(browser, API_KEY)
+    _row_input(browser, EXTRA_FILE, "external_id").send_keys(external_id)
     browser.find_element(By.ID, "upload").click()
     row = _wait_css(browser, "#upload-list .upload[data-id]", "the accepted upload")[0]
     new_id = row.get_attribute("data-id")
@@ -286,19 +560,67 @@ def test_upload_tab_polls_until_ready(live, browser):
     live.process_queue()
     _wait(browser, lambda d: row.get_attribute("data-status") == "ready", "status ready")
     assert browser.execute_script("return localStorage.getItem('panoloc.apiKey')") == API_KEY
-    # The new panorama appears as a dot on the map (with its external id in the tooltip).
+    # The new panorama appears as a dot on the map, its external id in the tooltip and in
+    # the popup as text (an external id is anyone's text, never markup).
     browser.find_element(By.ID, "tab-locate").click()
-    dot = _wait_css(browser, f'#map circle.pano[data-id="{new_id}"]', "the new dot")[0]
-    assert "web-upload" in dot.find_element(By.TAG_NAME, "title").get_attribute("textContent")
+    dot = _wait_css(browser, f'#map path.pano[data-id="{new_id}"]', "the new dot")[0]
+    assert external_id in dot.find_element(By.TAG_NAME, "title").get_attribute("textContent")
+    browser.find_element(By.CSS_SELECTOR, "#map .map-fit").click()
+    ActionChains(browser).move_to_element(dot).click().perform()
+    popup = _wait_css(browser, "#map .leaflet-popup-content", "the popup")[0]
+    # textContent: the popup may still be panning into view.
+    assert external_id in popup.get_attribute("textContent")
+    assert not popup.find_elements(By.TAG_NAME, "b")
 
     # A duplicate of an indexed panorama is answered with the existing one (200), shown ready.
     browser.find_element(By.ID, "tab-upload").click()
-    files = browser.find_element(By.ID, "pano-files")
-    browser.execute_script("arguments[0].value = '';", files)
-    files.send_keys(str(PANORAMAS_DIR / name))
+    _choose_files(browser, "pano-files", PANORAMAS_DIR / name)
+    _row_input(browser, name, "lat").send_keys("47.0")
+    _row_input(browser, name, "lon").send_keys("8.0")
     browser.find_element(By.ID, "upload").click()
     _wait_css(browser, f'#upload-list .upload[data-id="{live.ids[name]}"][data-status="ready"]',
               "the duplicate shown as ready")
+
+
+def test_upload_tab_places_each_file_by_manifest_or_row(live, browser, tmp_dir):
+    manifest = tmp_dir / "manifest.csv"
+    with open(manifest, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["file", "lat", "lon", "heading_deg", "external_id", "note"])
+        # A folder in the path, and a quoted field with a comma and a line break.
+        writer.writerow([f"some/folder/{MANIFEST_FILE}", "47.0101", "8.0102", "33.5",
+                         "from-manifest", "a note, with a comma\nand a second line"])
+        writer.writerow(["not_chosen.jpg", "1", "2", "", "", ""])
+    _open(browser, live)
+    _set_key(browser, API_KEY)
+    browser.find_element(By.ID, "tab-upload").click()
+    _choose_files(browser, "pano-files", PANORAMAS_DIR / MANIFEST_FILE, PANORAMAS_DIR / TYPED_FILE)
+    _choose_files(browser, "pano-manifest", manifest)
+    _wait(browser, lambda d: _row_input(d, MANIFEST_FILE, "lat").get_attribute("value") == "47.0101",
+          "the manifest's values in the table")
+    assert _row_input(browser, MANIFEST_FILE, "heading_deg").get_attribute("value") == "33.5"
+    assert _row_input(browser, TYPED_FILE, "lat").get_attribute("value") == ""
+    note = browser.find_element(By.ID, "manifest-note").text
+    assert "2 rows" in note and "1 of 2 chosen files" in note and TYPED_FILE in note
+    for field, value in (("lat", "47.0202"), ("lon", "8.0203"), ("external_id", "typed")):
+        _row_input(browser, TYPED_FILE, field).send_keys(value)
+    browser.find_element(By.ID, "upload").click()
+    rows = _wait(browser, lambda d: len(d.find_elements(
+        By.CSS_SELECTOR, "#upload-list .upload[data-id]")) >= 2 and d.find_elements(
+        By.CSS_SELECTOR, "#upload-list .upload[data-id]"), "both uploads accepted")
+    ids = {r.find_element(By.CSS_SELECTOR, ".name").text.split(" → ")[0]: r.get_attribute("data-id")
+           for r in rows[:2]}
+    assert set(ids) == {MANIFEST_FILE, TYPED_FILE}
+    live.process_queue()
+    expected = {MANIFEST_FILE: (47.0101, 8.0102, 33.5, "from-manifest"),
+                TYPED_FILE: (47.0202, 8.0203, None, "typed")}
+    for name, pano_id in ids.items():
+        pano = httpx.get(f"{live.url}/panoramas/{pano_id}").json()
+        lat, lon, heading_deg, external_id = expected[name]
+        assert pano["lat"] == pytest.approx(lat) and pano["lon"] == pytest.approx(lon), name
+        assert pano["heading_deg"] == heading_deg and pano["external_id"] == external_id, name
+        _wait_css(browser, f'#upload-list .upload[data-id="{pano_id}"][data-status="ready"]',
+                  f"{name} ready")
 
 
 def test_upload_tab_shows_the_failure_reason(live, browser):
@@ -308,18 +630,14 @@ def test_upload_tab_shows_the_failure_reason(live, browser):
 
     from app.models import Panorama
 
+    name = "ph_kloppenheim_05.jpg"
     reason = "the panorama could not be decoded (web test)"
     _open(browser, live)
     browser.find_element(By.ID, "tab-upload").click()
-    key = browser.find_element(By.ID, "api-key")
-    key.clear()
-    key.send_keys(API_KEY)
-    for field, value in (("pano-lat", "47.002"), ("pano-lon", "8.002")):
-        browser.find_element(By.ID, field).clear()
-        browser.find_element(By.ID, field).send_keys(value)
-    files = browser.find_element(By.ID, "pano-files")
-    browser.execute_script("arguments[0].value = '';", files)
-    files.send_keys(str(PANORAMAS_DIR / "ph_kloppenheim_05.jpg"))
+    _set_key(browser, API_KEY)
+    _choose_files(browser, "pano-files", PANORAMAS_DIR / name)
+    _row_input(browser, name, "lat").send_keys("47.002")
+    _row_input(browser, name, "lon").send_keys("8.002")
     browser.find_element(By.ID, "upload").click()
     row = _wait_css(browser, '#upload-list .upload[data-id][data-status="queued"]', "the upload")[0]
     # Record the failure as the worker does after its last attempt (no worker runs meanwhile).
@@ -328,3 +646,17 @@ def test_upload_tab_shows_the_failure_reason(live, browser):
                         .values(status="failed", error=reason))
     _wait(browser, lambda d: row.get_attribute("data-status") == "failed", "status failed")
     assert row.find_element(By.CSS_SELECTOR, ".detail").text == reason
+
+
+def test_favicon_is_served(live, browser):
+    _open(browser, live)
+    icon = browser.execute_script("return document.querySelector('link[rel=\"icon\"]').href")
+    assert icon == live.url + "/favicon.svg"
+    svg = httpx.get(icon)
+    assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+    assert ElementTree.fromstring(svg.content).tag == "{http://www.w3.org/2000/svg}svg"
+    # Browsers and tools that ask for /favicon.ico by habit get one too (not a 404).
+    ico = httpx.get(live.url + "/favicon.ico")
+    assert ico.status_code == 200
+    image = Image.open(io.BytesIO(ico.content))
+    assert image.format == "ICO" and {(16, 16), (32, 32)} <= set(image.info["sizes"])
