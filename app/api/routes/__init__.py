@@ -2,9 +2,10 @@
 
 from fastapi import APIRouter
 
-from app.api.routes import health, panoramas, query
+from app.api.routes import health, page_config, panoramas, query
 
 api_router = APIRouter()
 api_router.include_router(panoramas.router)
 api_router.include_router(query.router)
 api_router.include_router(health.router)
+api_router.include_router(page_config.router)
