@@ -200,16 +200,20 @@ def _points(keypoints) -> tuple[np.ndarray, np.ndarray]:
 
 
 def detect_and_describe(
-    gray: np.ndarray, config: LocalFeatureConfig, select: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    gray: np.ndarray,
+    config: LocalFeatureConfig,
+    max_detected: int,
+    select: Callable[[np.ndarray, np.ndarray], np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT on a grey image, one keypoint per location, chosen by
+    """SIFT on a grey image: the ``max_detected`` strongest keypoints (SIFT drops the rest
+    before describing them: a busy panorama has 10,000), one per location, chosen by
     ``select(points_px (N, 2), responses (N,)) -> indices``.
 
     Returns OpenCV pixel coordinates ``(M, 2)`` (pixel centres at integers) and uint8
     descriptors ``(M, 128)``. Upright: detect, choose, then describe at angle 0 (two pyramid
     passes); otherwise one ``detectAndCompute`` pass with SIFT's own orientations.
     """
-    sift = cv2.SIFT_create(contrastThreshold=config.contrast_threshold)
+    sift = cv2.SIFT_create(nfeatures=max_detected, contrastThreshold=config.contrast_threshold)
     if config.upright:
         kps = sift.detect(gray, None)
         kps = [kps[i] for i in _unique(kps)]
@@ -291,7 +295,9 @@ def extract_panorama_local(
         keep = sector_top(lon_of(px[inside]), response[inside], config.max_keypoints, config.n_sectors)
         return inside[keep]
 
-    px, desc = detect_and_describe(band, config, select)
+    # 4x the budget reaches every sector of all but the most lopsided panoramas, and bounds
+    # the descriptor time (a 9,500-keypoint forest: 150 ms instead of 330).
+    px, desc = detect_and_describe(band, config, 4 * config.max_keypoints, select)
     lat = np.degrees(2 * np.arctan(np.exp(y_top - (px[:, 1] + 0.5) / (w / (2 * math.pi)))) - math.pi / 2)
     lon = (lon_of(px) + 180.0) % 360.0 - 180.0
     return PanoramaLocalFeatures(np.stack([lon, lat], axis=1), desc)
@@ -324,7 +330,7 @@ def extract_query_local(
     def select(px: np.ndarray, response: np.ndarray) -> np.ndarray:
         return np.sort(np.argsort(-response, kind="stable")[: config.max_query_keypoints])
 
-    px, desc = detect_and_describe(gray, config, select)
+    px, desc = detect_and_describe(gray, config, 2 * config.max_query_keypoints, select)
     return QueryLocalFeatures(pixel_bearings(px, w, h, fov_deg), rootsift(desc), (w, h), float(fov_deg))
 
 

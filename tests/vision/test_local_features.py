@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 
 import cv2
@@ -96,6 +97,10 @@ def test_arrays_round_trip(features):
     back = PanoramaLocalFeatures.from_arrays(arrays)
     np.testing.assert_array_equal(back.descriptors, features.descriptors)
     np.testing.assert_allclose(back.lonlat_deg, features.lonlat_deg, atol=0.07)
+    buf = io.BytesIO()  # as the storage layer will keep them: next to the windows in an .npz
+    np.savez(buf, windows=np.zeros(3), **arrays)
+    with np.load(io.BytesIO(buf.getvalue())) as npz:
+        np.testing.assert_array_equal(PanoramaLocalFeatures.from_arrays(npz).descriptors, features.descriptors)
     with pytest.raises(KeyError, match="local_sift"):
         PanoramaLocalFeatures.from_arrays({ARRAY_KEYS[0]: arrays[ARRAY_KEYS[0]]})
 
