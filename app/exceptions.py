@@ -41,6 +41,11 @@ class NotFoundError(PanolocError):
     """The addressed resource does not exist (404)."""
 
 
+class ConflictError(PanolocError):
+    """The request does not fit the resource's current state, e.g. retrying a panorama that
+    has not failed (409)."""
+
+
 class AuthenticationError(PanolocError):
     """No API key was sent where one is required (401)."""
 
@@ -61,4 +66,15 @@ class ConfigurationError(PanolocError):
 
 
 class StorageError(PanolocError):
-    """Writing to the data directory failed (disk full, unwritable directory)."""
+    """Writing to or reading from the data directory failed (disk full, unwritable
+    directory, a stored file missing).
+
+    ``transient``: the data directory itself failed (out of space, quota, read-only, an I/O
+    error), not the input, so the same work can succeed once the operator has freed space or
+    repaired it: the worker retries it with backoff instead of failing the panorama. False
+    for what another attempt cannot fix, such as a stored image that is gone.
+    """
+
+    def __init__(self, message: str, transient: bool = False):
+        super().__init__(message)
+        self.transient = transient

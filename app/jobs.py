@@ -23,7 +23,8 @@ import socket
 import uuid
 from typing import Any
 
-from sqlalchemy import Engine, and_, or_, select, update
+from sqlalchemy import Connection, Engine, and_, or_, select, update
+from sqlalchemy.orm import Session
 
 from app.models import Panorama, PanoramaStatus, utcnow
 
@@ -35,6 +36,22 @@ _table = Panorama.__table__
 def default_worker_id() -> str:
     """``host:pid:random``: unique per worker process, readable in ``lease_owner``."""
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def requeued_values(error: str | None = None) -> dict[str, Any]:
+    """The columns of a panorama put back in the queue as if new (no attempt used, no lease):
+    what every requeue writes (a retry, a re-upload of a failed image, the reconcile, a
+    re-extraction)."""
+    return dict(status=PanoramaStatus.QUEUED.value, attempts=0, error=error, lease_owner=None,
+                lease_expires_at=None, updated_at=utcnow())
+
+
+def requeue_where(conn: Connection | Session, *conditions: Any, error: str | None = None) -> int:
+    """Requeue (`requeued_values`) every panorama matching ``conditions`` in ONE guarded
+    ``UPDATE`` (e.g. ``Panorama.status == "failed"``, so a concurrent change is never
+    overwritten); returns how many. The caller commits."""
+    result = conn.execute(update(_table).where(*conditions).values(**requeued_values(error)))
+    return int(result.rowcount or 0)
 
 
 def _claimable(now: dt.datetime):
@@ -140,6 +157,21 @@ class JobQueue:
         return self._update_while_leased(
             panorama_id, lease_owner=None, lease_expires_at=None, updated_at=utcnow(), **values
         )
+
+    def exists(self, panorama_id: int) -> bool:
+        """Whether the panorama's row is still there (False once it was deleted)."""
+        with self.engine.connect() as conn:
+            return conn.execute(
+                select(Panorama.id).where(Panorama.id == panorama_id)
+            ).scalar() is not None
+
+    def release_for_retry(self, panorama_id: int, error: str) -> bool:
+        """Give our job back to the queue WITHOUT using up an attempt (the claim's count is
+        undone), recording ``error``: for failures of the storage (disk full), not of the
+        panorama, which must not fail it however long they last. False when the lease was
+        no longer ours."""
+        return self.finish(panorama_id, status=PanoramaStatus.QUEUED.value, error=error,
+                           attempts=Panorama.attempts - 1)
 
     def attempts(self, panorama_id: int) -> int:
         """How many times the panorama was claimed (0 when it was deleted)."""

@@ -6,7 +6,10 @@ from the stored descriptors, then start a background thread that every
 ``settings.index_refresh_s`` brings the index up to date with the DB (new ``ready``
 panoramas become searchable; panoramas deleted by another process disappear) and writes a
 snapshot shortly after the index changed. On shutdown the thread stops and a final
-snapshot is written. ``with_worker=True`` also runs an ingestion worker in a thread.
+snapshot is written. A second thread runs the reconcile (`app.services.reconcile`: files
+without a row removed, ready rows without descriptors requeued) at start and every
+``settings.reconcile_interval_s``. ``with_worker=True`` also runs an ingestion worker in a
+thread.
 
 Settings reach the routes one way: ``create_app(settings)`` keeps them on ``app.state``, where
 `app.api.deps.SettingsDep` reads them.
@@ -33,6 +36,7 @@ from app.index import PanoramaIndex
 from app.index.refresher import IndexRefresher
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel
+from app.services.reconcile import Reconciler
 from app.services.views import PanoramaCache
 from app.storage import DescriptorStore, ImageStore
 
@@ -72,6 +76,8 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     state.metrics.bind_state(lambda: status_counts(engine), index_size)
     state.refresher = IndexRefresher(index, engine, settings.index_refresh_s)
     state.refresher.start()
+    state.reconciler = Reconciler(settings, engine, settings.reconcile_interval_s)
+    state.reconciler.start()
     if with_worker:
         from workers.ingest import Worker
 
@@ -91,6 +97,8 @@ def _shutdown(app: FastAPI) -> None:
         state.worker_thread.join(timeout=60)
     if state.refresher is not None:
         state.refresher.stop()
+    if state.reconciler is not None:
+        state.reconciler.stop()
     if state.engine is not None:
         state.engine.dispose()
     for name in ("model", "index", "engine"):
@@ -126,7 +134,7 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
     app.state.metrics = Metrics()
     # Loaded by the lifespan; None until then (the dependencies answer 503 meanwhile).
     for name in ("engine", "model", "index", "image_store", "descriptor_store", "view_cache",
-                 "refresher", "worker", "worker_stop"):
+                 "refresher", "reconciler", "worker", "worker_stop"):
         setattr(app.state, name, None)
 
     install_exception_handlers(app)

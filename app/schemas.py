@@ -19,8 +19,21 @@ from app.models import PanoramaStatus
 PanoramaStatusName = Literal[tuple(s.value for s in PanoramaStatus)]  # type: ignore[valid-type]
 
 
+class PanoramaMetadataPublic(BaseModel):
+    """The metadata a caller gives a panorama (at upload, or with ``PATCH``)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    lat: float
+    lon: float
+    heading_deg: float | None = None
+    captured_at: date | None = None
+    external_id: str | None = None
+
+
 class PanoramaCreatedPublic(BaseModel):
-    """Answer of ``POST /panoramas``: 202 for a new panorama, 200 for a known image."""
+    """Answer of ``POST /panoramas``: 202 for a new panorama (or a failed one requeued by
+    uploading it again), 200 for a known image."""
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -43,6 +56,21 @@ class PanoramaCreatedPublic(BaseModel):
         False, description="True when the same image (SHA-256) was uploaded before."
     )
     sha256: str
+    requeued: bool = Field(
+        False, description="The image had failed; uploading it again queued it anew (202)."
+    )
+    metadata_differs: bool = Field(
+        False,
+        description="The same image is stored with other metadata than sent (a field sent "
+        "differs; fields left out are not compared). The stored metadata are kept and shown "
+        "in `stored`; change them with PATCH /panoramas/{id}.",
+    )
+    differing_fields: list[str] = Field(
+        default_factory=list, description="Which fields sent differ from the stored ones."
+    )
+    stored: PanoramaMetadataPublic | None = Field(
+        None, description="The stored metadata, when the image existed already."
+    )
 
 
 class PanoramaPublic(BaseModel):
@@ -90,6 +118,32 @@ class PanoramaPublic(BaseModel):
     height_px: int | None = None
     attempts: int | None = None
     view_url: str | None = Field(None, description="A perspective view at the centre heading.")
+
+
+class PanoramaUpdate(BaseModel):
+    """Body of ``PATCH /panoramas/{id}``: only the fields given change (``null`` clears
+    heading_deg, captured_at or external_id). Validated like the upload's fields."""
+
+    # strict: a JSON number for a number (the string "1_0" is not 10), unknown keys refused.
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        json_schema_extra={"examples": [{"lat": 52.37411, "lon": 4.88972, "heading_deg": 95.0}]},
+    )
+
+    lat: float | None = Field(None, ge=-90, le=90, allow_inf_nan=False,
+                              description="Latitude, WGS84 degrees")
+    lon: float | None = Field(None, ge=-180, le=180, allow_inf_nan=False,
+                              description="Longitude, WGS84 degrees")
+    heading_deg: float | None = Field(
+        None, allow_inf_nan=False,
+        description="Compass heading of the centre column (0 = north, clockwise)",
+    )
+    captured_at: str | None = Field(
+        None, description="ISO date or datetime of capture", examples=["2021-06-04"]
+    )
+    external_id: str | None = Field(None, max_length=200,
+                                    description="Your own id for this panorama")
 
 
 class PanoramaListPublic(BaseModel):
@@ -188,7 +242,7 @@ class ReadinessPublic(BaseModel):
             "examples": [
                 {
                     "status": "ready",
-                    "checks": {"database": "ok", "model": "ok", "index": "ok"},
+                    "checks": {"database": "ok", "model": "ok", "index": "ok", "storage": "ok"},
                 }
             ]
         }

@@ -32,7 +32,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 
 from app.core.config import Settings
-from app.core.files import atomic_write, fsync_file
+from app.core.files import atomic_write, fsync_file, is_transient_os_error
 from app.exceptions import StorageError
 from app.vision.windows import WindowSet
 
@@ -56,7 +56,8 @@ def _atomic_file(final_path: Path, tmp_dir: Path, what: str) -> Iterator[IO[byte
     except OSError as exc:
         raise StorageError(
             f"could not write {what} to {final_path}: {exc.strerror or exc} "
-            f"(check free disk space and that PANOLOC_DATA_DIR={tmp_dir.parent} is writable)"
+            f"(check free disk space and that PANOLOC_DATA_DIR={tmp_dir.parent} is writable)",
+            transient=is_transient_os_error(exc),
         ) from exc
 
 
@@ -119,6 +120,12 @@ class ImageStore:
                 fsync_file(staged_path)  # on disk before it gets its permanent name
                 os.replace(staged_path, final_path)
                 adopted = True
+            else:
+                # The same bytes are stored already (perhaps left by a deleted panorama):
+                # made young again, so the reconcile (`app.services.reconcile`), which spares
+                # files younger than its grace period, cannot remove it before our row exists.
+                with contextlib.suppress(OSError):
+                    os.utime(final_path)
             return relative
         except OSError as exc:
             raise self._error(exc) from exc
@@ -130,7 +137,8 @@ class ImageStore:
     def _error(self, exc: OSError) -> StorageError:
         return StorageError(
             f"could not store the image in {self.images_dir}: {exc.strerror or exc} "
-            f"(check free disk space and that PANOLOC_DATA_DIR={self.data_dir} is writable)"
+            f"(check free disk space and that PANOLOC_DATA_DIR={self.data_dir} is writable)",
+            transient=is_transient_os_error(exc),
         )
 
     def path(self, relative: str) -> Path:

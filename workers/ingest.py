@@ -9,8 +9,15 @@ leases, guarded state changes) is `app.jobs`; this module is its consumer:
   keyed by panorama id and replaced atomically, so a second extraction of the same panorama
   leaves exactly one file.
 - Failures are retried (back to ``queued``) until ``Settings.worker_max_attempts`` claims, then
-  recorded as ``failed`` with the reason; a bad image or an unwritable data directory fails at
-  once, since retrying cannot help.
+  recorded as ``failed`` with the reason; a bad image (or a stored image gone missing) fails
+  at once, since retrying cannot help.
+- A failure of the storage itself (disk full, quota, read-only or unreachable data directory:
+  a `StorageError` marked ``transient``) is not the panorama's fault: it goes back to
+  ``queued`` WITHOUT using up an attempt, and the worker pauses before its next claim
+  (``worker_retry_backoff_s``, doubling up to ``worker_retry_backoff_max_s``, reset by a
+  success), so a full disk delays the queue instead of failing it.
+- A panorama deleted while it was being extracted leaves no descriptor file behind: when the
+  final update finds the row gone, the worker removes the file it wrote.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from sqlalchemy import Engine
 
 from app.core.config import Settings, get_settings
 from app.core.db import get_engine, run_migrations, session_scope
+from app.core.files import is_transient_os_error
 from app.exceptions import (
     InvalidInputError,
     PanolocError,
@@ -39,8 +47,15 @@ from app.storage import DescriptorStore, ImageStore
 
 logger = logging.getLogger(__name__)
 
-#: Errors that another attempt cannot fix.
+#: Errors that another attempt cannot fix (a `StorageError` only when not ``transient``).
 PERMANENT_ERRORS = (UnsupportedMediaError, PayloadTooLargeError, InvalidInputError, StorageError)
+
+
+def is_transient(exc: BaseException) -> bool:
+    """A failure of the storage, not of the panorama (see the module docstring)."""
+    if isinstance(exc, StorageError):
+        return exc.transient
+    return is_transient_os_error(exc)
 
 
 class LeaseLost(Exception):
@@ -61,6 +76,9 @@ class Worker:
         self.descriptors = DescriptorStore(settings)
         self._model = model
         self._model_lock = threading.Lock()
+        #: After a storage failure: no claim before this ``time.monotonic()``.
+        self.backoff_until = 0.0
+        self._backoff_s = 0.0
 
     @property
     def model(self):
@@ -93,9 +111,11 @@ class Worker:
         try:
             data = self.images.read_bytes(image_path)
         except FileNotFoundError as exc:
-            raise StorageError(f"the stored image {image_path} is missing from the data directory") from exc
+            raise StorageError(f"the stored image {image_path} is missing from the data "
+                               "directory; upload the image again") from exc
         except OSError as exc:
-            raise StorageError(f"cannot read the stored image {image_path}: {exc}") from exc
+            raise StorageError(f"cannot read the stored image {image_path}: {exc}",
+                               transient=is_transient_os_error(exc)) from exc
         decoded = decode_image(data, self.settings.max_panorama_pixels)
         model = self.model
         features = model.extract_panorama(decoded.rgb)
@@ -139,16 +159,25 @@ class Worker:
             descriptor_path=descriptor_path,
             model_fingerprint=fingerprint_hash,
         ):
+            self._backoff_s = 0.0
             logger.info("panorama %d ready in %.2f s", panorama_id, time.monotonic() - started)
             return PanoramaStatus.READY.value
+        if not self.jobs.exists(panorama_id):
+            # Deleted while we extracted: the DELETE removed the files it saw, not the one we
+            # wrote after it. (A panorama id is never reused, so the file is ours alone.)
+            self.descriptors.delete(panorama_id)
+            logger.info("panorama %d was deleted during extraction; result dropped", panorama_id)
+            return "lost"
         # Another worker re-claimed it after our lease expired; its result stands. The file we
         # wrote has the same name and content kind, so nothing is left over.
         logger.warning("panorama %d: lease lost before marking it ready", panorama_id)
         return "lost"
 
     def _record_failure(self, panorama_id: int, exc: Exception) -> str:
-        attempts = self.jobs.attempts(panorama_id)
         message = exc.message if isinstance(exc, PanolocError) else f"{type(exc).__name__}: {exc}"
+        if is_transient(exc):
+            return self._retry_later(panorama_id, message)
+        attempts = self.jobs.attempts(panorama_id)
         permanent = isinstance(exc, PERMANENT_ERRORS)
         if permanent or attempts >= self.settings.worker_max_attempts:
             status = PanoramaStatus.FAILED.value
@@ -166,9 +195,27 @@ class Worker:
             return "lost"
         return status
 
+    def _retry_later(self, panorama_id: int, message: str) -> str:
+        """A storage failure: requeue without using an attempt, then back off (module
+        docstring)."""
+        s = self.settings
+        self._backoff_s = min(s.worker_retry_backoff_max_s,
+                              max(s.worker_retry_backoff_s, 2 * self._backoff_s))
+        self.backoff_until = time.monotonic() + self._backoff_s
+        logger.warning("panorama %d: storage failed (%s); requeued, this worker pauses %.1f s",
+                       panorama_id, message, self._backoff_s)
+        error = f"waiting to retry after a storage error: {message}"[:4000]
+        if not self.jobs.release_for_retry(panorama_id, error):
+            logger.warning("panorama %d: lease lost before requeueing it", panorama_id)
+            return "lost"
+        return PanoramaStatus.QUEUED.value
+
     # --- loops ---------------------------------------------------------------------------
     def run_once(self) -> bool:
-        """Claim and process one panorama; False when there was nothing to do."""
+        """Claim and process one panorama; False when there was nothing to do, or while
+        backing off after a storage failure (nothing is claimed then)."""
+        if time.monotonic() < self.backoff_until:
+            return False
         panorama_id = self.claim()
         if panorama_id is None:
             return False
@@ -194,7 +241,8 @@ class Worker:
                 logger.exception("worker %s: unexpected error, retrying", self.worker_id)
                 worked = False
             if not worked:
-                stop_event.wait(self.settings.worker_poll_s)
+                pause_s = max(self.settings.worker_poll_s, self.backoff_until - time.monotonic())
+                stop_event.wait(pause_s)
         logger.info("worker %s stopped", self.worker_id)
 
 

@@ -7,6 +7,12 @@ handler is registered once for each root the framework can raise — our `Panolo
 `RequestValidationError`, Starlette's `HTTPException` (404 and 405 for unknown routes,
 413 from the body-size limit) and `Exception` (anything unexpected: 500) — and it is the
 same function for all four.
+
+Unexpected exceptions are answered by `UnhandledErrorMiddleware`, not by Starlette's
+outermost ``ServerErrorMiddleware``: that one sends the 500 and then RE-RAISES the exception
+(so that the server logs it), and uvicorn answers an exception that follows a sent response by
+closing the connection, so a keep-alive client's next request on it met a connection reset.
+The middleware logs the exception once and ends the request normally instead.
 """
 
 from __future__ import annotations
@@ -17,6 +23,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import Request as StarletteRequest
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import exceptions as exc
 
@@ -27,6 +35,7 @@ STATUS_BY_CLASS: list[tuple[type[exc.PanolocError], int]] = [
     (exc.AuthenticationError, 401),
     (exc.PermissionDeniedError, 403),
     (exc.NotFoundError, 404),
+    (exc.ConflictError, 409),
     (exc.PayloadTooLargeError, 413),
     (exc.UnsupportedMediaError, 415),
     (exc.InvalidInputError, 422),
@@ -86,6 +95,40 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
     return JSONResponse({"detail": "internal error"}, status_code=500)
 
 
+class UnhandledErrorMiddleware:
+    """Answers an exception that no handler took with `handle_error`'s 500 and ends the
+    request normally, keeping the connection usable (see the module docstring). An exception
+    after the response has started cannot be answered any more: it propagates, and the server
+    closes the connection, as it must."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_wrapper(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        except Exception as error:  # noqa: BLE001 - the last line of defence, logged below
+            if started:
+                raise
+            response = await handle_error(StarletteRequest(scope), error)
+            await response(scope, receive, send)
+
+
 def install_exception_handlers(app: FastAPI) -> None:
+    """The one handler for every root class, and `UnhandledErrorMiddleware`; call it before
+    any other middleware is added, so that it is the innermost one and the others (metrics,
+    ...) see its 500 like any response."""
     for cls in (exc.PanolocError, RequestValidationError, StarletteHTTPException, Exception):
         app.add_exception_handler(cls, handle_error)
+    app.add_middleware(UnhandledErrorMiddleware)

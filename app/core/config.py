@@ -19,7 +19,7 @@ from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.vision.localize import RankOptions
-from app.vision.panorama import PanoramaConfig
+from app.vision.panorama import ASPECT_TOLERANCE, PanoramaConfig
 from app.vision.pooling import GeM
 from app.vision.query import DEFAULT_QUERY_FOV_DEG
 from app.vision.whitening import DEFAULT_DIM as DEFAULT_WHITENING_DIM
@@ -54,7 +54,25 @@ class Settings(BaseSettings):
     max_query_pixels: int = Field(
         6000 * 6000, gt=0, description="Largest query photo, width*height, checked from the header."
     )
-    aspect_tolerance: float = Field(0.02, ge=0, description="Allowed deviation from 2:1.")
+    # The query is resized to the panoramas' pixels per degree keeping its aspect, so a thin
+    # strip becomes huge (10x1000 px -> 384x38400 px: 22 s and +2.8 GB): both limits below
+    # bound the CNN's work per query; beyond them a query is refused with a 422.
+    max_query_aspect: float = Field(
+        4.0, ge=1, description="Longest side / shortest side of a query photo (after EXIF rotation)."
+    )
+    max_query_resized_pixels: int = Field(
+        2_000_000, gt=0,
+        description="Largest query photo, width*height, once resized to the panoramas' scale.",
+    )
+    max_view_width_px: int = Field(
+        2048, ge=16, description="Widest rendered view (GET /panoramas/{id}/view, 4:3)."
+    )
+    aspect_tolerance: float = Field(
+        ASPECT_TOLERANCE, ge=0, description="Allowed relative deviation from 2:1."
+    )
+    min_panorama_height_px: int = Field(
+        64, ge=1, description="Smallest panorama height (px, after EXIF rotation); width is 2x."
+    )
 
     # --- model ----------------------------------------------------------------------------
     backbone: str = Field("efficientnet-lite0", description="Registered backbone name.")
@@ -129,7 +147,24 @@ class Settings(BaseSettings):
     worker_lease_s: float = Field(60.0, gt=0, description="A job not renewed this long is re-claimed.")
     worker_poll_s: float = Field(0.5, gt=0, description="Idle worker polls the queue this often.")
     worker_max_attempts: int = Field(3, ge=1, description="Tries before a panorama is failed.")
+    worker_retry_backoff_s: float = Field(
+        1.0, gt=0,
+        description="First pause after a storage error (disk full, read-only); doubles each "
+        "time. Such errors are retried, not counted as attempts.",
+    )
+    worker_retry_backoff_max_s: float = Field(
+        60.0, gt=0, description="Longest pause between retries after storage errors."
+    )
     index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
+    reconcile_interval_s: float = Field(
+        600.0, gt=0,
+        description="API checks files against the DB this often (and at start): orphans "
+        "removed, ready rows without descriptors re-queued.",
+    )
+    orphan_grace_s: float = Field(
+        900.0, ge=0,
+        description="Temporary files and images without a row are removed once this old.",
+    )
 
     map_tile_url: str | None = Field(
         None,

@@ -12,6 +12,7 @@ call; each caller turns it into its own `StorageError` message.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
 import tempfile
@@ -20,6 +21,22 @@ from pathlib import Path
 from typing import BinaryIO
 
 _CHUNK_BYTES = 1 << 20
+
+#: ``errno`` values that say the STORAGE failed, not the data written: out of space or quota,
+#: a read-only or unreachable mount, permissions, too many open files, an I/O error. The same
+#: write can succeed later (space freed, the volume remounted), so callers retry it.
+#: Others (e.g. EEXIST / ENOTDIR: a file where a folder should be) are left to the caller.
+TRANSIENT_ERRNOS = frozenset(
+    getattr(errno, name)
+    for name in ("ENOSPC", "EDQUOT", "EROFS", "EACCES", "EPERM", "EIO", "EAGAIN", "EBUSY",
+                 "EINTR", "ENOMEM", "EMFILE", "ENFILE", "ETIMEDOUT", "ESTALE", "ENOLCK")
+    if hasattr(errno, name)
+)
+
+
+def is_transient_os_error(exc: BaseException) -> bool:
+    """True for an ``OSError`` whose errno is in `TRANSIENT_ERRNOS`."""
+    return isinstance(exc, OSError) and exc.errno in TRANSIENT_ERRNOS
 
 
 @contextlib.contextmanager

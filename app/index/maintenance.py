@@ -10,6 +10,7 @@ from typing import Any
 from sqlalchemy import Engine, select
 
 from app.core.config import Settings
+from app import jobs
 from app.core.db import get_engine, run_migrations, session_scope
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
@@ -36,21 +37,31 @@ def requeue_stale(engine: Engine, descriptors: DescriptorStore, fingerprint_hash
     return requeued
 
 
+def requeue_failed(engine: Engine) -> int:
+    """Queue every failed panorama again, as new (their attempts reset); returns how many.
+    Re-extraction is the moment to retry them: the model or the code may have changed, and
+    those that failed for a cause fixed since (a full disk, before storage errors were
+    retried) then succeed; a bad image fails again with its reason."""
+    with session_scope(engine) as session:
+        return jobs.requeue_where(session, Panorama.status == PanoramaStatus.FAILED.value)
+
+
 def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = None,
             re_extract: bool = False,
             process_queue: Callable[[], int] | None = None) -> dict[str, Any]:
     """Rebuild the index of the model ``fingerprint_hash`` from the stored descriptors and
     write its snapshot; returns counts for the operator.
 
-    With ``re_extract`` first re-queue the stale panoramas (`requeue_stale`) and run
-    ``process_queue`` (a worker's ``run_until_empty``: returns how many it processed), so the
-    new index holds them.
+    With ``re_extract`` first re-queue the stale and the failed panoramas (`requeue_stale`,
+    `requeue_failed`) and run ``process_queue`` (a worker's ``run_until_empty``: returns how
+    many it processed), so the new index holds them.
     """
     engine = engine or get_engine(settings)
     run_migrations(settings, engine)
-    requeued = processed = 0
+    requeued = requeued_failed = processed = 0
     if re_extract:
         requeued = requeue_stale(engine, DescriptorStore(settings), fingerprint_hash)
+        requeued_failed = requeue_failed(engine)
         if process_queue is not None:
             processed = process_queue()
     index = PanoramaIndex(settings, fingerprint_hash)
@@ -58,6 +69,7 @@ def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = N
     index.snapshot()
     summary = {
         "requeued": requeued,
+        "requeued_failed": requeued_failed,
         "processed": processed,
         "panoramas": index.n_panoramas,
         "vectors": len(index),

@@ -1,16 +1,24 @@
-"""Accepting panorama uploads: stream to disk, check, store content-addressed, queue.
+"""Accepting panorama uploads: stream to disk, check, store content-addressed, queue; and the
+other changes of a panorama (metadata, retry, delete).
 
 The upload is copied in chunks to ``<data_dir>/tmp`` while its SHA-256 is computed and its
 size checked against ``max_upload_bytes``; it is never held in memory whole. The header is
-then probed (format, size, 2:1 aspect) and the pixels test-decoded cheaply (JPEG at 1/8
-scale) so a truncated or corrupt file is refused now with a 4xx instead of failing later
-in the worker. A known SHA-256 returns the existing panorama instead of a duplicate; a new
-one is renamed into the image store (written once, `ImageStore.adopt`).
+then probed (format, size and 2:1 aspect as displayed, i.e. after the EXIF orientation, the
+minimum size) and the pixels test-decoded cheaply (JPEG at 1/8 scale) so a truncated or
+corrupt file is refused now with a 4xx instead of failing later in the worker. A known
+SHA-256 returns the existing panorama instead of a duplicate (saying which of the metadata
+sent differ from the stored ones: `PATCH /panoramas/{id}` changes them), and requeues it
+when it had failed; a new one is renamed into the image store (written once,
+`ImageStore.adopt`).
 
-Deleting a panorama that a worker is processing right now is allowed: the worker's final
-``UPDATE ... WHERE id = ? AND lease_owner = ?`` then matches no row and its result is
-dropped (the storage layer guards it), and its descriptor file is removed by the reconcile
-at the next index sync.
+A query photo needs no disk: `read_in_memory` reads it, bounded by the same byte limit.
+
+Deleting is consistent with the DB: the row is deleted and committed FIRST; only then do the
+index and the files follow. A failed commit leaves everything as it was (still searchable);
+a file that cannot be removed after the commit is left to the reconcile
+(`app.services.reconcile`). Deleting a panorama that a worker is processing right now is
+allowed: the worker's final ``UPDATE ... WHERE id = ? AND lease_owner = ?`` then matches no
+row, its result is dropped and the worker removes the descriptor file it wrote.
 """
 
 from __future__ import annotations
@@ -21,28 +29,36 @@ import logging
 import math
 import os
 import tempfile
+import unicodedata
 import warnings
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 from PIL import Image
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from app import jobs
 from app.core.config import Settings
+from app.core.files import is_transient_os_error
 from app.exceptions import (
+    ConflictError,
     InvalidInputError,
     NotFoundError,
     PayloadTooLargeError,
+    ServiceUnavailableError,
     StorageError,
     UnsupportedMediaError,
 )
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.storage import DescriptorStore, ImageStore
-from app.vision.imageio import probe_image
+from app.vision.imageio import ImageInfo, probe_image
+from app.vision.panorama import check_equirectangular
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +66,15 @@ CHUNK_BYTES = 1024 * 1024
 #: Enough of the file for PIL to read the header of any sane JPEG/PNG/WebP (EXIF/XMP blocks
 #: in front of the JPEG frame header included).
 PROBE_BYTES = 4 * 1024 * 1024
+#: Longest ``external_id`` (the column holds 255; the form field allows this many).
+EXTERNAL_ID_MAX_CHARS = 200
 
 EXTENSION_BY_FORMAT = {"JPEG": "jpg", "PNG": "png", "WEBP": "webp"}
+#: The metadata a caller gives a panorama (upload, ``PATCH``), in the order reported.
+METADATA_FIELDS = ("lat", "lon", "heading_deg", "captured_at", "external_id")
+
+
+# --- reading uploads -----------------------------------------------------------------------
 
 
 @dataclass
@@ -63,11 +86,21 @@ class StagedUpload:
     size_bytes: int
 
 
+def _too_large(settings: Settings, size: int) -> PayloadTooLargeError:
+    return PayloadTooLargeError(
+        f"the upload is larger than {settings.max_upload_bytes} bytes "
+        "(setting PANOLOC_MAX_UPLOAD_BYTES); send a smaller image",
+        limit=settings.max_upload_bytes,
+        actual=size,
+    )
+
+
 async def stage_upload(
     read: Callable[[int], Awaitable[bytes]], settings: Settings
 ) -> StagedUpload:
     """Copy an upload (``read(n)`` returns up to n bytes, b"" at the end) to a temp file in
-    ``settings.uploads_tmp_dir``, hashing it; 413 as soon as it passes ``max_upload_bytes``."""
+    ``settings.uploads_tmp_dir``, hashing it; 413 as soon as it passes ``max_upload_bytes``.
+    (A process killed meanwhile leaves the ``upload-*.part`` file; the reconcile removes it.)"""
     try:
         settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
         fd, name = tempfile.mkstemp(prefix="upload-", suffix=".part",
@@ -82,12 +115,7 @@ async def stage_upload(
             while chunk := await read(CHUNK_BYTES):
                 size += len(chunk)
                 if size > settings.max_upload_bytes:
-                    raise PayloadTooLargeError(
-                        f"the upload is larger than {settings.max_upload_bytes} bytes "
-                        "(setting PANOLOC_MAX_UPLOAD_BYTES); send a smaller image",
-                        limit=settings.max_upload_bytes,
-                        actual=size,
-                    )
+                    raise _too_large(settings, size)
                 digest.update(chunk)
                 out.write(chunk)
     except OSError as exc:
@@ -99,10 +127,24 @@ async def stage_upload(
     return StagedUpload(path=path, sha256=digest.hexdigest(), size_bytes=size)
 
 
+async def read_in_memory(read: Callable[[int], Awaitable[bytes]], settings: Settings) -> bytes:
+    """An upload's bytes in memory (a query photo: it needs no disk, so a full or read-only
+    data directory cannot fail a query); 413 as soon as it passes ``max_upload_bytes``."""
+    chunks: list[bytes] = []
+    size = 0
+    while chunk := await read(CHUNK_BYTES):
+        size += len(chunk)
+        if size > settings.max_upload_bytes:
+            raise _too_large(settings, size)
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
 def _storage_error(settings: Settings, exc: OSError) -> StorageError:
     return StorageError(
         f"could not stage the upload in {settings.uploads_tmp_dir}: {exc.strerror or exc} "
-        f"(check free disk space and that PANOLOC_DATA_DIR={settings.data_dir} is writable)"
+        f"(check free disk space and that PANOLOC_DATA_DIR={settings.data_dir} is writable)",
+        transient=is_transient_os_error(exc),
     )
 
 
@@ -111,12 +153,29 @@ def read_prefix(path: Path, n_bytes: int = PROBE_BYTES) -> bytes:
         return f.read(n_bytes)
 
 
+# --- checking the image ----------------------------------------------------------------------
+
+
+def _jpeg_data_ends_early(img: Image.Image) -> bool:
+    """True when the decoder ran out of entropy-coded data before the last row the header
+    claims (the file ends, or has its end marker, too early). libjpeg then only warns and
+    leaves the missing blocks' coefficients zero: they decode to exactly mid-grey (128 in
+    every channel), a whole block row at the bottom. A real photo practically never has a
+    full bottom row of exactly 128 (a panorama's nadir is blurred or a patch, not flat
+    mid-grey); PIL gives no other sign."""
+    if img.mode not in ("RGB", "L"):
+        return False  # CMYK/YCCK: missing blocks are not mid-grey after conversion
+    arr = np.asarray(img)
+    return arr.shape[0] > 1 and bool(np.all(arr[-1] == 128))
+
+
 def check_decodable(path: Path, fmt: str) -> None:
     """Decode the pixels once, cheaply, so corrupt or truncated files are refused now.
 
     JPEG decodes at 1/8 scale (PIL ``draft``: the DCT skips the fine coefficients), which
     still reads every entropy-coded segment, so truncation is detected at a fraction of the
-    cost of a full decode.
+    cost of a full decode: a file cut short raises, one whose data ends before the rows its
+    header claims (`_jpeg_data_ends_early`) is refused too.
     """
     try:
         with warnings.catch_warnings():
@@ -125,20 +184,38 @@ def check_decodable(path: Path, fmt: str) -> None:
                 if fmt == "JPEG":
                     img.draft("RGB", (max(1, img.width // 8), max(1, img.height // 8)))
                 img.load()
+                ends_early = fmt == "JPEG" and _jpeg_data_ends_early(img)
     except (OSError, SyntaxError, ValueError, EOFError) as exc:
         raise UnsupportedMediaError(
             f"the {fmt} image is corrupt or truncated ({exc}); send the complete file"
         ) from exc
-
-
-def check_equirectangular_size(width: int, height: int, tolerance: float) -> None:
-    aspect = width / height if height else math.inf
-    if abs(aspect - 2.0) > 2.0 * tolerance:
-        raise InvalidInputError(
-            f"a panorama must be equirectangular with a 2:1 aspect ratio (within "
-            f"{tolerance:.0%}); this image is {width}x{height} (aspect {aspect:.3f})",
-            field="image",
+    if ends_early:
+        raise UnsupportedMediaError(
+            "the JPEG image is truncated: its data ends before the last rows its header "
+            "claims (they would be flat grey); send the complete file"
         )
+
+
+def check_panorama_image(info: ImageInfo, settings: Settings) -> tuple[int, int]:
+    """Pixel limit, then THE 2:1 check (`app.vision.panorama.check_equirectangular`, which
+    the worker's extraction runs too) on the size as displayed, after the EXIF orientation,
+    and the minimum size. Returns that upright ``(width, height)``."""
+    pixels = info.width * info.height
+    if pixels > settings.max_panorama_pixels:
+        raise PayloadTooLargeError(
+            f"the panorama has {info.width}x{info.height} = {pixels} pixels, more than "
+            f"the limit of {settings.max_panorama_pixels} (setting "
+            "PANOLOC_MAX_PANORAMA_PIXELS); downscale it",
+            limit=settings.max_panorama_pixels,
+            actual=pixels,
+        )
+    width, height = info.upright_size
+    check_equirectangular(width, height, settings.aspect_tolerance,
+                          min_height_px=settings.min_panorama_height_px)
+    return width, height
+
+
+# --- checking the metadata -------------------------------------------------------------------
 
 
 def normalize_heading_deg(heading_deg: float | None) -> float | None:
@@ -150,8 +227,75 @@ def normalize_heading_deg(heading_deg: float | None) -> float | None:
     return float(heading_deg) % 360.0
 
 
-def find_by_sha256(session: Session, sha256: str) -> Panorama | None:
-    return session.scalars(select(Panorama).where(Panorama.sha256 == sha256)).first()
+def check_external_id(value: str | None) -> str | None:
+    """``external_id`` as stored: None for empty; control characters (NUL, newlines, ...:
+    PostgreSQL refuses NUL in text, logs and CSV exports break on the others) and overlong
+    values are a 422 on every database."""
+    if value is None or value == "":
+        return None
+    bad = sorted({f"U+{ord(c):04X}" for c in value if unicodedata.category(c) == "Cc"})
+    if bad:
+        raise InvalidInputError(
+            f"external_id must not contain control characters (found {', '.join(bad)})",
+            field="external_id",
+        )
+    if len(value) > EXTERNAL_ID_MAX_CHARS:
+        raise InvalidInputError(
+            f"external_id must be at most {EXTERNAL_ID_MAX_CHARS} characters, got {len(value)}",
+            field="external_id",
+        )
+    return value
+
+
+def check_position(lat: float, lon: float) -> None:
+    """The ranges the form fields declare, for callers that bypass them."""
+    if not (math.isfinite(lat) and -90 <= lat <= 90):
+        raise InvalidInputError(f"lat must be between -90 and 90, got {lat}", field="lat")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        raise InvalidInputError(f"lon must be between -180 and 180, got {lon}", field="lon")
+
+
+def metadata_of(panorama: Panorama) -> dict[str, Any]:
+    return {name: getattr(panorama, name) for name in METADATA_FIELDS}
+
+
+def metadata_differences(panorama: Panorama, sent: dict[str, Any]) -> list[str]:
+    """The fields in ``sent`` (None = not sent; positions compared to 1e-9 degrees, about
+    0.1 mm) whose value differs from the stored one, in `METADATA_FIELDS` order."""
+    differ = []
+    for name in METADATA_FIELDS:
+        new, old = sent.get(name), getattr(panorama, name)
+        if new is None:
+            continue
+        if isinstance(new, float) and old is not None:
+            same = abs(new - old) <= 1e-9
+        else:
+            same = new == old
+        if not same:
+            differ.append(name)
+    return differ
+
+
+# --- accepting an upload ---------------------------------------------------------------------
+
+
+@dataclass
+class Accepted:
+    """What `accept_panorama` did: ``created`` a new panorama, or found the same image
+    (``created`` False) and ``requeued`` it when it had failed; ``differing_fields`` are the
+    metadata sent that differ from the stored ones (kept: see `update_panorama`)."""
+
+    panorama: Panorama
+    created: bool
+    requeued: bool = False
+    differing_fields: list[str] = field(default_factory=list)
+
+
+def _checked_info(staged: StagedUpload, settings: Settings) -> tuple[ImageInfo, int, int]:
+    info = probe_image(read_prefix(staged.path))
+    width, height = check_panorama_image(info, settings)
+    check_decodable(staged.path, info.format)
+    return info, width, height
 
 
 def accept_panorama(
@@ -165,44 +309,32 @@ def accept_panorama(
     heading_deg: float | None = None,
     captured_at: dt.date | None = None,
     external_id: str | None = None,
-) -> tuple[Panorama, bool]:
+) -> Accepted:
     """Validate a staged upload and record it as ``queued``.
 
-    Returns ``(panorama, created)``; ``created`` is False when an image with the same
-    SHA-256 exists already (that panorama is returned unchanged, the new metadata ignored).
-    The staged file is consumed (moved into the image store or deleted).
+    An image with the same SHA-256 stored already is returned (``created`` False) with its
+    own metadata, the fields sent that differ listed; a ``failed`` one is checked again like
+    a new upload, its image file restored if it went missing, and requeued. The staged file
+    is consumed (moved into the image store or deleted).
     """
+    sent = {"lat": lat, "lon": lon, "heading_deg": normalize_heading_deg(heading_deg),
+            "captured_at": captured_at, "external_id": check_external_id(external_id)}
     try:
         existing = find_by_sha256(session, staged.sha256)
         if existing is not None:
-            logger.info("upload %s… is panorama %s already", staged.sha256[:12], existing.id)
-            return existing, False
-        info = probe_image(read_prefix(staged.path))
-        pixels = info.width * info.height
-        if pixels > settings.max_panorama_pixels:
-            raise PayloadTooLargeError(
-                f"the panorama has {info.width}x{info.height} = {pixels} pixels, more than "
-                f"the limit of {settings.max_panorama_pixels} (setting "
-                "PANOLOC_MAX_PANORAMA_PIXELS); downscale it",
-                limit=settings.max_panorama_pixels,
-                actual=pixels,
-            )
-        check_equirectangular_size(info.width, info.height, settings.aspect_tolerance)
-        check_decodable(staged.path, info.format)
+            return _accept_existing(session, settings, image_store, staged, existing, sent)
+        info, width, height = _checked_info(staged, settings)
         # Hashed while it was staged: renamed into place, not copied and hashed again.
         rel_path = image_store.adopt(staged.path, staged.sha256, EXTENSION_BY_FORMAT[info.format])
         panorama = Panorama(
             sha256=staged.sha256,
             status=PanoramaStatus.QUEUED.value,
-            lat=lat,
-            lon=lon,
-            heading_deg=normalize_heading_deg(heading_deg),
-            captured_at=captured_at,
-            external_id=external_id,
             image_path=str(rel_path),
             image_format=info.format,
-            width_px=info.width,
-            height_px=info.height,
+            # As displayed (EXIF orientation applied), as the worker decodes it.
+            width_px=width,
+            height_px=height,
+            **sent,
         )
         session.add(panorama)
         try:
@@ -213,12 +345,70 @@ def accept_panorama(
             existing = find_by_sha256(session, staged.sha256)
             if existing is None:
                 raise
-            return existing, False
-        logger.info("panorama %s queued (%dx%d %s, %d bytes)", panorama.id, info.width,
-                    info.height, info.format, staged.size_bytes)
-        return panorama, True
+            return Accepted(existing, created=False,
+                            differing_fields=metadata_differences(existing, sent))
+        except SQLAlchemyError as exc:
+            session.rollback()
+            _drop_unreferenced_image(session, image_store, str(rel_path))
+            raise ServiceUnavailableError(
+                f"the panorama could not be recorded: the database refused the write "
+                f"({type(exc).__name__}); nothing was stored, try again"
+            ) from exc
+        logger.info("panorama %s queued (%dx%d %s, %d bytes)", panorama.id, width, height,
+                    info.format, staged.size_bytes)
+        return Accepted(panorama, created=True)
     finally:
         staged.path.unlink(missing_ok=True)
+
+
+def _accept_existing(session: Session, settings: Settings, image_store: ImageStore,
+                     staged: StagedUpload, existing: Panorama,
+                     sent: dict[str, Any]) -> Accepted:
+    differing = metadata_differences(existing, sent)
+    if differing:
+        logger.info("upload %s… is panorama %s already; kept its stored %s (PATCH changes "
+                    "them)", staged.sha256[:12], existing.id, ", ".join(differing))
+    else:
+        logger.info("upload %s… is panorama %s already", staged.sha256[:12], existing.id)
+    if existing.status != PanoramaStatus.FAILED.value:
+        return Accepted(existing, created=False, differing_fields=differing)
+    # A failed panorama uploaded again: the caller wants it processed. Checked like a new
+    # upload (the rules may have changed since), its image put back if it went missing.
+    info, _, _ = _checked_info(staged, settings)
+    image_store.adopt(staged.path, staged.sha256, EXTENSION_BY_FORMAT[info.format])
+    requeued = _requeue_failed(session, existing.id)
+    logger.info("panorama %s was failed; uploaded again, requeued", existing.id)
+    return Accepted(session.get(Panorama, existing.id, populate_existing=True) or existing,
+                    created=False, requeued=requeued, differing_fields=differing)
+
+
+def _requeue_failed(session: Session, panorama_id: int) -> bool:
+    """Requeue the panorama if (still) failed, in one guarded UPDATE; True when it was."""
+    n = jobs.requeue_where(session, Panorama.id == panorama_id,
+                           Panorama.status == PanoramaStatus.FAILED.value)
+    session.commit()
+    return n == 1
+
+
+def _drop_unreferenced_image(session: Session, image_store: ImageStore, image_path: str) -> None:
+    """Remove a stored image no row references (after a failed insert); when the DB cannot
+    tell, the reconcile decides later."""
+    try:
+        used = session.scalar(
+            select(func.count()).select_from(Panorama).where(Panorama.image_path == image_path)
+        )
+    except SQLAlchemyError:
+        session.rollback()
+        return
+    if not used:
+        image_store.delete(image_path)
+
+
+def find_by_sha256(session: Session, sha256: str) -> Panorama | None:
+    return session.scalars(select(Panorama).where(Panorama.sha256 == sha256)).first()
+
+
+# --- reading, changing, deleting -------------------------------------------------------------
 
 
 def get_panorama(session: Session, panorama_id: int) -> Panorama:
@@ -243,25 +433,90 @@ def list_panoramas(
     return list(items), int(session.scalar(count) or 0)
 
 
+def retry_panorama(session: Session, panorama_id: int) -> Panorama:
+    """Requeue a ``failed`` panorama (as new: no attempt used); 409 for any other state."""
+    panorama = get_panorama(session, panorama_id)
+    if not _requeue_failed(session, panorama_id):
+        session.refresh(panorama)
+        raise ConflictError(
+            f"panorama {panorama_id} is {panorama.status}, not failed: there is nothing to retry"
+        )
+    logger.info("panorama %s requeued by a retry", panorama_id)
+    return session.get(Panorama, panorama_id, populate_existing=True) or panorama
+
+
+def update_panorama(session: Session, panorama_id: int, changes: dict[str, Any]) -> Panorama:
+    """Change a panorama's metadata (keys of `METADATA_FIELDS`; None clears heading_deg,
+    captured_at and external_id), validated like an upload. Nothing else needs to follow:
+    the descriptors do not depend on them, and the query reads position and heading from the
+    DB (the GPS prior, position grouping, the compass heading of a match)."""
+    unknown = sorted(set(changes) - set(METADATA_FIELDS))
+    if unknown:
+        raise InvalidInputError(f"cannot change {', '.join(unknown)}", field=unknown[0])
+    for name in ("lat", "lon"):
+        if name in changes and changes[name] is None:
+            raise InvalidInputError(f"{name} cannot be removed, only changed", field=name)
+    panorama = get_panorama(session, panorama_id)
+    values = dict(changes)
+    if "heading_deg" in values:
+        values["heading_deg"] = normalize_heading_deg(values["heading_deg"])
+    if "external_id" in values:
+        values["external_id"] = check_external_id(values["external_id"])
+    check_position(values.get("lat", panorama.lat), values.get("lon", panorama.lon))
+    for name, value in values.items():
+        setattr(panorama, name, value)
+    try:
+        session.commit()
+    except SQLAlchemyError as exc:
+        session.rollback()
+        raise ServiceUnavailableError(
+            f"panorama {panorama_id} could not be changed: the database refused the write "
+            f"({type(exc).__name__}); it is unchanged, try again"
+        ) from exc
+    logger.info("panorama %s metadata changed: %s", panorama_id, ", ".join(sorted(values)))
+    return panorama
+
+
 def delete_panorama(
     session: Session,
     panorama_id: int,
     index: PanoramaIndex,
     image_store: ImageStore,
     descriptor_store: DescriptorStore,
-) -> None:
-    """Remove a panorama from the index (at once), the DB, and its image and descriptor
-    files. The image file is kept if another row still references it (never, with the
-    unique SHA-256, but cheap to respect)."""
+) -> str:
+    """Delete a panorama: the DB row first (committed), then the index entry and the files.
+    Returns its image path (for the caller's caches).
+
+    A failed commit raises a 503 and changes nothing (the panorama stays searchable). After
+    the commit the index forgets it at once; a file that cannot be removed then is logged and
+    left for the reconcile, which removes files without a row. The image file is kept if
+    another row still references it (never, with the unique SHA-256, but cheap to respect).
+    """
     panorama = get_panorama(session, panorama_id)
     image_path = panorama.image_path
-    index.remove(panorama_id)
     session.delete(panorama)
-    session.commit()
-    still_used = session.scalar(
-        select(func.count()).select_from(Panorama).where(Panorama.image_path == image_path)
-    )
-    if not still_used:
-        image_store.delete(image_path)
-    descriptor_store.delete(panorama_id)
+    try:
+        session.commit()
+    except SQLAlchemyError as exc:
+        session.rollback()
+        raise ServiceUnavailableError(
+            f"panorama {panorama_id} could not be deleted: the database refused the write "
+            f"({type(exc).__name__}); it is unchanged and still searchable, try again"
+        ) from exc
+    index.remove(panorama_id)
+    try:
+        still_used = session.scalar(
+            select(func.count()).select_from(Panorama).where(Panorama.image_path == image_path)
+        )
+    except SQLAlchemyError:
+        session.rollback()
+        still_used = 1  # cannot tell now: the reconcile decides later
+    try:
+        if not still_used:
+            image_store.delete(image_path)
+        descriptor_store.delete(panorama_id)
+    except (OSError, StorageError) as exc:
+        logger.warning("panorama %s deleted, but its files could not all be removed (%s); the "
+                       "reconcile removes them later", panorama_id, exc)
     logger.info("panorama %s deleted", panorama_id)
+    return image_path

@@ -22,7 +22,12 @@ import torch
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
 from app.vision.localize import Candidate, RankedCandidate, RankOptions, rank_candidates
-from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama
+from app.vision.panorama import (
+    ASPECT_TOLERANCE,
+    PanoramaConfig,
+    PanoramaFeatures,
+    extract_panorama,
+)
 from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query
 from app.vision.windows import WindowConfig
@@ -87,6 +92,9 @@ class VisionModel:
     window_config: WindowConfig
     rank_options: RankOptions
     fingerprint: dict[str, Any]
+    #: The 2:1 tolerance the upload checked (PANOLOC_ASPECT_TOLERANCE); not in the
+    #: fingerprint: it decides which panoramas are accepted, not their descriptors.
+    aspect_tolerance: float = ASPECT_TOLERANCE
     #: Every torch call of the process runs on this ONE thread. Each thread that runs torch
     #: gets its own OpenMP team whose idle threads spin; with the API's request threads and an
     #: in-process worker, several teams fight for 2 cores (measured: a Lite0 query pass took
@@ -130,6 +138,7 @@ class VisionModel:
             window_config=window_config,
             rank_options=rank_options_from_settings(settings),
             fingerprint=fingerprint,
+            aspect_tolerance=settings.aspect_tolerance,
             _executor=executor,
         )
 
@@ -158,7 +167,8 @@ class VisionModel:
     def extract_panorama(self, image: np.ndarray) -> PanoramaFeatures:
         """Equirectangular RGB -> feature band + sliding-window descriptors (one CNN pass)."""
         return self.run(
-            extract_panorama, image, self.backbone, self.pooling, self.pano_config, self.window_config
+            extract_panorama, image, self.backbone, self.pooling, self.pano_config,
+            self.window_config, aspect_tolerance=self.aspect_tolerance,
         )
 
     def describe_query(

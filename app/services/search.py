@@ -1,11 +1,23 @@
 """A query photo -> ranked POSITIONS with headings.
 
-Flow: decode (header-checked) -> choose the FOV (request > EXIF > default) -> describe the
+Flow: check the photo's shape from its header (`check_query_shape`) -> decode (pixel count
+header-checked) -> choose the FOV (request > EXIF > default) -> check its size at the
+panoramas' scale (`check_query_shape`) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
 (restricted to the GPS prior when given) -> the vision core's ranking (`app.vision.localize`:
 best window per panorama, optional spatial re-scoring / rendered re-ranking, heading
 refinement) -> group panoramas closer than ``position_merge_m`` into one position, scored
 by its best panorama.
+
+The photo arrives as bytes and is never written anywhere: a query needs no disk.
+
+Bounded work: the query is resized to the panoramas' pixels per degree keeping its aspect,
+so its cost grows with the aspect ratio, not with the upload's size (a 10 x 1000 px strip
+becomes 384 x 38400 px). A photo longer than ``max_query_aspect`` times its width (either
+way), or larger than ``max_query_resized_pixels`` once resized, is refused with a 422 that
+names the setting, before any pixel is decoded or resized (the second check needs the FOV,
+so it runs after the decode, before the CNN). Refusing rather than cropping: a crop would
+change what the photo shows, and so the answer, without the caller knowing.
 """
 
 from __future__ import annotations
@@ -14,7 +26,6 @@ import logging
 import math
 import time
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 from sqlalchemy import select
@@ -22,15 +33,15 @@ from sqlalchemy.orm import Session
 
 from app.core.config import Settings
 from app.core.geo import EARTH_RADIUS_M, haversine_m
-from app.exceptions import StorageError
+from app.exceptions import InvalidInputError, StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache, view_url
-from app.vision.imageio import decode_image
+from app.vision.imageio import decode_image, probe_image
 from app.vision.localize import Candidate, RankedCandidate
-from app.vision.query import choose_fov
+from app.vision.query import choose_fov, query_size_px
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +81,32 @@ def ids_within(session: Session, prior: GpsPrior) -> set[int]:
     return {int(pid) for (pid, _, _), keep in zip(rows, inside) if keep}
 
 
+def check_query_shape(settings: Settings, width: int, height: int, fov_deg: float | None = None,
+                      pano_width_px: int = 0, stride: int = 1) -> None:
+    """422 for a photo (``width x height`` as displayed) whose aspect passes
+    ``max_query_aspect``, or, given its ``fov_deg``, whose size at the panoramas' scale
+    (`app.vision.query.query_size_px`) passes ``max_query_resized_pixels``."""
+    long_side, short_side = max(width, height), max(1, min(width, height))
+    if long_side / short_side > settings.max_query_aspect:
+        raise InvalidInputError(
+            f"the photo is {width}x{height} pixels, an aspect ratio of "
+            f"{long_side / short_side:.1f}:1; at most {settings.max_query_aspect:g}:1 is "
+            "accepted (setting PANOLOC_MAX_QUERY_ASPECT): crop it to the part that matters",
+            field="image",
+        )
+    if fov_deg is None:
+        return
+    resized_w, resized_h = query_size_px(fov_deg, width, height, pano_width_px, stride)
+    if resized_w * resized_h > settings.max_query_resized_pixels:
+        raise InvalidInputError(
+            f"at the panoramas' scale this {width}x{height} photo with a {fov_deg:g}° FOV "
+            f"would be {resized_w}x{resized_h} = {resized_w * resized_h} pixels, more than "
+            f"{settings.max_query_resized_pixels} (setting PANOLOC_MAX_QUERY_RESIZED_PIXELS); "
+            "crop it, or give a smaller fov_deg if the photo's is smaller",
+            field="image",
+        )
+
+
 @dataclass
 class _Position:
     best: RankedCandidate
@@ -104,13 +141,13 @@ def locate(
     model: VisionModel,
     index: PanoramaIndex,
     cache: PanoramaCache,
-    image_path: Path,
+    photo: bytes,
     *,
     top_n: int,
     fov_deg: float | None = None,
     prior: GpsPrior | None = None,
 ) -> QueryResponsePublic:
-    """Answer ``POST /query`` for the staged upload at ``image_path``."""
+    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes)."""
     started = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -120,9 +157,11 @@ def locate(
         return now
 
     t = time.perf_counter()
-    decoded = decode_image(image_path.read_bytes(), settings.max_query_pixels,
-                           "PANOLOC_MAX_QUERY_PIXELS")
+    check_query_shape(settings, *probe_image(photo).upright_size)  # from the header
+    decoded = decode_image(photo, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
     fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
+    check_query_shape(settings, decoded.width, decoded.height, fov, model.pano_width_px,
+                      model.backbone.output_stride)
     t = lap("decode", t)
     query = model.describe_query(decoded.rgb, fov, fov_source)
     # The ranking compares the query with windows in the index's space (whitened or not).

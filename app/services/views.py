@@ -96,12 +96,20 @@ def render_view(
     fov_deg: float,
     pitch_deg: float,
     width_px: int,
+    max_width_px: int = 2048,
 ) -> bytes:
-    """JPEG of the panorama seen at a compass heading (4:3, ``width_px`` wide)."""
+    """JPEG of the panorama seen at a compass heading (4:3, ``width_px`` wide, at most
+    ``max_width_px``: the rendering's work and memory grow with its pixels)."""
     for name, value in (("heading_deg", heading_deg), ("fov_deg", fov_deg),
                         ("pitch_deg", pitch_deg)):
         if not math.isfinite(value):
             raise InvalidInputError(f"{name} must be a finite number, got {value}", field=name)
+    if width_px > max_width_px:
+        raise InvalidInputError(
+            f"width must be at most {max_width_px} pixels (setting PANOLOC_MAX_VIEW_WIDTH_PX), "
+            f"got {width_px}",
+            field="width",
+        )
     panorama = session.get(Panorama, panorama_id)
     if panorama is None:
         raise NotFoundError(f"panorama {panorama_id} does not exist")

@@ -52,12 +52,22 @@ ALPHA_BACKGROUND = (255, 255, 255)
 
 @dataclass(frozen=True)
 class ImageInfo:
-    """What the header says: size as stored (before EXIF orientation), format, PIL mode."""
+    """What the header says: size as stored (before EXIF orientation), format, PIL mode, and
+    the EXIF orientation (1-8; 1 = upright or none)."""
 
     width: int
     height: int
     format: str
     mode: str
+    orientation: int = 1
+
+    @property
+    def upright_size(self) -> tuple[int, int]:
+        """``(width, height)`` as displayed: orientations 5-8 swap the axes (`decode_image`
+        turns the pixels the same way)."""
+        if self.orientation in (5, 6, 7, 8):
+            return self.height, self.width
+        return self.width, self.height
 
 
 @dataclass
@@ -99,11 +109,28 @@ def _open(data: bytes) -> Image.Image:
     return img
 
 
+def _header_orientation(img: Image.Image) -> int:
+    """The EXIF orientation from the EXIF block PIL read while opening, or 1. (Not
+    ``getexif()``: for a PNG without the block in its header it decodes the whole image.)"""
+    raw = img.info.get("exif")
+    if not raw:
+        return 1
+    try:
+        exif = Image.Exif()
+        exif.load(raw)
+        orientation = int(exif.get(_TAG_ORIENTATION, 1) or 1)
+    except Exception:  # noqa: BLE001 - a malformed EXIF block is ignored, as decode_image does
+        return 1
+    return orientation if 1 <= orientation <= 8 else 1
+
+
 def probe_image(data: bytes) -> ImageInfo:
-    """Read size, format and mode from the header only (no pixel is decoded)."""
+    """Read size, format, mode and EXIF orientation from the header only (no pixel is
+    decoded)."""
     img = _open(data)
     return ImageInfo(
-        width=img.width, height=img.height, format=SUPPORTED_FORMATS[img.format], mode=img.mode
+        width=img.width, height=img.height, format=SUPPORTED_FORMATS[img.format], mode=img.mode,
+        orientation=_header_orientation(img),
     )
 
 

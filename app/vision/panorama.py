@@ -72,15 +72,30 @@ class PanoramaFeatures:
     height_px: int
 
 
-def check_equirectangular(width: int, height: int, tolerance: float = 0.02) -> None:
-    """Raise ``InvalidInputError`` unless ``width / height`` is 2 within ``tolerance`` (relative)."""
-    if width < 2 or height < 1:
-        raise InvalidInputError(f"image of {width}x{height} pixels is too small", field="image")
+#: Relative deviation from 2:1 that `check_equirectangular` allows by default (the
+#: ``PANOLOC_ASPECT_TOLERANCE`` default too).
+ASPECT_TOLERANCE = 0.02
+
+
+def check_equirectangular(
+    width: int, height: int, tolerance: float = ASPECT_TOLERANCE, min_height_px: int = 1,
+    min_height_setting: str = "PANOLOC_MIN_PANORAMA_HEIGHT_PX",
+) -> None:
+    """THE 2:1 check (the upload and the extraction both call it): raise
+    ``InvalidInputError`` (field ``image``) unless ``width / height`` is 2 within
+    ``tolerance`` (relative) and ``height >= min_height_px``. ``width x height`` is the size
+    as displayed, i.e. after the EXIF orientation."""
+    if width < 2 or height < max(1, min_height_px):
+        raise InvalidInputError(
+            f"a {width}x{height} pixel image is too small for a panorama: at least "
+            f"{2 * max(1, min_height_px)}x{max(1, min_height_px)} (setting {min_height_setting})",
+            field="image",
+        )
     ratio = width / height
     if abs(ratio / 2.0 - 1.0) > tolerance:
         raise InvalidInputError(
-            f"an equirectangular panorama is twice as wide as it is tall; this one is "
-            f"{width}x{height} (ratio {ratio:.3f}, allowed 2 ± {2 * tolerance:.3f})",
+            f"a panorama must be equirectangular, twice as wide as it is tall (2:1 within "
+            f"{tolerance:.0%}); this image is {width}x{height} (aspect {ratio:.3f})",
             field="image",
         )
 
@@ -111,14 +126,16 @@ def extract_panorama(
     pooling: Pooling,
     pano_config: PanoramaConfig | None = None,
     window_config: WindowConfig | None = None,
+    aspect_tolerance: float = ASPECT_TOLERANCE,
 ) -> PanoramaFeatures:
-    """Feature band (one CNN pass) and windows of an ``H x W x 3`` uint8 RGB panorama."""
+    """Feature band (one CNN pass) and windows of an ``H x W x 3`` uint8 RGB panorama
+    (2:1 within ``aspect_tolerance``, `check_equirectangular`)."""
     pano_config = pano_config or PanoramaConfig()
     window_config = window_config or WindowConfig()
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3:
         raise InvalidInputError(f"expected an H x W x 3 RGB image, got shape {image.shape}")
-    check_equirectangular(image.shape[1], image.shape[0])
+    check_equirectangular(image.shape[1], image.shape[0], aspect_tolerance)
     stride = int(backbone.output_stride)
     height_px = pano_config.height_px
     if height_px % stride:

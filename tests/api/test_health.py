@@ -22,7 +22,8 @@ def test_readyz_ok_when_started(client):
     r = client.get("/readyz")
     assert r.status_code == 200
     assert r.json() == {"status": "ready",
-                        "checks": {"database": "ok", "model": "ok", "index": "ok"}}
+                        "checks": {"database": "ok", "model": "ok", "index": "ok",
+                                   "storage": "ok"}}
 
 
 def test_readyz_503_names_the_failing_part(client):
@@ -81,6 +82,7 @@ def test_http_status_for_every_domain_error():
         exc.PermissionDeniedError("x"): 403, exc.NotFoundError("x"): 404,
         exc.PayloadTooLargeError("x"): 413,
         exc.UnsupportedMediaError("x"): 415, exc.InvalidInputError("x"): 422,
+        exc.ConflictError("x"): 409,
         exc.ServiceUnavailableError("x"): 503, exc.ConfigurationError("x"): 503,
         exc.StorageError("x"): 503, exc.PanolocError("x"): 500,
     }

@@ -1,4 +1,4 @@
-"""``/healthz`` (process alive), ``/readyz`` (DB, model, index) and ``/metrics``."""
+"""``/healthz`` (process alive), ``/readyz`` (DB, model, index, storage) and ``/metrics``."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from starlette.concurrency import run_in_threadpool
 from app.core.db import ping
 from app.schemas import HealthPublic, ReadinessPublic
 from app.services.metrics import CONTENT_TYPE_LATEST
+from app.services.storage_check import storage_status
 
 router = APIRouter(tags=["health"])
 
@@ -21,7 +22,7 @@ def healthz() -> HealthPublic:
 @router.get(
     "/readyz",
     response_model=ReadinessPublic,
-    summary="Database reachable, model and index loaded",
+    summary="Database reachable, model and index loaded, data directory writable",
     responses={503: {"model": ReadinessPublic, "description": "Some part is not ready"}},
 )
 async def readyz(request: Request) -> JSONResponse:
@@ -35,6 +36,8 @@ async def readyz(request: Request) -> JSONResponse:
         checks["database"] = "ok" if ok else "not reachable (see the server log)"
     checks["model"] = "ok" if getattr(state, "model", None) is not None else "not loaded"
     checks["index"] = "ok" if getattr(state, "index", None) is not None else "not loaded"
+    # Uploads and extraction need it (queries do not, but a probe is about the instance).
+    checks["storage"] = await run_in_threadpool(storage_status, state.settings.uploads_tmp_dir)
     ready = all(v == "ok" for v in checks.values())
     body = ReadinessPublic(status="ready" if ready else "not ready", checks=checks)
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)

@@ -1,5 +1,5 @@
-"""``/panoramas``: upload, status, list, delete, rendered views. Thin: validate, call one
-service function, return a schema."""
+"""``/panoramas``: upload, status, list, change metadata, retry, delete, rendered views.
+Thin: validate, call one service function, return a schema."""
 
 from __future__ import annotations
 
@@ -19,13 +19,16 @@ from app.api.deps import (
     ViewCacheDep,
     WriteKeyDep,
 )
+from app.api.forms import PlainFloat, PlainInt, SingleFieldsDep
 from app.exceptions import InvalidInputError
 from app.schemas import (
     ErrorPublic,
     PanoramaCreatedPublic,
     PanoramaListPublic,
+    PanoramaMetadataPublic,
     PanoramaPublic,
     PanoramaStatusName,
+    PanoramaUpdate,
 )
 from app.services import ingest, views
 
@@ -39,6 +42,9 @@ _ERRORS = {
 #: passing it to the driver would overflow (a 500) instead of a clear 422.
 PANORAMA_ID_MAX = 2**31 - 1
 PanoramaId = Annotated[int, Path(ge=1, le=PANORAMA_ID_MAX, description="Panorama id")]
+#: A page cannot start beyond the number of ids there can be; a larger offset (2^63) would
+#: overflow the driver's 64-bit integer (a 500) instead of a clear 422.
+OFFSET_MAX = PANORAMA_ID_MAX
 
 
 def panorama_public(panorama) -> PanoramaPublic:
@@ -69,14 +75,17 @@ def parse_captured_at(value: str | None) -> dt.date | None:
     "",
     status_code=status.HTTP_202_ACCEPTED,
     response_model=PanoramaCreatedPublic,
-    dependencies=[WriteKeyDep],
+    dependencies=[WriteKeyDep, SingleFieldsDep],
     summary="Upload an equirectangular panorama",
     responses={
-        200: {"model": PanoramaCreatedPublic, "description": "Same image uploaded before"},
+        200: {"model": PanoramaCreatedPublic,
+              "description": "Same image uploaded before (see metadata_differs)"},
         **_ERRORS,
         413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
-        415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image"},
-        422: {"model": ErrorPublic, "description": "Bad field, or the image is not 2:1"},
+        415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image, or truncated"},
+        422: {"model": ErrorPublic,
+              "description": "Bad field, a field sent twice, or the image is not 2:1 or too small"},
+        503: {"model": ErrorPublic, "description": "Data directory or database not writable"},
     },
 )
 async def upload_panorama(
@@ -84,10 +93,10 @@ async def upload_panorama(
     session: SessionDep,
     image_store: ImageStoreDep,
     image: Annotated[UploadFile, File(description="Equirectangular JPEG/PNG/WebP, 2:1")],
-    lat: Annotated[float, Form(ge=-90, le=90, description="Latitude, WGS84 degrees")],
-    lon: Annotated[float, Form(ge=-180, le=180, description="Longitude, WGS84 degrees")],
+    lat: Annotated[PlainFloat, Form(ge=-90, le=90, description="Latitude, WGS84 degrees")],
+    lon: Annotated[PlainFloat, Form(ge=-180, le=180, description="Longitude, WGS84 degrees")],
     heading_deg: Annotated[
-        float | None,
+        PlainFloat | None,
         Form(allow_inf_nan=False,
              description="Compass heading of the centre column (0 = north, clockwise)"),
     ] = None,
@@ -101,21 +110,29 @@ async def upload_panorama(
     """Stores the image (content-addressed by SHA-256) and queues it for descriptor
     extraction: **202** with the status URL to poll. The same image uploaded again returns
     the existing panorama with **200** and `already_existed: true` (header
-    `X-Panoloc-Existing: true`)."""
+    `X-Panoloc-Existing: true`); its stored metadata are kept and returned in `stored`, and
+    `metadata_differs: true` (with `differing_fields`) says when a field you sent differs
+    from them: change them with `PATCH /panoramas/{id}`. A panorama that had **failed** is
+    requeued by uploading it again (**202**, `requeued: true`)."""
     captured = parse_captured_at(captured_at)
     staged = await ingest.stage_upload(image.read, settings)
-    panorama, created = await run_in_threadpool(
+    accepted = await run_in_threadpool(
         ingest.accept_panorama, session, settings, image_store, staged,
         lat=lat, lon=lon, heading_deg=heading_deg, captured_at=captured,
         external_id=external_id or None,
     )
+    panorama, created = accepted.panorama, accepted.created
     body = PanoramaCreatedPublic(
         id=panorama.id, status=panorama.status, status_url=f"/panoramas/{panorama.id}",
-        already_existed=not created, sha256=panorama.sha256,
+        already_existed=not created, sha256=panorama.sha256, requeued=accepted.requeued,
+        metadata_differs=bool(accepted.differing_fields),
+        differing_fields=accepted.differing_fields,
+        stored=None if created else PanoramaMetadataPublic.model_validate(panorama),
     )
+    queued_now = created or accepted.requeued
     return JSONResponse(
         body.model_dump(mode="json"),
-        status_code=status.HTTP_202_ACCEPTED if created else status.HTTP_200_OK,
+        status_code=status.HTTP_202_ACCEPTED if queued_now else status.HTTP_200_OK,
         headers={"Location": body.status_url,
                  "X-Panoloc-Existing": "false" if created else "true"},
     )
@@ -128,8 +145,8 @@ def list_panoramas(
         PanoramaStatusName | None,
         Query(alias="status", description="Only panoramas in this state"),
     ] = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[PlainInt, Query(ge=1, le=500)] = 50,
+    offset: Annotated[PlainInt, Query(ge=0, le=OFFSET_MAX)] = 0,
 ) -> PanoramaListPublic:
     items, total = ingest.list_panoramas(session, status_filter, limit, offset)
     return PanoramaListPublic(
@@ -147,12 +164,59 @@ def get_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic
     return panorama_public(ingest.get_panorama(session, panorama_id))
 
 
+@router.patch(
+    "/{panorama_id}",
+    response_model=PanoramaPublic,
+    dependencies=[WriteKeyDep],
+    summary="Change a panorama's metadata (position, heading, capture date, external id)",
+    responses={
+        **_ERRORS,
+        404: {"model": ErrorPublic, "description": "No such panorama"},
+        422: {"model": ErrorPublic, "description": "Bad field"},
+    },
+)
+def update_panorama(
+    session: SessionDep, panorama_id: PanoramaId, changes: PanoramaUpdate
+) -> PanoramaPublic:
+    """Only the fields in the body change; `null` clears `heading_deg`, `captured_at` or
+    `external_id`. Queries see the change at once: position and heading are read from the
+    database (the GPS prior, position grouping, compass headings); the descriptors do not
+    depend on them."""
+    values = changes.model_dump(exclude_unset=True)
+    if "captured_at" in values:
+        values["captured_at"] = parse_captured_at(values["captured_at"])
+    return panorama_public(ingest.update_panorama(session, panorama_id, values))
+
+
+@router.post(
+    "/{panorama_id}/retry",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=PanoramaPublic,
+    dependencies=[WriteKeyDep],
+    summary="Queue a failed panorama again",
+    responses={
+        **_ERRORS,
+        404: {"model": ErrorPublic, "description": "No such panorama"},
+        409: {"model": ErrorPublic, "description": "The panorama has not failed"},
+    },
+)
+def retry_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic:
+    """A `failed` panorama goes back to `queued` as if new (its attempts reset, the error
+    cleared): **202**. Any other state: **409**."""
+    return panorama_public(ingest.retry_panorama(session, panorama_id))
+
+
 @router.delete(
     "/{panorama_id}",
     status_code=status.HTTP_204_NO_CONTENT,
     dependencies=[WriteKeyDep],
     summary="Delete a panorama (index, DB row, files)",
-    responses={**_ERRORS, 404: {"model": ErrorPublic, "description": "No such panorama"}},
+    responses={
+        **_ERRORS,
+        404: {"model": ErrorPublic, "description": "No such panorama"},
+        503: {"model": ErrorPublic,
+              "description": "The database refused the delete: nothing changed"},
+    },
 )
 def delete_panorama(
     request: Request,
@@ -163,10 +227,11 @@ def delete_panorama(
     cache: ViewCacheDep,
     panorama_id: PanoramaId,
 ) -> Response:
-    """Gone from search results at once. A panorama that a worker is processing right now is
-    deleted too; the worker's result is then discarded."""
-    image_path = ingest.get_panorama(session, panorama_id).image_path
-    ingest.delete_panorama(session, panorama_id, index, image_store, descriptor_store)
+    """Gone from search results at once. The DB row goes first: if the database refuses,
+    **503** and nothing changed (still searchable). A panorama that a worker is processing
+    right now is deleted too; the worker's result is then discarded."""
+    image_path = ingest.delete_panorama(session, panorama_id, index, image_store,
+                                        descriptor_store)
     cache.drop(image_path)
     refresher = getattr(request.app.state, "refresher", None)
     if refresher is not None:  # the index changed: snapshot it soon
@@ -184,19 +249,24 @@ def delete_panorama(
     },
 )
 def get_view(
+    settings: SettingsDep,
     session: SessionDep,
     cache: ViewCacheDep,
     panorama_id: PanoramaId,
     heading_deg: Annotated[
-        float, Query(allow_inf_nan=False, description="Compass heading to look at")
+        PlainFloat, Query(allow_inf_nan=False, description="Compass heading to look at")
     ] = 0.0,
-    fov_deg: Annotated[float, Query(ge=10, le=170, description="Horizontal FOV")] = 90.0,
-    pitch_deg: Annotated[float, Query(ge=-90, le=90, description="Up is positive")] = 0.0,
-    width: Annotated[int, Query(ge=16, le=2048, description="Width in pixels (4:3)")] = 640,
+    fov_deg: Annotated[PlainFloat, Query(ge=10, le=170, description="Horizontal FOV")] = 90.0,
+    pitch_deg: Annotated[PlainFloat, Query(ge=-90, le=90, description="Up is positive")] = 0.0,
+    width: Annotated[
+        PlainInt,
+        Query(ge=16, description="Width in pixels (4:3), at most PANOLOC_MAX_VIEW_WIDTH_PX "
+                                 "(default 2048)"),
+    ] = 640,
 ) -> Response:
     jpeg = views.render_view(
         session, cache, panorama_id, heading_deg=heading_deg, fov_deg=fov_deg,
-        pitch_deg=pitch_deg, width_px=width,
+        pitch_deg=pitch_deg, width_px=width, max_width_px=settings.max_view_width_px,
     )
     return Response(jpeg, media_type="image/jpeg",
                     headers={"Cache-Control": "public, max-age=3600"})

@@ -8,6 +8,7 @@ from fastapi import APIRouter, File, Form, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import IndexDep, ModelDep, QueryKeyDep, SessionDep, SettingsDep, ViewCacheDep
+from app.api.forms import PlainFloat, PlainInt, SingleFieldsDep
 from app.exceptions import InvalidInputError
 from app.schemas import ErrorPublic, QueryResponsePublic
 from app.services import ingest, search
@@ -18,14 +19,17 @@ router = APIRouter(tags=["query"])
 @router.post(
     "/query",
     response_model=QueryResponsePublic,
-    dependencies=[QueryKeyDep],
+    dependencies=[QueryKeyDep, SingleFieldsDep],
     summary="Locate a photo: the best matching positions and headings",
     responses={
         401: {"model": ErrorPublic, "description": "X-API-Key missing (query key set)"},
         403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
         413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
         415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image"},
-        422: {"model": ErrorPublic, "description": "Bad field (or only part of the GPS prior)"},
+        422: {"model": ErrorPublic,
+              "description": "Bad field, a field sent twice, only part of the GPS prior, or a "
+                             "photo too elongated or too large at the panoramas' scale "
+                             "(PANOLOC_MAX_QUERY_ASPECT, PANOLOC_MAX_QUERY_RESIZED_PIXELS)"},
     },
 )
 async def query(
@@ -35,15 +39,17 @@ async def query(
     index: IndexDep,
     cache: ViewCacheDep,
     image: Annotated[UploadFile, File(description="Perspective photo (JPEG/PNG/WebP)")],
-    top_n: Annotated[int, Form(ge=1, le=100, description="Number of positions returned")] = 5,
+    top_n: Annotated[PlainInt, Form(ge=1, le=100, description="Number of positions returned")] = 5,
     fov_deg: Annotated[
-        float | None,
+        PlainFloat | None,
         Form(ge=10, le=170, description="Horizontal FOV of the photo; default: EXIF, else 90"),
     ] = None,
-    lat: Annotated[float | None, Form(ge=-90, le=90, description="GPS prior latitude")] = None,
-    lon: Annotated[float | None, Form(ge=-180, le=180, description="GPS prior longitude")] = None,
+    lat: Annotated[PlainFloat | None, Form(ge=-90, le=90, description="GPS prior latitude")] = None,
+    lon: Annotated[
+        PlainFloat | None, Form(ge=-180, le=180, description="GPS prior longitude")
+    ] = None,
     radius_m: Annotated[
-        float | None, Form(gt=0, le=20_000_000, description="GPS prior radius in metres")
+        PlainFloat | None, Form(gt=0, le=20_000_000, description="GPS prior radius in metres")
     ] = None,
 ) -> QueryResponsePublic:
     """Matches the photo against every sliding window of every ready panorama. Results are
@@ -56,11 +62,9 @@ async def query(
             field="radius_m",
         )
     prior = search.GpsPrior(lat, lon, radius_m) if all(prior_given) else None
-    staged = await ingest.stage_upload(image.read, settings)
-    try:
-        return await run_in_threadpool(
-            search.locate, session, settings, model, index, cache, staged.path,
-            top_n=top_n, fov_deg=fov_deg, prior=prior,
-        )
-    finally:
-        staged.path.unlink(missing_ok=True)
+    # In memory, never on disk: a full or read-only data directory must not fail queries.
+    photo = await ingest.read_in_memory(image.read, settings)
+    return await run_in_threadpool(
+        search.locate, session, settings, model, index, cache, photo,
+        top_n=top_n, fov_deg=fov_deg, prior=prior,
+    )
