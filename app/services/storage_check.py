@@ -41,10 +41,11 @@ def _probe(tmp_dir: Path) -> str:
     return "ok"
 
 
-def storage_status(tmp_dir: Path, cache_s: float = CACHE_S) -> str:
+def storage_status(tmp_dir: Path, cache_s: float | None = None) -> str:
     """``"ok"``, or ``"storage not writable: <why>"`` for the directory where writes start
-    (``Settings.uploads_tmp_dir``); cached for ``cache_s`` seconds."""
+    (``Settings.uploads_tmp_dir``); cached for ``cache_s`` seconds (default `CACHE_S`)."""
     key = Path(tmp_dir)
+    cache_s = CACHE_S if cache_s is None else cache_s
     now = time.monotonic()
     with _lock:
         cached = _cache.get(key)

@@ -10,7 +10,7 @@ from app import exceptions as exc
 from app.api.errors import http_status_for
 from app.main import create_app
 from tests.support import make_api_settings, upload
-from tests.support.images import synthetic_panorama
+from tests.support.images import encode, synthetic_panorama
 
 
 def test_healthz(client):
@@ -39,6 +39,52 @@ def test_readyz_503_names_the_failing_part(client):
         assert q.status_code == 503 and "search index is not loaded" in q.json()["detail"]
     finally:
         client.app.state.index = index
+
+
+def test_readyz_reports_storage_not_writable(client, monkeypatch):
+    """A full or read-only data directory: not ready (uploads and extraction would fail),
+    while queries still answer (they need no disk)."""
+    import os
+    import shutil
+
+    from app.services import storage_check
+
+    monkeypatch.setattr(storage_check, "CACHE_S", 0.0)
+    tmp_dir = client.app.state.settings.uploads_tmp_dir
+    shutil.rmtree(tmp_dir)
+    tmp_dir.write_bytes(b"a file where the temporary folder should be")
+    try:
+        r = client.get("/readyz")
+        assert r.status_code == 503, r.text
+        assert r.json()["checks"]["storage"].startswith("storage not writable")
+        assert r.json()["checks"]["database"] == "ok"
+        photo = encode(synthetic_panorama(3)[:, :128])
+        assert client.post("/query", files={"image": ("q.jpg", photo)}).status_code == 200
+    finally:
+        tmp_dir.unlink()
+        tmp_dir.mkdir()
+    assert client.get("/readyz").status_code == 200
+
+    class FullDisk:
+        f_bavail, f_frsize = 0, 4096
+
+    monkeypatch.setattr(storage_check.os, "statvfs", lambda path: FullDisk())
+    r = client.get("/readyz")
+    assert r.status_code == 503
+    assert r.json()["checks"]["storage"] == f"storage not writable: no free space left ({tmp_dir})"
+    assert os.listdir(tmp_dir) == [], "the probe file is removed"
+
+
+def test_readyz_storage_check_is_cached(tmp_path, monkeypatch):
+    from app.services import storage_check
+
+    calls = []
+    real = storage_check._probe
+    monkeypatch.setattr(storage_check, "_probe", lambda d: calls.append(d) or real(d))
+    tmp_path.joinpath("tmp").mkdir()
+    for _ in range(5):
+        assert storage_check.storage_status(tmp_path / "tmp", cache_s=60) == "ok"
+    assert len(calls) == 1
 
 
 def test_readyz_503_before_start(tmp_path):

@@ -244,3 +244,41 @@ def test_query_too_large(make_client):
     noisy = np.random.default_rng(0).integers(0, 256, (200, 200, 3), dtype=np.uint8)
     r = query(client, encode(noisy, "PNG"))
     assert r.status_code == 413 and "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
+
+
+def test_query_work_is_bounded_by_its_aspect_and_resized_size(client, make_client):
+    """A thin strip used to be resized to the panoramas' scale keeping its aspect (10 x 1000
+    px -> 384 x 38400 px with the default model): now a 422 naming the setting."""
+    rng = np.random.default_rng(3)
+    for shape in ((1000, 10, 3), (10, 1000, 3)):  # portrait and landscape strips
+        r = query(client, rng.integers(0, 256, shape, dtype=np.uint8))
+        assert r.status_code == 422, r.text
+        detail = r.json()["detail"]
+        assert "PANOLOC_MAX_QUERY_ASPECT" in detail and "100.0:1" in detail, detail
+    assert query(client, rng.integers(0, 256, (400, 100, 3), dtype=np.uint8)).status_code == 200
+
+    small = make_client(pano_height_px=QUERY_PANO_H, max_query_resized_pixels=20_000)
+    photo = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    assert query(small, photo, fov_deg=90).status_code == 200  # 128 x 96 at 512 px / 360°
+    r = query(small, photo, fov_deg=170)  # 256 x 192 = 49152 pixels
+    assert r.status_code == 422, r.text
+    assert "PANOLOC_MAX_QUERY_RESIZED_PIXELS" in r.json()["detail"]
+    assert "256x192" in r.json()["detail"]
+
+
+def test_a_query_needs_no_disk(client, three_panoramas):
+    """The photo stays in memory: with the data directory unwritable (here its tmp folder
+    is a file) queries still answer; they were a 503 when the photo was staged on disk."""
+    import shutil
+
+    tmp_dir = client.app.state.settings.uploads_tmp_dir
+    shutil.rmtree(tmp_dir)
+    tmp_dir.write_bytes(b"a file where the temporary folder should be")
+    try:
+        rgb, _ = next(iter(three_panoramas.values()))
+        r = query(client, render_perspective(rgb, 0.0, 0.0, 90.0, 192, 144), fov_deg=90)
+        assert r.status_code == 200, r.text
+        assert r.json()["results"]
+    finally:
+        tmp_dir.unlink()
+        tmp_dir.mkdir()

@@ -19,6 +19,7 @@ from tests.support import assert_error, open_client, run_worker_until_idle
 from tests.support.images import (
     encode,
     image_in_mode,
+    jpeg_ending_early,
     jpeg_with_orientation,
     pano_jpeg,
     photo_jpeg,
@@ -63,6 +64,9 @@ UNREADABLE = {
     "truncated WebP": _truncated(_WEBP),
     "WebP garbage": _WEBP[:40] + b"\x00" * 200,
     "GIF (unsupported format)": encode(Image.fromarray(textured_rgb(64, 32)), "GIF"),
+    # Shorter than its header claims, with an end marker: no decoder error, grey rows.
+    "JPEG whose header claims more rows": jpeg_ending_early(how="header claims more rows"),
+    "JPEG cut, end marker appended": jpeg_ending_early(how="cut with an end marker"),
 }
 
 
@@ -181,6 +185,41 @@ def test_panorama_within_aspect_tolerance_is_accepted(client) -> None:
     assert upload(client, data).status_code == 202
 
 
+@pytest.mark.parametrize("size", [(2, 1), (20, 10), (126, 63)])
+def test_tiny_panorama_is_422_naming_the_minimum(client, size) -> None:
+    data = encode(Image.fromarray(textured_rgb(*size)), "PNG")
+    detail = assert_error(upload(client, data, filename="tiny.png", content_type="image/png"), 422)
+    assert "too small" in detail and "PANOLOC_MIN_PANORAMA_HEIGHT_PX" in detail, detail
+    assert f"{size[0]}x{size[1]}" in detail
+
+
+def test_minimum_panorama_size_is_a_setting(make_settings) -> None:
+    with open_client(make_settings(min_panorama_height_px=200)) as client:
+        detail = assert_error(upload(client, PANO), 422)  # 256 x 128
+    assert "at least 400x200" in detail
+    with open_client(make_settings(min_panorama_height_px=64)) as client:
+        small = encode(Image.fromarray(textured_rgb(128, 64)), "PNG")
+        assert upload(client, small, filename="p.png", content_type="image/png").status_code == 202
+
+
+@pytest.mark.parametrize("orientation", [6, 8])
+def test_exif_rotated_panorama_is_checked_upright(client, settings, orientation: int) -> None:
+    """A panorama stored 1:2 that its EXIF orientation turns to 2:1 is accepted (and
+    extracted), one stored 2:1 that it turns to 1:2 is refused at once: the worker decodes
+    them upright, so the upload must judge them upright too."""
+    stored_portrait = jpeg_with_orientation(textured_rgb(128, 256, seed=orientation), orientation)
+    response = upload(client, stored_portrait)
+    assert response.status_code == 202, response.text
+    run_worker_until_idle(settings)
+    body = client.get(response.json()["status_url"]).json()
+    assert body["status"] == "ready", body["error"]
+    assert (body["width_px"], body["height_px"]) == (256, 128)
+
+    stored_landscape = jpeg_with_orientation(textured_rgb(256, 128, seed=9), orientation)
+    detail = assert_error(upload(client, stored_landscape), 422)
+    assert "2:1" in detail and "128x256" in detail, detail
+
+
 # --- fields -----------------------------------------------------------------------------------
 
 
@@ -199,6 +238,13 @@ def test_panorama_within_aspect_tolerance_is_accepted(client) -> None:
         ({"captured_at": "yesterday"}, "captured_at"),
         ({"captured_at": "2021-13-45"}, "captured_at"),
         ({"external_id": "x" * 5000}, "external_id"),
+        ({"external_id": "nul\x00byte"}, "external_id"),
+        # Plain decimal numbers only: Python's float() reads "1_0" as 10.
+        ({"lat": "1_0"}, "lat"),
+        ({"lon": "8_0"}, "lon"),
+        ({"heading_deg": "9_0"}, "heading_deg"),
+        ({"lat": "0x10"}, "lat"),
+        ({"lat": "4 7"}, "lat"),
     ],
 )
 def test_bad_panorama_fields_are_422(client, fields, field_name) -> None:
@@ -241,6 +287,10 @@ def test_panorama_as_non_multipart_body_is_422(client) -> None:
         ({"lat": "47", "lon": "8", "radius_m": "-5"}, "radius_m"),
         ({"lat": "47", "lon": "8", "radius_m": "0"}, "radius_m"),
         ({"lat": "47", "lon": "8"}, "radius_m"),  # a partial GPS prior
+        ({"top_n": "1_0"}, "top_n"),
+        ({"fov_deg": "6_0"}, "fov_deg"),
+        ({"lat": "4_7", "lon": "8", "radius_m": "100"}, "lat"),
+        ({"lat": "47", "lon": "8", "radius_m": "1_00"}, "radius_m"),
     ],
 )
 def test_bad_query_fields_are_422(client, fields, field_name) -> None:
@@ -266,6 +316,11 @@ def test_missing_query_image_is_422(client) -> None:
         ("/panoramas/1/view", {"width": "100000"}),
         ("/panoramas/1/view", {"pitch_deg": "91"}),
         ("/panoramas/1/view", {"heading_deg": "nan"}),
+        ("/panoramas", {"limit": "1_0"}),
+        ("/panoramas", {"offset": "1_0"}),
+        ("/panoramas", {"offset": str(2**63)}),
+        ("/panoramas/1/view", {"width": "6_40"}),
+        ("/panoramas/1/view", {"heading_deg": "9_0"}),
     ],
 )
 def test_bad_query_parameters_are_422(client, path, params) -> None:
@@ -277,6 +332,39 @@ def test_unknown_panorama_is_404(client) -> None:
                      client.get("/panoramas/999/view")):
         detail = assert_error(response, 404)
         assert "999" in detail
+
+
+def test_plain_decimal_numbers_are_accepted(client) -> None:
+    response = upload(client, PANO, lat=" -47.25 ", lon="8", heading_deg="1e-05")
+    assert response.status_code == 202, response.text
+    body = client.get(response.json()["status_url"]).json()
+    assert (body["lat"], body["lon"], body["heading_deg"]) == (-47.25, 8.0, 1e-05)
+    assert query(client, PHOTO, top_n="+3", fov_deg="60.").status_code == 200
+
+
+@pytest.mark.parametrize("endpoint", ["/panoramas", "/query"])
+@pytest.mark.parametrize("repeated", ["image", "lat"])
+def test_a_field_sent_twice_is_422_not_last_wins(client, endpoint: str, repeated: str) -> None:
+    boundary = "twice-7f3a"
+    parts = [("lat", None, b"47.0"), ("lon", None, b"8.0"),
+             ("image", "a.jpg", PANO if endpoint == "/panoramas" else PHOTO)]
+    if endpoint == "/query":
+        parts.append(("radius_m", None, b"100"))
+    parts.append(("image", "b.jpg", pano_jpeg(seed=77)) if repeated == "image"
+                 else ("lat", None, b"10.0"))
+    body = b""
+    for name, filename, content in parts:
+        disposition = f'form-data; name="{name}"' + (f'; filename="{filename}"' if filename else "")
+        head = f"--{boundary}\r\nContent-Disposition: {disposition}\r\n"
+        if filename:
+            head += "Content-Type: image/jpeg\r\n"
+        body += head.encode() + b"\r\n" + content + b"\r\n"
+    body += f"--{boundary}--\r\n".encode()
+    response = client.post(endpoint, content=body,
+                           headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
+    detail = assert_error(response, 422)
+    assert f"{repeated} was sent more than once" in detail, detail
+    assert client.get("/panoramas").json()["total"] == 0
 
 
 def test_extra_fields_are_ignored(client) -> None:

@@ -250,9 +250,12 @@ def test_damaged_snapshot_is_rebuilt_on_start(make_settings, data_dir, damage: s
 
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("fault", ["ENOSPC while writing descriptors", "descriptors dir is a file"])
-def test_unwritable_descriptors_fail_the_panorama_cleanly(make_settings, data_dir, monkeypatch,
-                                                         fault: str):
-    settings = make_settings()
+def test_unwritable_descriptors_leave_nothing_half_written(make_settings, data_dir, monkeypatch,
+                                                           fault: str):
+    """A full disk is transient: the panorama waits, queued, and is extracted once there is
+    space again. A file where the descriptors folder should be is a broken installation:
+    the panorama fails at once with the reason. Either way nothing half-written is left."""
+    settings = make_settings(worker_retry_backoff_s=0.05)
     good = _upload_one(settings, seed=3)
     assert run_worker_until_idle(settings) == 1
     bad = _upload_one(settings, seed=4)
@@ -277,14 +280,21 @@ def test_unwritable_descriptors_fail_the_panorama_cleanly(make_settings, data_di
     assert run_worker_until_idle(settings) == 1
     monkeypatch.undo()
     row = _row(settings, bad)
-    assert row.status == "failed", (row.status, row.error)
     assert row.error and "could not write descriptors" in row.error, row.error
-    expected_cause = "No space left" if fault.startswith("ENOSPC") else "File exists"
-    assert expected_cause in row.error and "PANOLOC_DATA_DIR" in row.error, row.error
-    assert row.attempts == 1, "a disk error is not retried blindly"
+    if fault.startswith("ENOSPC"):
+        assert (row.status, row.attempts) == ("queued", 0), "waits, no attempt used"
+        assert "No space left" in row.error and "retry" in row.error, row.error
+    else:
+        assert (row.status, row.attempts) == ("failed", 1), (row.status, row.error)
+        assert "File exists" in row.error and "PANOLOC_DATA_DIR" in row.error, row.error
     assert not (data_dir / "descriptors" / f"{bad}.npz").exists()
     leftovers = [p for p in (data_dir / "tmp").rglob("*") if p.is_file()]
     assert leftovers == [], f"half-written files left behind: {leftovers}"
+    if fault.startswith("ENOSPC"):  # space again: extracted after the worker's pause
+        time.sleep(0.1)
+        assert run_worker_until_idle(settings) == 1
+        assert _row(settings, bad).status == "ready"
+        return
     if fault == "descriptors dir is a file":  # repair, so the good panorama's file is back
         (data_dir / "descriptors").unlink()
         (data_dir / "descriptors").mkdir()
@@ -320,6 +330,74 @@ def test_unwritable_data_dir_at_upload_is_a_clear_error(settings, data_dir, brok
         again = client.post("/panoramas", files={"image": ("p.jpg", pano_jpeg(seed=5))},
                             data={"lat": "1", "lon": "2"})
         assert again.status_code == 202, again.text
+
+
+# --- orphans: a server killed mid-upload -------------------------------------------------------
+
+
+@pytest.mark.timeout(240)
+def test_server_killed_mid_upload_leaves_a_part_file_that_the_next_start_removes(
+    make_settings, data_dir, tmp_path
+):
+    """SIGKILL while an upload is being staged leaves ``tmp/upload-*.part`` (no row); the
+    next start's reconcile removes it once it is older than PANOLOC_ORPHAN_GRACE_S."""
+    from tests.support.processes import free_port, importable_env
+
+    env = settings_env(data_dir, orphan_grace_s=1.0)
+    port = free_port()
+    log = open(tmp_path / "slow-server.log", "wb")
+    slow = subprocess.Popen([sys.executable, "-m", "tests.support.slow_server", "0.3", str(port)],
+                            cwd=data_dir.parent, env=importable_env(env), stdout=log,
+                            stderr=subprocess.STDOUT)
+    base_url = f"http://127.0.0.1:{port}"
+    upload_body = pano_jpeg(seed=21) + b"\0" * (1 << 20)  # staged in 17 slow chunks
+
+    def post() -> None:
+        try:
+            httpx.post(base_url + "/panoramas", files={"image": ("p.jpg", upload_body)},
+                       data={"lat": "47", "lon": "8"}, timeout=60)
+        except httpx.HTTPError:
+            pass  # the server dies under it
+
+    try:
+        assert wait_for(lambda: _ready(base_url), 60), (tmp_path / "slow-server.log").read_text()
+        import threading
+
+        sender = threading.Thread(target=post, daemon=True)
+        sender.start()
+        tmp_dir = data_dir / "tmp"
+        assert wait_for(lambda: any(p.stat().st_size > 0 for p in tmp_dir.glob("upload-*.part")),
+                        30, 0.02), "the upload was never staged"
+        slow.send_signal(signal.SIGKILL)
+        slow.wait(timeout=10)
+        sender.join(timeout=30)
+    finally:
+        if slow.poll() is None:
+            slow.kill()
+            slow.wait(timeout=10)
+        log.close()
+    orphans = list(tmp_dir.glob("upload-*.part"))
+    assert len(orphans) == 1 and 0 < orphans[0].stat().st_size < len(upload_body), orphans
+    time.sleep(1.2)  # older than the grace period
+    # importable_env: this checkout's code, not whatever `panoloc` the venv was installed from.
+    with ServerProcess(importable_env(env), log_path=tmp_path / "server.log") as server:
+        server.wait_ready()
+        assert wait_for(lambda: not orphans[0].exists(), 15), server.log_tail()
+        assert "removed 0 orphaned descriptor file(s), 0 image(s), 1 temporary" in \
+            server.log_tail(100_000)
+        with httpx.Client(base_url=server.base_url, timeout=60) as client:
+            assert client.get("/panoramas").json()["total"] == 0
+            again = client.post("/panoramas", files={"image": ("p.jpg", upload_body)},
+                                data={"lat": "47", "lon": "8"})
+            assert again.status_code == 202, again.text
+    assert list(tmp_dir.glob("upload-*.part")) == []
+
+
+def _ready(base_url: str) -> bool:
+    try:
+        return httpx.get(base_url + "/readyz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
 
 
 # --- SQLite under concurrent writers ------------------------------------------------------------

@@ -120,3 +120,23 @@ def jpeg_with_orientation(rgb: np.ndarray, orientation: int) -> bytes:
     exif = Image.Exif()
     exif[0x0112] = orientation
     return encode(rgb, "JPEG", quality=92, exif=exif.tobytes())
+
+
+def jpeg_ending_early(width: int = 2 * PANO_HEIGHT_PX, height: int = PANO_HEIGHT_PX,
+                      kept_rows: int | None = None, seed: int = 0,
+                      how: str = "header claims more rows") -> bytes:
+    """A JPEG whose entropy-coded data ends before the last row its header claims, with a
+    proper end marker, so no decoder error is raised (libjpeg only warns and fills the rest
+    with grey). ``how``: "header claims more rows" (a ``kept_rows`` tall image whose frame
+    header says ``height``) or "cut with an end marker" (the file cut in its scan data, an end
+    marker appended, as some tools "repair" a truncated download)."""
+    if how == "header claims more rows":
+        data = encode(textured_rgb(width, kept_rows or height // 2, seed), "JPEG", quality=90)
+        pos = 2
+        while data[pos + 1] not in (0xC0, 0xC1, 0xC2):  # walk the markers to the frame header
+            pos += 2 + struct.unpack(">H", data[pos + 2:pos + 4])[0]
+        return data[:pos + 5] + struct.pack(">H", height) + data[pos + 7:]
+    if how == "cut with an end marker":
+        data = encode(textured_rgb(width, height, seed), "JPEG", quality=90)
+        return data[: len(data) * 2 // 3] + b"\xff\xd9"
+    raise ValueError(how)

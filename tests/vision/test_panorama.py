@@ -45,6 +45,25 @@ def test_check_equirectangular():
     assert err.value.field == "image"
 
 
+def test_check_equirectangular_is_the_one_check_with_a_minimum_size():
+    from app.core.config import Settings
+    from app.vision.panorama import ASPECT_TOLERANCE
+
+    # One default, read by the setting too (it used to be written twice).
+    assert Settings.model_fields["aspect_tolerance"].default == ASPECT_TOLERANCE
+    with pytest.raises(InvalidInputError, match="2:1") as err:
+        check_equirectangular(1070, 512)  # 2.09:1
+    assert "1070x512" in err.value.message
+    check_equirectangular(1070, 512, tolerance=0.05)
+    check_equirectangular(128, 64, min_height_px=64)
+    for width, height in ((126, 63), (2, 1)):
+        with pytest.raises(InvalidInputError, match="PANOLOC_MIN_PANORAMA_HEIGHT_PX") as err:
+            check_equirectangular(width, height, min_height_px=64)
+        assert "too small" in err.value.message and err.value.field == "image"
+    with pytest.raises(InvalidInputError, match="too small"):
+        check_equirectangular(1, 1)
+
+
 def test_band_rows_are_rounded_out_and_symmetric():
     assert band_rows_cells(16, 55.0) == (3, 13)  # 35° / 11.25° = 3.1 rows of sky -> 3
     assert band_rows_cells(16, 90.0) == (0, 16)

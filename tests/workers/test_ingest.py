@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import json
 import os
 import signal
@@ -233,3 +234,122 @@ def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, d
     assert index.panorama_ids == {pid}
     assert len(index) == len(DescriptorStore(db_settings).load(pid).windows)  # no duplicates
     assert sorted(os.listdir(db_settings.descriptors_dir)) == [f"{pid}.npz"]
+
+
+# --- storage failures: retried with backoff, never failed -------------------------------------
+
+
+class _DiskFullFor:
+    """``np.savez`` of the descriptor store failing with ENOSPC for the first ``n`` calls
+    (half a file written, as a filling disk does), then working."""
+
+    def __init__(self, n: int):
+        import app.storage as storage
+
+        self.left = n
+        self.real = storage.np.savez
+
+    def __call__(self, fh, **arrays):
+        if self.left > 0:
+            self.left -= 1
+            fh.write(b"\0" * 100)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return self.real(fh, **arrays)
+
+
+def test_disk_full_is_retried_with_backoff_and_never_fails_the_panoramas(
+    db_settings, db_engine, queue_panorama, model, monkeypatch
+):
+    import app.storage as storage
+
+    settings = db_settings.model_copy(update={
+        "worker_max_attempts": 2, "worker_retry_backoff_s": 0.05,
+        "worker_retry_backoff_max_s": 0.2,
+    })
+    ids = [queue_panorama(seed) for seed in range(3)]
+    # Full for longer than worker_max_attempts claims of each panorama would allow.
+    disk = _DiskFullFor(7)
+    monkeypatch.setattr(storage.np, "savez", disk)
+    worker = Worker(settings, worker_id="w", engine=db_engine, model=model)
+
+    assert worker.run_once() is True
+    row = row_of(db_engine, ids[0])
+    assert (row.status, row.attempts) == (PanoramaStatus.QUEUED.value, 0), "no attempt used"
+    assert "No space left on device" in row.error and "retry" in row.error
+    assert row.lease_owner is None
+    # Backing off: nothing is claimed until the pause is over.
+    assert worker.run_once() is False
+    assert row_of(db_engine, ids[0]).status == PanoramaStatus.QUEUED.value
+    pauses = [worker.backoff_until - time.monotonic()]
+
+    deadline = time.monotonic() + 30
+    while any(row_of(db_engine, pid).status != PanoramaStatus.READY.value for pid in ids):
+        assert time.monotonic() < deadline, [row_of(db_engine, p).error for p in ids]
+        if not worker.run_once():
+            pauses.append(worker.backoff_until - time.monotonic())
+            time.sleep(0.02)
+    assert disk.left == 0
+    for pid in ids:
+        row = row_of(db_engine, pid)
+        assert (row.status, row.attempts, row.error) == (PanoramaStatus.READY.value, 1, None)
+    assert max(pauses) <= 0.2 + 1e-6, "the pause is capped at worker_retry_backoff_max_s"
+    assert os.listdir(db_settings.uploads_tmp_dir) == [], "half-written files left behind"
+    # A success resets the backoff: the next storage failure pauses briefly again.
+    assert worker._backoff_s == 0.0
+
+
+def test_permanent_storage_errors_still_fail_at_once(db_settings, db_engine, queue_panorama, model):
+    pid = queue_panorama(8)
+    with session_scope(db_engine) as session:
+        image_path = session.get(Panorama, pid).image_path
+    (db_settings.data_dir / image_path).unlink()  # the stored image is gone: nothing to retry
+    assert Worker(db_settings, engine=db_engine, model=model).run_once()
+    row = row_of(db_engine, pid)
+    assert (row.status, row.attempts) == (PanoramaStatus.FAILED.value, 1)
+    assert "missing" in row.error and "upload the image again" in row.error
+
+
+def test_reindex_re_extract_requeues_failed_panoramas(db_settings, db_engine, queue_panorama, model):
+    good, failed = queue_panorama(9), queue_panorama(10)
+    with session_scope(db_engine) as session:
+        session.execute(update(Panorama).where(Panorama.id == failed).values(
+            status=PanoramaStatus.FAILED.value, attempts=3,
+            error="could not write descriptors: No space left on device"))
+    worker = Worker(db_settings, engine=db_engine, model=model)
+    summary = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True,
+                      process_queue=worker.run_until_empty)
+    for pid in (good, failed):
+        row = row_of(db_engine, pid)
+        assert (row.status, row.attempts, row.error) == (PanoramaStatus.READY.value, 1, None)
+    assert summary["requeued_failed"] == 1 and summary["processed"] == 2
+    assert summary["panoramas"] == 2
+
+
+def test_panorama_deleted_during_extraction_leaves_no_descriptor_file(
+    db_settings, db_engine, queue_panorama, model, monkeypatch
+):
+    """The API's DELETE lands while the CNN runs: it removes the files it sees (none yet),
+    the worker then writes the descriptors, and its final update matches no row."""
+    from app.services import ingest
+    from app.storage import ImageStore
+    from sqlalchemy.orm import Session
+
+    pid, other = queue_panorama(11), queue_panorama(12)
+    index = PanoramaIndex(db_settings, model.fingerprint_hash)
+
+    def extract_then_delete(rgb):
+        features = type(model).extract_panorama(model, rgb)
+        with Session(db_engine) as session:
+            ingest.delete_panorama(session, pid, index, ImageStore(db_settings),
+                                   DescriptorStore(db_settings))
+        return features
+
+    worker = Worker(db_settings, worker_id="w", engine=db_engine, model=model)
+    monkeypatch.setattr(model, "extract_panorama", extract_then_delete)
+    assert worker.claim() == pid
+    assert worker.process(pid) == "lost"
+    monkeypatch.undo()
+    assert row_of(db_engine, pid) is None
+    assert not DescriptorStore(db_settings).path(pid).exists(), "orphaned descriptor file"
+    assert worker.run_once() and row_of(db_engine, other).status == PanoramaStatus.READY.value
+    assert sorted(os.listdir(db_settings.descriptors_dir)) == [f"{other}.npz"]
