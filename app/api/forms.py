@@ -2,9 +2,10 @@
 
 - Numbers: a form field or query parameter arrives as text, and Python's own parsing (which
   pydantic's lax mode uses) reads ``1_0`` as 10, ``0x10``-like forms are refused only by
-  accident, and ``inf``/``nan`` pass as floats. `PlainFloat` and `PlainInt` accept plain
+  accident, and ``inf``/``nan`` pass as floats. `PLAIN_DECIMAL` and `PLAIN_INTEGER` accept plain
   decimal numbers only (``47.37``, ``-8``, ``1e-05``; surrounding spaces allowed), anything
   else is a 422 naming the field. Already-typed values (JSON numbers) pass unchanged.
+  Use: ``Annotated[float, Form(ge=-90, le=90), PLAIN_DECIMAL]``.
 - Repeated fields: a multipart body with two ``image`` parts (or two ``lat``) would
   silently keep the last one; `reject_repeated_fields` makes it a 422 instead.
 """
@@ -12,7 +13,7 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated, Any
+from typing import Any
 
 from fastapi import Depends, Request
 from pydantic import BeforeValidator
@@ -32,10 +33,12 @@ def _plain(pattern: re.Pattern[str], what: str):
     return check
 
 
-#: A float given as a plain decimal number (no ``_``, ``inf``, ``nan``, hex).
-PlainFloat = Annotated[float, BeforeValidator(_plain(_DECIMAL, "a plain decimal number"))]
-#: An int given as plain decimal digits (no ``_``).
-PlainInt = Annotated[int, BeforeValidator(_plain(_INTEGER, "a whole number in decimal digits"))]
+#: Put in a float field's ``Annotated[...]`` after its ``Form``/``Query``: a plain decimal
+#: number only (no ``_``, ``inf``, ``nan``, hex). (A marker, not an ``Annotated`` alias: nested
+#: inside another ``Annotated`` it would hide the field's bounds from the OpenAPI schema.)
+PLAIN_DECIMAL = BeforeValidator(_plain(_DECIMAL, "a plain decimal number"))
+#: The same for an int: plain decimal digits only (no ``_``).
+PLAIN_INTEGER = BeforeValidator(_plain(_INTEGER, "a whole number in decimal digits"))
 
 
 async def reject_repeated_fields(request: Request) -> None:

@@ -60,8 +60,11 @@ class Settings(BaseSettings):
     max_query_aspect: float = Field(
         4.0, ge=1, description="Longest side / shortest side of a query photo (after EXIF rotation)."
     )
+    # 1 Mpx holds a 9:16 portrait photo at the widest FOV (170°) of the default 1536 px wide
+    # panoramas (736 x 1280 px): Lite0 takes 1.5-2 s for it on one CPU thread and the
+    # process peaks at ~0.7 GB (measured); at 2 Mpx it was 5 s and 1 GB.
     max_query_resized_pixels: int = Field(
-        2_000_000, gt=0,
+        1_000_000, gt=0,
         description="Largest query photo, width*height, once resized to the panoramas' scale.",
     )
     max_view_width_px: int = Field(

@@ -19,7 +19,7 @@ from app.api.deps import (
     ViewCacheDep,
     WriteKeyDep,
 )
-from app.api.forms import PlainFloat, PlainInt, SingleFieldsDep
+from app.api.forms import PLAIN_DECIMAL, PLAIN_INTEGER, SingleFieldsDep
 from app.exceptions import InvalidInputError
 from app.schemas import (
     ErrorPublic,
@@ -41,7 +41,9 @@ _ERRORS = {
 #: Ids are 32-bit integers in the DB (PostgreSQL INTEGER); a larger one cannot exist, and
 #: passing it to the driver would overflow (a 500) instead of a clear 422.
 PANORAMA_ID_MAX = 2**31 - 1
-PanoramaId = Annotated[int, Path(ge=1, le=PANORAMA_ID_MAX, description="Panorama id")]
+PanoramaId = Annotated[
+    int, Path(ge=1, le=PANORAMA_ID_MAX, description="Panorama id"), PLAIN_INTEGER
+]
 #: A page cannot start beyond the number of ids there can be; a larger offset (2^63) would
 #: overflow the driver's 64-bit integer (a 500) instead of a clear 422.
 OFFSET_MAX = PANORAMA_ID_MAX
@@ -93,12 +95,17 @@ async def upload_panorama(
     session: SessionDep,
     image_store: ImageStoreDep,
     image: Annotated[UploadFile, File(description="Equirectangular JPEG/PNG/WebP, 2:1")],
-    lat: Annotated[PlainFloat, Form(ge=-90, le=90, description="Latitude, WGS84 degrees")],
-    lon: Annotated[PlainFloat, Form(ge=-180, le=180, description="Longitude, WGS84 degrees")],
+    lat: Annotated[
+        float, Form(ge=-90, le=90, description="Latitude, WGS84 degrees"), PLAIN_DECIMAL
+    ],
+    lon: Annotated[
+        float, Form(ge=-180, le=180, description="Longitude, WGS84 degrees"), PLAIN_DECIMAL
+    ],
     heading_deg: Annotated[
-        PlainFloat | None,
+        float | None,
         Form(allow_inf_nan=False,
              description="Compass heading of the centre column (0 = north, clockwise)"),
+        PLAIN_DECIMAL,
     ] = None,
     captured_at: Annotated[
         str | None, Form(description="ISO date or datetime of capture", examples=["2021-06-04"])
@@ -145,8 +152,8 @@ def list_panoramas(
         PanoramaStatusName | None,
         Query(alias="status", description="Only panoramas in this state"),
     ] = None,
-    limit: Annotated[PlainInt, Query(ge=1, le=500)] = 50,
-    offset: Annotated[PlainInt, Query(ge=0, le=OFFSET_MAX)] = 0,
+    limit: Annotated[int, Query(ge=1, le=500), PLAIN_INTEGER] = 50,
+    offset: Annotated[int, Query(ge=0, le=OFFSET_MAX), PLAIN_INTEGER] = 0,
 ) -> PanoramaListPublic:
     items, total = ingest.list_panoramas(session, status_filter, limit, offset)
     return PanoramaListPublic(
@@ -246,6 +253,8 @@ def delete_panorama(
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "JPEG, 4:3"},
         404: {"model": ErrorPublic, "description": "No such panorama"},
+        422: {"model": ErrorPublic,
+              "description": "Bad parameter, or wider than PANOLOC_MAX_VIEW_WIDTH_PX"},
     },
 )
 def get_view(
@@ -254,14 +263,20 @@ def get_view(
     cache: ViewCacheDep,
     panorama_id: PanoramaId,
     heading_deg: Annotated[
-        PlainFloat, Query(allow_inf_nan=False, description="Compass heading to look at")
+        float, Query(allow_inf_nan=False, description="Compass heading to look at"),
+        PLAIN_DECIMAL,
     ] = 0.0,
-    fov_deg: Annotated[PlainFloat, Query(ge=10, le=170, description="Horizontal FOV")] = 90.0,
-    pitch_deg: Annotated[PlainFloat, Query(ge=-90, le=90, description="Up is positive")] = 0.0,
+    fov_deg: Annotated[
+        float, Query(ge=10, le=170, description="Horizontal FOV"), PLAIN_DECIMAL
+    ] = 90.0,
+    pitch_deg: Annotated[
+        float, Query(ge=-90, le=90, description="Up is positive"), PLAIN_DECIMAL
+    ] = 0.0,
     width: Annotated[
-        PlainInt,
+        int,
         Query(ge=16, description="Width in pixels (4:3), at most PANOLOC_MAX_VIEW_WIDTH_PX "
                                  "(default 2048)"),
+        PLAIN_INTEGER,
     ] = 640,
 ) -> Response:
     jpeg = views.render_view(

@@ -8,7 +8,7 @@ from fastapi import APIRouter, File, Form, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import IndexDep, ModelDep, QueryKeyDep, SessionDep, SettingsDep, ViewCacheDep
-from app.api.forms import PlainFloat, PlainInt, SingleFieldsDep
+from app.api.forms import PLAIN_DECIMAL, PLAIN_INTEGER, SingleFieldsDep
 from app.exceptions import InvalidInputError
 from app.schemas import ErrorPublic, QueryResponsePublic
 from app.services import ingest, search
@@ -39,17 +39,23 @@ async def query(
     index: IndexDep,
     cache: ViewCacheDep,
     image: Annotated[UploadFile, File(description="Perspective photo (JPEG/PNG/WebP)")],
-    top_n: Annotated[PlainInt, Form(ge=1, le=100, description="Number of positions returned")] = 5,
+    top_n: Annotated[
+        int, Form(ge=1, le=100, description="Number of positions returned"), PLAIN_INTEGER
+    ] = 5,
     fov_deg: Annotated[
-        PlainFloat | None,
+        float | None,
         Form(ge=10, le=170, description="Horizontal FOV of the photo; default: EXIF, else 90"),
+        PLAIN_DECIMAL,
     ] = None,
-    lat: Annotated[PlainFloat | None, Form(ge=-90, le=90, description="GPS prior latitude")] = None,
+    lat: Annotated[
+        float | None, Form(ge=-90, le=90, description="GPS prior latitude"), PLAIN_DECIMAL
+    ] = None,
     lon: Annotated[
-        PlainFloat | None, Form(ge=-180, le=180, description="GPS prior longitude")
+        float | None, Form(ge=-180, le=180, description="GPS prior longitude"), PLAIN_DECIMAL
     ] = None,
     radius_m: Annotated[
-        PlainFloat | None, Form(gt=0, le=20_000_000, description="GPS prior radius in metres")
+        float | None, Form(gt=0, le=20_000_000, description="GPS prior radius in metres"),
+        PLAIN_DECIMAL,
     ] = None,
 ) -> QueryResponsePublic:
     """Matches the photo against every sliding window of every ready panorama. Results are
