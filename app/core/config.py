@@ -58,7 +58,8 @@ class Settings(BaseSettings):
     # strip becomes huge (10x1000 px -> 384x38400 px: 22 s and +2.8 GB): both limits below
     # bound the CNN's work per query; beyond them a query is refused with a 422.
     max_query_aspect: float = Field(
-        4.0, ge=1, description="Longest side / shortest side of a query photo (after EXIF rotation)."
+        4.0, ge=1,
+        description="Longest side / shortest side of a query photo (after EXIF rotation).",
     )
     # 1 Mpx holds a 9:16 portrait photo at the widest FOV (170°) of the default 1536 px wide
     # panoramas (736 x 1280 px): Lite0 takes 1.5-2 s for it on one CPU thread and the

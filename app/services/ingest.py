@@ -317,9 +317,9 @@ def accept_panorama(
     a new upload, its image file restored if it went missing, and requeued. The staged file
     is consumed (moved into the image store or deleted).
     """
-    sent = {"lat": lat, "lon": lon, "heading_deg": normalize_heading_deg(heading_deg),
-            "captured_at": captured_at, "external_id": check_external_id(external_id)}
     try:
+        sent = {"lat": lat, "lon": lon, "heading_deg": normalize_heading_deg(heading_deg),
+                "captured_at": captured_at, "external_id": check_external_id(external_id)}
         existing = find_by_sha256(session, staged.sha256)
         if existing is not None:
             return _accept_existing(session, settings, image_store, staged, existing, sent)

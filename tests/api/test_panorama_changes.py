@@ -230,8 +230,10 @@ def test_external_id_with_control_characters_is_422_and_stores_nothing(client):
         assert r.status_code == 422, (bad, r.text)
         assert "external_id" in r.json()["detail"] and "control characters" in r.json()["detail"]
     assert client.get("/panoramas").json()["total"] == 0
-    images = client.app.state.settings.images_dir
+    settings = client.app.state.settings
+    images = settings.images_dir
     assert not images.exists() or not [p for p in images.rglob("*") if p.is_file()]
+    assert list(settings.uploads_tmp_dir.iterdir()) == [], "the staged upload is removed"
     assert upload(client, synthetic_panorama(10), external_id="ünïcødé 🌍 ok").status_code == 202
 
 

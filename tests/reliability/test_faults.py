@@ -379,8 +379,7 @@ def test_server_killed_mid_upload_leaves_a_part_file_that_the_next_start_removes
     orphans = list(tmp_dir.glob("upload-*.part"))
     assert len(orphans) == 1 and 0 < orphans[0].stat().st_size < len(upload_body), orphans
     time.sleep(1.2)  # older than the grace period
-    # importable_env: this checkout's code, not whatever `panoloc` the venv was installed from.
-    with ServerProcess(importable_env(env), log_path=tmp_path / "server.log") as server:
+    with ServerProcess(env, log_path=tmp_path / "server.log") as server:
         server.wait_ready()
         assert wait_for(lambda: not orphans[0].exists(), 15), server.log_tail()
         assert "removed 0 orphaned descriptor file(s), 0 image(s), 1 temporary" in \
