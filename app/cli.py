@@ -1,37 +1,45 @@
 """``panoloc``: serve | worker | ingest | query | reindex | eval.
 
 ``serve`` runs the API (``--with-worker`` adds an in-process ingestion worker); ``worker``
-runs a standalone worker; ``ingest`` and ``query`` are HTTP clients of a running service;
-``reindex`` rebuilds the FAISS index from the stored descriptors; ``eval`` is the evaluation
-harness (`app.eval.cli`).
+runs a standalone worker; ``ingest`` (`app.cli_ingest`) and ``query`` are HTTP clients of a
+running service; ``reindex`` rebuilds the FAISS index from the stored descriptors; ``eval``
+is the evaluation harness (`app.eval.cli`).
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
+
+from app.cli_ingest import add_parser as add_ingest_parser
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_API = os.environ.get("PANOLOC_API_URL", "http://127.0.0.1:8000")
-#: Manifest column names accepted for each field (first match wins).
-FILE_COLUMNS = ("file", "path", "image", "filename")
-EXTERNAL_ID_COLUMNS = ("external_id", "place_id")
+FALLBACK_API = "http://127.0.0.1:8000"
+
+EPILOG = """ingest and query talk to a running service: --api URL, default $PANOLOC_API_URL, else
+http://127.0.0.1:8000. The other commands read the settings (PANOLOC_* variables or .env in
+the working directory; see the README): serve, worker and reindex use PANOLOC_DATA_DIR
+(default ./data)."""
 
 
-def _configure_logging(level: str = "INFO") -> None:
-    logging.basicConfig(
-        level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    # Their INFO lines (which SIMD build loaded, alembic plugins) are noise to an operator.
-    for name in ("faiss.loader", "alembic.runtime.plugins"):
-        logging.getLogger(name).setLevel(logging.WARNING)
+def default_api() -> str:
+    return os.environ.get("PANOLOC_API_URL") or FALLBACK_API
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("panoloc")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        from app import __version__
+
+        return __version__
 
 
 # --- serve / worker / reindex ----------------------------------------------------------------
@@ -41,23 +49,42 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.core.config import get_settings
+    from app.core.logs import configure_logging
     from app.main import create_app
 
     settings = get_settings()
-    _configure_logging(settings.log_level)
+    configure_logging(settings.log_level, settings.log_json)
     app = create_app(settings, with_worker=args.with_worker)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level.lower())
+    # log_config=None: uvicorn's loggers go through the one handler configured above.
+    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level.lower(),
+                log_config=None)
     return 0
+
+
+def _data_missing(settings) -> str | None:
+    """Why there is nothing to reindex here, or None."""
+    where = f"{settings.data_dir} (PANOLOC_DATA_DIR)"
+    if not settings.data_dir.is_dir():
+        return f"no data directory {where}"
+    if settings.database_url is None and not (settings.data_dir / "panoloc.db").is_file():
+        return f"no database in {where}"
+    return None
 
 
 def cmd_reindex(args: argparse.Namespace) -> int:
     from app.core.config import get_settings
+    from app.core.logs import configure_logging
     from app.index.maintenance import reindex
     from app.jobs import default_worker_id
     from workers.ingest import Worker
 
     settings = get_settings()
-    _configure_logging(settings.log_level)
+    configure_logging(settings.log_level, settings.log_json)
+    missing = _data_missing(settings)
+    if missing:
+        print(f"error: nothing to reindex: {missing}; run it where the service keeps its "
+              "data, or set PANOLOC_DATA_DIR", file=sys.stderr)
+        return 2
     # Re-extraction runs here, in a worker of this process.
     worker = Worker(settings, worker_id=f"reindex:{default_worker_id()}")
     result = reindex(settings, worker.model.fingerprint_hash, engine=worker.engine,
@@ -66,151 +93,13 @@ def cmd_reindex(args: argparse.Namespace) -> int:
     return 0
 
 
-# --- ingest ------------------------------------------------------------------------------
-
-
-def read_manifest(path: Path) -> list[dict[str, Any]]:
-    """Rows of a manifest CSV: ``file`` (or path/image/filename), ``lat``, ``lon`` and
-    optionally ``heading_deg``, ``captured_at``, ``external_id`` (or ``place_id``). A row
-    without a file is skipped; the values are checked by the service."""
-    from app.core.manifest import first_value, read_manifest_csv
-    from app.exceptions import InvalidInputError
-
-    try:
-        table = read_manifest_csv(path, (FILE_COLUMNS, "lat", "lon"))
-    except InvalidInputError as exc:
-        raise SystemExit(f"error: manifest {exc.message}") from None
-    rows = []
-    for line_no, row in table.rows:
-        file = first_value(row, FILE_COLUMNS)
-        if not file:
-            continue
-        rows.append({
-            "line": line_no,
-            "file": file,
-            "fields": {
-                "lat": row.get("lat", ""),
-                "lon": row.get("lon", ""),
-                "heading_deg": row.get("heading_deg", ""),
-                "captured_at": row.get("captured_at", ""),
-                "external_id": first_value(row, EXTERNAL_ID_COLUMNS) or "",
-            },
-        })
-    return rows
-
-
-def default_state_path(directory: Path) -> Path:
-    """The resume state of ``ingest DIR``: a file in the working directory named after DIR
-    (the data set's own folder is left untouched; it may be shared or read-only)."""
-    resolved = directory.resolve()
-    tag = hashlib.sha256(str(resolved).encode()).hexdigest()[:8]
-    return Path.cwd() / f".panoloc-ingest-{resolved.name}-{tag}.json"
-
-
-def _load_state(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return {}
-    except (OSError, ValueError):
-        logger.warning("ingest state file %s is unreadable: starting afresh", path)
-        return {}
-
-
-def _save_state(path: Path, state: dict[str, Any]) -> None:
-    from app.core.files import atomic_write_bytes
-
-    atomic_write_bytes(path, json.dumps(state, indent=1, sort_keys=True).encode())
-
-
-def _file_key(path: Path) -> str:
-    stat = path.stat()
-    return f"{stat.st_size}:{int(stat.st_mtime)}"
-
-
-def cmd_ingest(args: argparse.Namespace) -> int:
-    import httpx
-    from tqdm import tqdm
-
-    from app.client import connect, error_detail, upload_panorama
-    from app.exceptions import ServiceUnavailableError
-
-    directory: Path = args.directory
-    if not directory.is_dir():
-        print(f"error: {directory} is not a directory", file=sys.stderr)
-        return 2
-    manifest = args.manifest or directory / "manifest.csv"
-    rows = read_manifest(manifest)
-    state_path = args.state or default_state_path(directory)
-    state = _load_state(state_path)
-    failures: list[tuple[str, str]] = []
-    counts = {"uploaded": 0, "existing": 0, "skipped": 0}
-    with connect(args.api, args.api_key, args.timeout) as client:
-        for row in tqdm(rows, desc="ingest", unit="pano", disable=args.no_progress):
-            file_path = directory / row["file"]
-            name = row["file"]
-            if not file_path.is_file():
-                failures.append((name, f"manifest line {row['line']}: file not found"))
-                continue
-            key = _file_key(file_path)
-            done = state.get(name)
-            if done and done.get("key") == key and not args.force:
-                counts["skipped"] += 1
-                continue
-            try:
-                response = upload_panorama(client, file_path, row["fields"])
-            except httpx.HTTPError as exc:
-                failures.append((name, f"request failed: {exc}"))
-                continue
-            if response.status_code in (200, 202):
-                body = response.json()
-                counts["existing" if response.status_code == 200 else "uploaded"] += 1
-                state[name] = {"key": key, "id": body["id"], "status_url": body["status_url"]}
-                _save_state(state_path, state)
-            else:
-                failures.append((name, f"HTTP {response.status_code}: {error_detail(response)}"))
-        if args.wait:
-            try:
-                failures += _wait_ready(client, state, [r["file"] for r in rows], args)
-            except ServiceUnavailableError as exc:
-                failures.append(("(--wait)", exc.message))
-    print(
-        f"ingest: {counts['uploaded']} uploaded, {counts['existing']} already in the "
-        f"database, {counts['skipped']} skipped (done in an earlier run; state {state_path}), "
-        f"{len(failures)} failed",
-        file=sys.stderr,
-    )
-    for name, reason in failures:
-        print(f"FAILED {name}: {reason}", file=sys.stderr)
-    return 1 if failures else 0
-
-
-def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
-    """Poll the uploaded panoramas until every one is ready or failed (or --wait-timeout)."""
-    from app.client import wait_until_settled
-
-    waiting = {n: state[n]["id"] for n in names if n in state}
-    outcomes = wait_until_settled(client, waiting.values(), args.wait_timeout, poll_s=1.0)
-    failures: list[tuple[str, str]] = []
-    for name, pano_id in waiting.items():
-        outcome = outcomes[pano_id]
-        if outcome.status == "deleted":
-            failures.append((name, f"panorama {pano_id} was deleted"))
-            state.pop(name, None)
-        elif outcome.status == "failed":
-            failures.append((name, f"processing failed: {outcome.error}"))
-        elif outcome.status == "pending":
-            failures.append((name, f"panorama {pano_id} not ready after {args.wait_timeout:.0f} s"))
-    return failures
-
-
 # --- query -------------------------------------------------------------------------------
 
 
 def cmd_query(args: argparse.Namespace) -> int:
     import httpx
 
-    from app.client import error_detail
+    from app.client import describe_http_error, error_detail
 
     data: dict[str, str] = {"top_n": str(args.top_n)}
     if args.fov is not None:
@@ -224,8 +113,11 @@ def cmd_query(args: argparse.Namespace) -> int:
                 f"{args.api.rstrip('/')}/query", data=data,
                 files={"image": (args.image.name, fh)}, headers=headers, timeout=args.timeout,
             )
-    except (OSError, httpx.HTTPError) as exc:
+    except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except httpx.HTTPError as exc:
+        print(f"error: {describe_http_error(exc)} (--api, or PANOLOC_API_URL)", file=sys.stderr)
         return 2
     if response.status_code != 200:
         print(f"error: HTTP {response.status_code}: {error_detail(response)}", file=sys.stderr)
@@ -238,10 +130,13 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    api = default_api()
     parser = argparse.ArgumentParser(
         prog="panoloc",
         description="Geolocate photos against a database of 360° panoramas.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"panoloc {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     serve = sub.add_parser("serve", help="run the HTTP API")
@@ -255,27 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("worker", help="run an ingestion worker (same as panoloc-worker; "
                    "see panoloc worker --help)", add_help=False)
 
-    ingest = sub.add_parser("ingest", help="bulk-upload a folder of panoramas over HTTP")
-    ingest.add_argument("directory", type=Path, help="folder holding the panorama files")
-    ingest.add_argument("--manifest", type=Path, default=None,
-                        help="CSV with file, lat, lon[, heading_deg, captured_at, external_id]"
-                        " (default DIR/manifest.csv)")
-    ingest.add_argument("--api", default=DEFAULT_API, help=f"service URL (default {DEFAULT_API})")
-    ingest.add_argument("--api-key", default=os.environ.get("PANOLOC_API_KEY"),
-                        help="X-API-Key (default: $PANOLOC_API_KEY)")
-    ingest.add_argument("--state", type=Path, default=None,
-                        help="resume state file (default ./.panoloc-ingest-<DIR name>-<hash>.json)")
-    ingest.add_argument("--force", action="store_true", help="re-send files done before")
-    ingest.add_argument("--wait", action="store_true",
-                        help="then wait until every panorama is ready or failed")
-    ingest.add_argument("--wait-timeout", type=float, default=1800.0, help="seconds")
-    ingest.add_argument("--timeout", type=float, default=120.0, help="HTTP timeout, seconds")
-    ingest.add_argument("--no-progress", action="store_true")
-    ingest.set_defaults(func=cmd_ingest)
+    api_help = f"service URL (default {api}: $PANOLOC_API_URL, else {FALLBACK_API})"
+    add_ingest_parser(sub, api, api_help)
 
     query = sub.add_parser("query", help="locate one photo (prints the JSON answer)")
     query.add_argument("image", type=Path)
-    query.add_argument("--api", default=DEFAULT_API, help=f"service URL (default {DEFAULT_API})")
+    query.add_argument("--api", default=api, help=api_help)
     query.add_argument("--api-key", default=os.environ.get("PANOLOC_QUERY_API_KEY")
                        or os.environ.get("PANOLOC_API_KEY"), help="X-API-Key if required")
     query.add_argument("--fov", type=float, default=None, help="horizontal FOV in degrees")
@@ -324,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(worker_main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command != "serve" and args.command != "worker":
+    if args.command not in ("serve", "worker", "reindex"):
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     return int(args.func(args) or 0)
 

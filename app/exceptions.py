@@ -53,6 +53,15 @@ class ServiceUnavailableError(PanolocError):
     """The service cannot answer now (model or index not loaded, DB unreachable) (503)."""
 
 
+class OverloadedError(ServiceUnavailableError):
+    """More queries are waiting for the model than ``max_pending_queries`` allows (503 with
+    ``Retry-After: retry_after_s``)."""
+
+    def __init__(self, message: str, retry_after_s: int):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
 class ConfigurationError(PanolocError):
     """A setting is wrong or points at something missing, e.g. a weights file.
 

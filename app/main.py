@@ -6,7 +6,12 @@ from the stored descriptors, then start a background thread that every
 ``settings.index_refresh_s`` brings the index up to date with the DB (new ``ready``
 panoramas become searchable; panoramas deleted by another process disappear) and writes a
 snapshot shortly after the index changed. On shutdown the thread stops and a final
-snapshot is written. ``with_worker=True`` also runs an ingestion worker in a thread.
+snapshot is written. ``with_worker=True`` also runs an ingestion worker in a thread (its
+metrics are the app's). A `ReadinessMonitor` thread pings the DB for ``/readyz``; a `QueryGate`
+bounds the queries waiting for the model (``max_pending_queries``).
+
+OpenAPI operation ids are the route functions' names (``upload_panorama``, ``query``), so a
+client generated from ``/openapi.json`` has stable, readable method names.
 
 Settings reach the routes one way: ``create_app(settings)`` keeps them on ``app.state``, where
 `app.api.deps.SettingsDep` reads them.
@@ -22,17 +27,20 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 
 from app.api.errors import install_exception_handlers
 from app.api.middleware import install_middleware
 from app.api.routes import api_router
 from app.core.config import Settings, get_settings
-from app.core.db import make_engine, run_migrations
+from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
 from app.index.refresher import IndexRefresher
+from app.services.admission import QueryGate
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel
+from app.services.readiness import ReadinessMonitor
 from app.services.views import PanoramaCache
 from app.storage import DescriptorStore, ImageStore
 
@@ -53,6 +61,11 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
     state.engine = engine = make_engine(settings)
     run_migrations(settings, engine)
+    state.readiness = ReadinessMonitor({
+        "database": lambda: "ok" if ping(engine) else "not reachable (see the server log)",
+    })
+    state.readiness.check_now()
+    state.readiness.start()
     state.image_store = ImageStore(settings)
     state.descriptor_store = DescriptorStore(settings)
     state.view_cache = PanoramaCache(state.image_store, max_items=8)
@@ -76,7 +89,8 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
         from workers.ingest import Worker
 
         state.worker_stop = threading.Event()
-        state.worker = Worker(settings, engine=engine, model=state.model)
+        state.worker = Worker(settings, engine=engine, model=state.model,
+                              metrics=state.metrics.ingest)
         state.worker_thread = threading.Thread(
             target=state.worker.run_forever, args=(state.worker_stop,),
             name="panoloc-worker", daemon=True)
@@ -91,10 +105,18 @@ def _shutdown(app: FastAPI) -> None:
         state.worker_thread.join(timeout=60)
     if state.refresher is not None:
         state.refresher.stop()
+    if state.readiness is not None:
+        state.readiness.stop()
     if state.engine is not None:
         state.engine.dispose()
     for name in ("model", "index", "engine"):
         setattr(state, name, None)
+
+
+def operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI operationId: its function's name (FastAPI's default adds the path
+    and the method: ``upload_panorama_panoramas_post``)."""
+    return route.name
 
 
 def create_app(settings: Settings | None = None, *, with_worker: bool = False) -> FastAPI:
@@ -118,15 +140,19 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
             "equirectangular panoramas: sliding windows on each panorama's CNN feature map "
             "give the position and the compass heading (Orhan & Baştanlar, ICCV-W 2021). "
             "Errors are `{\"detail\": \"...\"}`. Write endpoints need `X-API-Key` when "
-            "PANOLOC_API_KEY is set."
+            "PANOLOC_API_KEY is set (the Authorize button). Every response carries an "
+            "`X-Request-ID` (yours, when you send a sane one), also in the server's log lines."
         ),
         lifespan=lifespan,
+        generate_unique_id_function=operation_id,
     )
     app.state.settings = settings
     app.state.metrics = Metrics()
+    app.state.query_gate = QueryGate(settings.max_pending_queries)
+    app.state.metrics.bind_query_gate(app.state.query_gate)
     # Loaded by the lifespan; None until then (the dependencies answer 503 meanwhile).
     for name in ("engine", "model", "index", "image_store", "descriptor_store", "view_cache",
-                 "refresher", "worker", "worker_stop"):
+                 "refresher", "readiness", "worker", "worker_stop"):
         setattr(app.state, name, None)
 
     install_exception_handlers(app)

@@ -208,3 +208,30 @@ class ErrorPublic(BaseModel):
     )
 
     detail: str
+
+
+class FieldErrorPublic(BaseModel):
+    """One field that failed the request's validation."""
+
+    loc: list[str | int] = Field(description='Where: e.g. ["body", "lat"] or ["query", "limit"].')
+    msg: str
+    type: str | None = Field(None, description='The kind of error, e.g. "missing".')
+
+
+class ValidationErrorPublic(ErrorPublic):
+    """A 422: ``detail`` says what is wrong in one line; ``errors`` lists each field when the
+    request failed the schema (absent when a value was refused by the service itself, e.g. a
+    panorama that is not 2:1)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{
+                "detail": "lat: Input should be less than or equal to 90",
+                "errors": [{"loc": ["body", "lat"],
+                            "msg": "Input should be less than or equal to 90",
+                            "type": "less_than_equal"}],
+            }]
+        }
+    )
+
+    errors: list[FieldErrorPublic] | None = None

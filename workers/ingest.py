@@ -11,6 +11,10 @@ leases, guarded state changes) is `app.jobs`; this module is its consumer:
 - Failures are retried (back to ``queued``) until ``Settings.worker_max_attempts`` claims, then
   recorded as ``failed`` with the reason; a bad image or an unwritable data directory fails at
   once, since retrying cannot help.
+- Each processed panorama is counted, and timed, by outcome (`IngestMetrics`): in the API's
+  registry for the in-process worker (``panoloc serve --with-worker``: its ``/metrics``); a
+  standalone worker cannot reach the API's, so it serves its own on
+  ``PANOLOC_WORKER_METRICS_PORT`` when that is set.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from sqlalchemy import Engine
 
 from app.core.config import Settings, get_settings
 from app.core.db import get_engine, run_migrations, session_scope
+from app.core.logs import configure_logging
 from app.exceptions import (
     InvalidInputError,
     PanolocError,
@@ -51,8 +56,10 @@ class Worker:
     """One ingestion worker. ``run_once`` claims and processes at most one panorama."""
 
     def __init__(self, settings: Settings, worker_id: str | None = None, engine: Engine | None = None,
-                 model=None):
+                 model=None, metrics=None):
         self.settings = settings
+        #: `app.services.metrics.IngestMetrics` to record each job in, or None.
+        self.metrics = metrics
         self.worker_id = worker_id or default_worker_id()
         self.engine = engine or get_engine(settings)
         self.jobs = JobQueue(self.engine, self.worker_id, settings.worker_lease_s,
@@ -106,6 +113,14 @@ class Worker:
 
     def process(self, panorama_id: int) -> str:
         """Process a claimed panorama; returns its new status (or ``"lost"``)."""
+        started = time.monotonic()
+        status = self._process(panorama_id)
+        if self.metrics is not None:
+            outcome = "retry" if status == PanoramaStatus.QUEUED.value else status
+            self.metrics.observe(outcome, time.monotonic() - started)
+        return status
+
+    def _process(self, panorama_id: int) -> str:
         lease_lost = threading.Event()
         done = threading.Event()
         renew_every_s = max(0.05, self.settings.worker_lease_s / 3)
@@ -198,6 +213,21 @@ class Worker:
         logger.info("worker %s stopped", self.worker_id)
 
 
+def serve_metrics(host: str, port: int):
+    """Serve this process's ingestion metrics (and process/Python collectors) at
+    ``http://host:port/metrics`` from a daemon thread; returns the `IngestMetrics`."""
+    from prometheus_client import CollectorRegistry, start_http_server
+
+    from app.services.metrics import IngestMetrics, add_runtime_collectors
+
+    registry = CollectorRegistry()
+    add_runtime_collectors(registry)
+    metrics = IngestMetrics(registry)
+    start_http_server(port, addr=host, registry=registry)
+    logger.info("worker metrics on http://%s:%d/metrics", host, port)
+    return metrics
+
+
 def main(argv: list[str] | None = None, make_worker: Callable[..., Worker] = Worker) -> int:
     """``panoloc-worker``; ``make_worker(settings, worker_id=...)`` builds the worker (a test
     passes a subclass that sleeps mid-job, so that it can kill the process there)."""
@@ -210,13 +240,12 @@ def main(argv: list[str] | None = None, make_worker: Callable[..., Worker] = Wor
     settings = get_settings()
     if args.poll_s is not None:
         settings = settings.model_copy(update={"worker_poll_s": args.poll_s})
-    logging.basicConfig(
-        level=settings.log_level.upper(),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(settings.log_level, settings.log_json)
     logging.getLogger("alembic").setLevel(logging.WARNING)
     run_migrations(settings)
     worker = make_worker(settings, worker_id=args.worker_id)
+    if settings.worker_metrics_port is not None:
+        worker.metrics = serve_metrics(settings.worker_metrics_host, settings.worker_metrics_port)
     if args.once:
         worker.run_once()
         return 0

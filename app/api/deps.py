@@ -9,10 +9,11 @@ loaded, a 503 that says so). Tests choose settings by passing them to
 from __future__ import annotations
 
 import hmac
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from typing import Annotated, Any
 
-from fastapi import Depends, Header, Request
+from fastapi import Depends, Request, Security
+from fastapi.security import APIKeyHeader
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
@@ -23,6 +24,7 @@ from app.exceptions import (
     ServiceUnavailableError,
 )
 from app.index import PanoramaIndex
+from app.services.metrics import Metrics
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache
 from app.storage import DescriptorStore, ImageStore
@@ -84,7 +86,34 @@ def get_view_cache(request: Request) -> PanoramaCache:
     return _state(request, "view_cache", "view cache")
 
 
+def get_searchable_index(request: Request) -> PanoramaIndex:
+    """The index, first brought up to date with the DB when the DB's ready set differs from
+    the one it last synced (one aggregate query when nothing changed; see the README,
+    "Freshness"): a panorama the API reports ``ready`` is in the very next query's answer,
+    not only after the refresher's next pass. A plain def: it queries the DB."""
+    index = get_index(request)
+    refresher = getattr(request.app.state, "refresher", None)
+    if refresher is not None:
+        refresher.refresh_now()
+    return index
+
+
+def get_metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+async def query_slot(request: Request) -> AsyncIterator[None]:
+    """One of the ``max_pending_queries`` places of `app.services.admission.QueryGate` for the
+    whole query, else 503 + Retry-After at once. Async: a refused query takes no thread."""
+    gate = _state(request, "query_gate", "query gate")
+    with gate.slot():
+        yield
+
+
 IndexDep = Annotated[PanoramaIndex, Depends(get_index)]
+SearchableIndexDep = Annotated[PanoramaIndex, Depends(get_searchable_index)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+QuerySlotDep = Depends(query_slot)
 ModelDep = Annotated[VisionModel, Depends(get_model)]
 ImageStoreDep = Annotated[ImageStore, Depends(get_image_store)]
 DescriptorStoreDep = Annotated[DescriptorStore, Depends(get_descriptor_store)]
@@ -110,24 +139,24 @@ def _check_key(sent: str | None, accepted: list[str], purpose: str) -> None:
         raise PermissionDeniedError("the X-API-Key sent is not valid for this endpoint")
 
 
-def require_write_key(
-    settings: SettingsDep,
-    x_api_key: Annotated[
-        str | None, Header(description="Required when PANOLOC_API_KEY is set.")
-    ] = None,
-) -> None:
+#: The OpenAPI security scheme of both keys (the Authorize button of /docs). auto_error off:
+#: whether a key is needed depends on the settings, checked below.
+api_key_header = APIKeyHeader(
+    name="X-API-Key", scheme_name="APIKey", auto_error=False,
+    description="PANOLOC_API_KEY for uploads and deletes; PANOLOC_QUERY_API_KEY (or the write "
+    "key) for POST /query. Needed only where the service sets them.",
+)
+ApiKeyHeaderDep = Annotated[str | None, Security(api_key_header)]
+
+
+def require_write_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) -> None:
     """Write endpoints: X-API-Key must equal ``settings.api_key`` when one is configured."""
     if settings.api_key is None:
         return
     _check_key(x_api_key, [settings.api_key.get_secret_value()], "PANOLOC_API_KEY")
 
 
-def require_query_key(
-    settings: SettingsDep,
-    x_api_key: Annotated[
-        str | None, Header(description="Required when PANOLOC_QUERY_API_KEY is set.")
-    ] = None,
-) -> None:
+def require_query_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) -> None:
     """POST /query: protected only when ``settings.query_api_key`` is set; the write key is
     accepted too (whoever may write may also query)."""
     if settings.query_api_key is None:

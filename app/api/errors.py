@@ -62,11 +62,15 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
     where = f"{request.method} {request.url.path}"
     if isinstance(error, exc.PanolocError):
         status = http_status_for(error)
-        if status == 503:  # expected while starting or when the disk is full: not a bug
+        headers = None
+        if isinstance(error, exc.OverloadedError):  # expected under load: the client retries
+            logger.info("503 on %s: %s", where, error.message)
+            headers = {"Retry-After": str(error.retry_after_s)}
+        elif status == 503:  # expected while starting or when the disk is full: not a bug
             logger.warning("503 on %s: %s", where, error.message)
         elif status >= 500:
             logger.error("%s on %s: %s", type(error).__name__, where, error.message)
-        return JSONResponse({"detail": error.message}, status_code=status)
+        return JSONResponse({"detail": error.message}, status_code=status, headers=headers)
     if isinstance(error, RequestValidationError):
         errors = [
             {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}

@@ -1,18 +1,26 @@
-"""The app's ASGI middleware: request metrics and the request body-size limit.
+"""The app's ASGI middleware: request ids, security headers, CORS (only when configured),
+request metrics and the request body-size limit.
 
-Both are pure ASGI (no ``BaseHTTPMiddleware``: it would buffer streamed bodies and responses).
+All pure ASGI (no ``BaseHTTPMiddleware``: it would buffer streamed bodies and responses).
 """
 
 from __future__ import annotations
 
+import re
 import time
+import uuid
+from urllib.parse import urlsplit
 
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
+from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.middleware.cors import CORSMiddleware
+from starlette.routing import Mount
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.core.config import Settings
+from app.core.logs import request_id_var
 from app.services.metrics import Metrics
 
 #: Bytes a multipart body may carry beyond the file itself (boundaries, the other fields).
@@ -20,13 +28,130 @@ MULTIPART_OVERHEAD_BYTES = 64 * 1024
 
 
 def install_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
+    """Outermost last: request id, then security headers, CORS, metrics, the size limit."""
     app.add_middleware(
         BodySizeLimitMiddleware,
         max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,
         max_upload_bytes=settings.max_upload_bytes,
     )
-    # Added last, so outermost: the 413s of the size limit are counted too.
+    # Outside the size limit: its 413s are counted too.
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    if settings.cors_allow_origins:
+        # Only then: without an allow-list no CORS header is ever sent, so a page of another
+        # origin cannot read any answer (it can still *send* a simple form POST: see README).
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_allow_origins,
+            allow_methods=["GET", "HEAD", "POST", "PATCH", "DELETE"],
+            allow_headers=["X-API-Key", "X-Request-ID", "Content-Type"],
+            expose_headers=["X-Request-ID", "Location", "Retry-After", "X-Panoloc-Existing"],
+            max_age=600,
+        )
+    app.add_middleware(SecurityHeadersMiddleware, tile_url=settings.map_tile_url)
+    app.add_middleware(RequestIdMiddleware)
+
+
+# --- request id --------------------------------------------------------------------------
+
+REQUEST_ID_HEADER = "X-Request-ID"
+#: An incoming id is kept when it looks like an id (a load balancer's, a client's trace id);
+#: anything else (too long, spaces, control characters: log injection) is replaced.
+_SANE_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:@/+=-]{1,128}$")
+
+
+class RequestIdMiddleware:
+    """Gives each request an id, the incoming ``X-Request-ID`` when sane, else a new one;
+    sends it back in ``X-Request-ID`` and sets `request_id_var`, which every log line of
+    the request carries (`app.core.logs`)."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request_id = None
+        for name, value in scope.get("headers", ()):
+            if name == b"x-request-id":
+                candidate = value.decode("latin-1")
+                if _SANE_REQUEST_ID.match(candidate):
+                    request_id = candidate
+        request_id = request_id or uuid.uuid4().hex
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                MutableHeaders(scope=message)[REQUEST_ID_HEADER] = request_id
+            await send(message)
+
+        token = request_id_var.set(request_id)
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            request_id_var.reset(token)
+
+
+# --- security headers --------------------------------------------------------------------
+
+#: The API docs pages (fastapi-offline): Swagger UI starts from an inline <script>, ReDoc
+#: injects <style> elements and runs a blob: worker, so their policy allows those.
+DOCS_PATHS = ("/docs", "/docs/oauth2-redirect", "/redoc")
+
+
+def tile_image_source(tile_url: str | None) -> str | None:
+    """The CSP source that lets the page load the map tiles of ``tile_url`` (a Leaflet
+    template): its origin, with a ``{s}`` style subdomain placeholder as ``*.``; just the
+    scheme when a placeholder sits elsewhere in the host. None without a tile URL."""
+    if not tile_url:
+        return None
+    parts = urlsplit(tile_url)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        return None
+    host = re.sub(r"\{[^}]*\}", "*", parts.netloc)
+    if "*" in host and not re.fullmatch(r"\*\.[^*]+", host):
+        return f"{parts.scheme}:"
+    return f"{parts.scheme}://{host}"
+
+
+def content_security_policies(tile_url: str | None) -> tuple[str, str]:
+    """(the page's and the API's policy, the docs pages' policy)."""
+    images = " ".join(filter(None, ("'self' data: blob:", tile_image_source(tile_url))))
+    common = "frame-ancestors 'none'; base-uri 'self'; form-action 'self'; object-src 'none'"
+    page = (f"default-src 'self'; script-src 'self'; style-src 'self'; img-src {images}; "
+            f"connect-src 'self'; {common}")
+    docs = ("default-src 'self'; script-src 'self' 'unsafe-inline'; "
+            "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
+            f"worker-src 'self' blob:; connect-src 'self'; {common}")
+    return page, docs
+
+
+class SecurityHeadersMiddleware:
+    """``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``, a Referrer-Policy and
+    a Content-Security-Policy on every response (scripts, styles and connections from this
+    origin only; images also from the map's tile server when one is set)."""
+
+    def __init__(self, app: ASGIApp, tile_url: str | None = None):
+        self.app = app
+        self.page_policy, self.docs_policy = content_security_policies(tile_url)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        policy = self.docs_policy if scope.get("path") in DOCS_PATHS else self.page_policy
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = MutableHeaders(scope=message)
+                headers.setdefault("X-Content-Type-Options", "nosniff")
+                headers.setdefault("X-Frame-Options", "DENY")
+                # The browsers' default, said explicitly: tile servers (OpenStreetMap's among
+                # them) ask for the page's origin in the Referer.
+                headers.setdefault("Referrer-Policy", "strict-origin-when-cross-origin")
+                headers.setdefault("Content-Security-Policy", policy)
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 class BodySizeLimitMiddleware:
@@ -72,9 +197,13 @@ class BodySizeLimitMiddleware:
 
 
 def _route_template(scope: Scope) -> str:
+    """The label of a request: its route template; a mounted app (the page's static files,
+    the docs' assets) is one label, ``<mount>/{path}``, whatever file was asked for; raw
+    paths are unbounded."""
     route = scope.get("route")
+    if isinstance(route, Mount):
+        return f"{route.path}/{{path}}"
     path = getattr(route, "path", None)
-    # Unmatched paths (404s, static files) share one label: raw paths are unbounded.
     return path if isinstance(path, str) else "<unmatched>"
 
 

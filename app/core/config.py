@@ -11,12 +11,13 @@ pooling, ranking), its default is read from that option's own default, written o
 
 from __future__ import annotations
 
+import logging
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import AliasChoices, Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.vision.localize import RankOptions
 from app.vision.panorama import PanoramaConfig
@@ -24,6 +25,8 @@ from app.vision.pooling import GeM
 from app.vision.query import DEFAULT_QUERY_FOV_DEG
 from app.vision.whitening import DEFAULT_DIM as DEFAULT_WHITENING_DIM
 from app.vision.windows import WindowConfig
+
+logger = logging.getLogger(__name__)
 
 _PANORAMA, _WINDOWS, _RANK = PanoramaConfig(), WindowConfig(), RankOptions()
 
@@ -43,9 +46,15 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="SQLite waits this long for a lock.")
 
     # --- security and limits --------------------------------------------------------------
-    api_key: SecretStr | None = Field(None, description="If set, write endpoints need X-API-Key.")
+    api_key: SecretStr | None = Field(
+        None, description="If set, write endpoints need X-API-Key (empty = unset, with a warning)."
+    )
     query_api_key: SecretStr | None = Field(
         None, description="If set, POST /query needs X-API-Key equal to it (or to api_key)."
+    )
+    cors_allow_origins: Annotated[list[str], NoDecode] = Field(
+        [], description="Web origins allowed to call the API from a browser (CORS), "
+        "comma-separated, e.g. https://maps.example.org; empty: no CORS headers.",
     )
     max_upload_bytes: int = Field(50 * 1024 * 1024, gt=0, description="Largest accepted upload.")
     max_panorama_pixels: int = Field(
@@ -55,6 +64,10 @@ class Settings(BaseSettings):
         6000 * 6000, gt=0, description="Largest query photo, width*height, checked from the header."
     )
     aspect_tolerance: float = Field(0.02, ge=0, description="Allowed deviation from 2:1.")
+    max_pending_queries: int = Field(
+        16, ge=1, description="Queries admitted at once (running or waiting for the model); "
+        "more get 503 with Retry-After.",
+    )
 
     # --- model ----------------------------------------------------------------------------
     backbone: str = Field("efficientnet-lite0", description="Registered backbone name.")
@@ -130,6 +143,12 @@ class Settings(BaseSettings):
     worker_poll_s: float = Field(0.5, gt=0, description="Idle worker polls the queue this often.")
     worker_max_attempts: int = Field(3, ge=1, description="Tries before a panorama is failed.")
     index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
+    worker_metrics_port: int | None = Field(
+        None, ge=1, le=65535,
+        description="A standalone worker serves its Prometheus metrics on this port (127.0.0.1"
+        " unless worker_metrics_host); unset: none.",
+    )
+    worker_metrics_host: str = Field("127.0.0.1", description="Address of the worker's metrics.")
 
     map_tile_url: str | None = Field(
         None,
@@ -138,6 +157,43 @@ class Settings(BaseSettings):
     )
 
     log_level: str = Field("INFO", description="Python logging level.")
+    log_json: bool = Field(False, description="Log one JSON object per line instead of text.")
+
+    @field_validator("api_key", "query_api_key", mode="before")
+    @classmethod
+    def _empty_key_is_unset(cls, value: object, info) -> object:
+        # `PANOLOC_API_KEY=` (e.g. a blank line in .env or compose) used to require a key
+        # nobody could send, locking every write while /readyz said ok.
+        if isinstance(value, SecretStr):
+            text = value.get_secret_value()
+        else:
+            text = value if isinstance(value, str) else None
+        if text is not None and not text.strip():
+            logger.warning("PANOLOC_%s is set but empty: treated as unset (no key required)",
+                           info.field_name.upper())
+            return None
+        return value
+
+    @field_validator("cors_allow_origins", mode="before")
+    @classmethod
+    def _comma_separated(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):  # a JSON list, like the other list settings
+                import json
+
+                return json.loads(text)
+            return [part.strip() for part in text.split(",") if part.strip()]
+        return value
+
+    @field_validator("cors_allow_origins")
+    @classmethod
+    def _origins(cls, value: list[str]) -> list[str]:
+        for origin in value:
+            if origin != "*" and not origin.startswith(("http://", "https://")):
+                raise ValueError(f"cors_allow_origins: {origin!r} is not an origin such as "
+                                 "https://example.org")
+        return [origin.rstrip("/") for origin in value]
 
     @field_validator("window_fovs_deg")
     @classmethod
@@ -185,7 +241,7 @@ def settings_markdown_table() -> str:
         if default is None:
             shown = "—"
         elif isinstance(default, list):
-            shown = ",".join(f"{x:g}" for x in default)
+            shown = ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in default) or "—"
         else:
             shown = str(default)
         description = (field.description or "").replace("|", "\\|")

@@ -22,7 +22,7 @@ import math
 import os
 import tempfile
 import warnings
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -229,14 +229,19 @@ def get_panorama(session: Session, panorama_id: int) -> Panorama:
 
 
 def list_panoramas(
-    session: Session, status: str | None, limit: int, offset: int
+    session: Session, status: str | None, limit: int, offset: int,
+    ids: Sequence[int] | None = None,
 ) -> tuple[list[Panorama], int]:
-    """A page of panoramas, newest first, and the total count matching ``status``."""
+    """A page of panoramas, newest first, and the total count matching ``status`` (and
+    ``ids``, when given)."""
     query = select(Panorama)
     count = select(func.count()).select_from(Panorama)
     if status is not None:
         query = query.where(Panorama.status == status)
         count = count.where(Panorama.status == status)
+    if ids is not None:
+        query = query.where(Panorama.id.in_(ids))
+        count = count.where(Panorama.id.in_(ids))
     items = session.scalars(
         query.order_by(Panorama.id.desc()).limit(limit).offset(offset)
     ).all()

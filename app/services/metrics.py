@@ -2,9 +2,13 @@
 process, e.g. in tests, never share counters).
 
 Request counts and latency are recorded by `app.api.middleware.MetricsMiddleware` through
-`Metrics.observe`. Gauges that describe state (panoramas by status, queue depth, index size)
-are computed at scrape time by a collector that calls the functions it was given
-(`status_counts` is the panoramas' one).
+`Metrics.observe`; the time of each query stage by the query route (`observe_query_stages`,
+from the timings the search service returns); ingestion by the worker (`IngestMetrics`: the
+API's own registry for an in-process worker; a standalone worker serves its registry itself,
+see `workers.ingest`). Gauges that describe state (panoramas by status, queue depth, index
+size, queries admitted) are computed at scrape time by a collector that calls the functions
+it was given (`status_counts` is the panoramas' one). The process and Python collectors of
+prometheus_client (memory, CPU, open files, GC) are registered too.
 """
 
 from __future__ import annotations
@@ -12,9 +16,17 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterable, Mapping
 
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram
-from prometheus_client import generate_latest
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    GC_COLLECTOR,
+    PLATFORM_COLLECTOR,
+    PROCESS_COLLECTOR,
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    generate_latest,
+)
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
@@ -23,9 +35,13 @@ from app.models import Panorama, PanoramaStatus
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CONTENT_TYPE_LATEST", "Metrics", "status_counts"]
+__all__ = ["CONTENT_TYPE_LATEST", "IngestMetrics", "Metrics", "status_counts"]
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+#: A query stage takes from well under a millisecond (search) to seconds (rendered views).
+STAGE_BUCKETS_S = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
+                   2.5, 5.0)
+INGEST_BUCKETS_S = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0)
 #: The statuses that count as the ingestion queue's depth.
 QUEUE_STATUSES = (PanoramaStatus.QUEUED, PanoramaStatus.PROCESSING)
 
@@ -83,11 +99,63 @@ class _StateCollector(Collector):
                 )
 
 
+def add_runtime_collectors(registry: CollectorRegistry) -> None:
+    """The process (CPU, memory, open files), platform and GC collectors of prometheus_client,
+    which otherwise live only in its global registry. They read the process as a whole, so
+    two apps in one process (tests) report the same values."""
+    for collector in (PROCESS_COLLECTOR, PLATFORM_COLLECTOR, GC_COLLECTOR):
+        registry.register(collector)
+
+
+class IngestMetrics:
+    """What the ingestion worker records: panoramas processed by outcome and how long each
+    took (claim to result)."""
+
+    OUTCOMES = ("ready", "failed", "retry", "lost")
+
+    def __init__(self, registry: CollectorRegistry):
+        self.processed = Counter(
+            "panoloc_ingest_panoramas",
+            "Panoramas processed by the ingestion worker(s) of this process, by outcome "
+            "(ready, failed for good, retry = back in the queue, lost = lease lost)",
+            ["outcome"], registry=registry,
+        )
+        self.duration = Histogram(
+            "panoloc_ingest_duration_seconds",
+            "Time to process one panorama (read, decode, CNN, write), by outcome",
+            ["outcome"], buckets=INGEST_BUCKETS_S, registry=registry,
+        )
+        for outcome in self.OUTCOMES:  # present (at 0) before the first job
+            self.processed.labels(outcome)
+            self.duration.labels(outcome)
+
+    def observe(self, outcome: str, duration_s: float) -> None:
+        self.processed.labels(outcome).inc()
+        self.duration.labels(outcome).observe(duration_s)
+
+
+class _QueryGateCollector(Collector):
+    def __init__(self, gate) -> None:
+        self.gate = gate
+
+    def collect(self) -> Iterable[GaugeMetricFamily | CounterMetricFamily]:
+        yield GaugeMetricFamily(
+            "panoloc_queries_pending", "Queries running or waiting for the model",
+            value=self.gate.pending,
+        )
+        yield CounterMetricFamily(
+            "panoloc_queries_rejected",
+            "Queries answered 503 because PANOLOC_MAX_PENDING_QUERIES were pending",
+            value=self.gate.rejected_total,
+        )
+
+
 class Metrics:
     """The registry and instruments of one app."""
 
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        add_runtime_collectors(self.registry)
         self.requests = Counter(
             "panoloc_http_requests",
             "HTTP requests by method, route template and status code",
@@ -101,7 +169,15 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
+        self.query_stages = Histogram(
+            "panoloc_query_stage_seconds",
+            "Time of each stage of POST /query (decode, cnn, search, load, rank, total and any "
+            "later stage the service reports)",
+            ["stage"], buckets=STAGE_BUCKETS_S, registry=self.registry,
+        )
+        self.ingest = IngestMetrics(self.registry)
         self._state: _StateCollector | None = None
+        self._gate: _QueryGateCollector | None = None
 
     def bind_state(
         self,
@@ -115,6 +191,19 @@ class Metrics:
         else:
             self._state.status_counts = status_counts
             self._state.index_size = index_size
+
+    def bind_query_gate(self, gate) -> None:
+        """Report a `QueryGate`'s pending and rejected queries (once; later calls replace it)."""
+        if self._gate is None:
+            self._gate = _QueryGateCollector(gate)
+            self.registry.register(self._gate)
+        self._gate.gate = gate
+
+    def observe_query_stages(self, timings_ms: Mapping[str, float]) -> None:
+        """One observation per stage of a query's ``timings_ms`` (milliseconds)."""
+        for stage, ms in timings_ms.items():
+            if isinstance(ms, int | float):
+                self.query_stages.labels(stage).observe(float(ms) / 1000.0)
 
     def observe(self, method: str, route: str, status: int, duration_s: float) -> None:
         self.requests.labels(method, route, str(status)).inc()

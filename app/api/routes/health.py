@@ -1,38 +1,46 @@
-"""``/healthz`` (process alive), ``/readyz`` (DB, model, index) and ``/metrics``."""
+"""``/healthz`` (process alive), ``/readyz`` (DB, model, index) and ``/metrics``.
+
+The probes are ``async`` and never block: they run on the event loop, not in the thread pool
+that the queries fill under load, so they answer in milliseconds whatever the query load.
+``/readyz`` reads the answers of `app.services.readiness.ReadinessMonitor` (its own thread does
+the DB round trip) and the app's state. Both answer HEAD too (load balancers use it).
+"""
 
 from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
-from starlette.concurrency import run_in_threadpool
 
-from app.core.db import ping
 from app.schemas import HealthPublic, ReadinessPublic
 from app.services.metrics import CONTENT_TYPE_LATEST
 
 router = APIRouter(tags=["health"])
 
+_READY_RESPONSES = {503: {"model": ReadinessPublic, "description": "Some part is not ready"}}
 
+
+@router.head("/healthz", summary="The process is alive (no body)", name="healthz_head")
 @router.get("/healthz", response_model=HealthPublic, summary="The process is alive")
-def healthz() -> HealthPublic:
+async def healthz() -> HealthPublic:
     return HealthPublic()
 
 
+@router.head("/readyz", summary="Ready? (the status code only)", name="readyz_head",
+             responses=_READY_RESPONSES)
 @router.get(
     "/readyz",
     response_model=ReadinessPublic,
     summary="Database reachable, model and index loaded",
-    responses={503: {"model": ReadinessPublic, "description": "Some part is not ready"}},
+    responses=_READY_RESPONSES,
 )
 async def readyz(request: Request) -> JSONResponse:
     state = request.app.state
     checks: dict[str, str] = {}
-    engine = getattr(state, "engine", None)
-    if engine is None:
+    monitor = getattr(state, "readiness", None)
+    if getattr(state, "engine", None) is None or monitor is None:
         checks["database"] = "no engine (the app has not started)"
     else:
-        ok = await run_in_threadpool(ping, engine)
-        checks["database"] = "ok" if ok else "not reachable (see the server log)"
+        checks.update(monitor.results())
     checks["model"] = "ok" if getattr(state, "model", None) is not None else "not loaded"
     checks["index"] = "ok" if getattr(state, "index", None) is not None else "not loaded"
     ready = all(v == "ok" for v in checks.values())
@@ -47,4 +55,5 @@ async def readyz(request: Request) -> JSONResponse:
     responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}},
 )
 def metrics(request: Request) -> Response:
+    # A plain def (the thread pool): the scrape-time gauges count rows in the DB.
     return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE_LATEST)

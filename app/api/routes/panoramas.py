@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
+from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
@@ -26,10 +27,13 @@ from app.schemas import (
     PanoramaListPublic,
     PanoramaPublic,
     PanoramaStatusName,
+    ValidationErrorPublic,
 )
 from app.services import ingest, views
 
-router = APIRouter(prefix="/panoramas", tags=["panoramas"])
+#: Every route here has parameters: its 422 is our error body (not FastAPI's default schema).
+router = APIRouter(prefix="/panoramas", tags=["panoramas"], responses={
+    422: {"model": ValidationErrorPublic, "description": "A parameter is missing or invalid"}})
 
 _ERRORS = {
     401: {"model": ErrorPublic, "description": "X-API-Key missing (PANOLOC_API_KEY is set)"},
@@ -39,6 +43,8 @@ _ERRORS = {
 #: passing it to the driver would overflow (a 500) instead of a clear 422.
 PANORAMA_ID_MAX = 2**31 - 1
 PanoramaId = Annotated[int, Path(ge=1, le=PANORAMA_ID_MAX, description="Panorama id")]
+#: The largest page of GET /panoramas (and the most ids it filters on at once).
+LIST_MAX = 500
 
 
 def panorama_public(panorama) -> PanoramaPublic:
@@ -76,7 +82,7 @@ def parse_captured_at(value: str | None) -> dt.date | None:
         **_ERRORS,
         413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
         415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image"},
-        422: {"model": ErrorPublic, "description": "Bad field, or the image is not 2:1"},
+        422: {"model": ValidationErrorPublic, "description": "Bad field, or the image is not 2:1"},
     },
 )
 async def upload_panorama(
@@ -128,10 +134,16 @@ def list_panoramas(
         PanoramaStatusName | None,
         Query(alias="status", description="Only panoramas in this state"),
     ] = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    ids: Annotated[
+        list[Annotated[int, Field(ge=1, le=PANORAMA_ID_MAX)]] | None,
+        Query(alias="id", max_length=LIST_MAX,
+              description="Only these panoramas (repeat: `?id=3&id=7`); unknown ids are left "
+              "out, so a client waiting for its uploads polls them all in one request"),
+    ] = None,
+    limit: Annotated[int, Query(ge=1, le=LIST_MAX)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> PanoramaListPublic:
-    items, total = ingest.list_panoramas(session, status_filter, limit, offset)
+    items, total = ingest.list_panoramas(session, status_filter, limit, offset, ids=ids)
     return PanoramaListPublic(
         items=[panorama_public(p) for p in items], total=total, limit=limit, offset=offset
     )

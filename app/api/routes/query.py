@@ -7,9 +7,18 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, UploadFile
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import IndexDep, ModelDep, QueryKeyDep, SessionDep, SettingsDep, ViewCacheDep
+from app.api.deps import (
+    MetricsDep,
+    ModelDep,
+    QueryKeyDep,
+    QuerySlotDep,
+    SearchableIndexDep,
+    SessionDep,
+    SettingsDep,
+    ViewCacheDep,
+)
 from app.exceptions import InvalidInputError
-from app.schemas import ErrorPublic, QueryResponsePublic
+from app.schemas import ErrorPublic, QueryResponsePublic, ValidationErrorPublic
 from app.services import ingest, search
 
 router = APIRouter(tags=["query"])
@@ -18,22 +27,30 @@ router = APIRouter(tags=["query"])
 @router.post(
     "/query",
     response_model=QueryResponsePublic,
-    dependencies=[QueryKeyDep],
+    # The slot first: a query refused for load takes no thread and no DB session.
+    dependencies=[QuerySlotDep, QueryKeyDep],
     summary="Locate a photo: the best matching positions and headings",
     responses={
         401: {"model": ErrorPublic, "description": "X-API-Key missing (query key set)"},
         403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
         413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
         415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image"},
-        422: {"model": ErrorPublic, "description": "Bad field (or only part of the GPS prior)"},
+        422: {"model": ValidationErrorPublic,
+              "description": "Bad field (or only part of the GPS prior)"},
+        503: {"model": ErrorPublic,
+              "description": "Too many queries waiting (PANOLOC_MAX_PENDING_QUERIES): retry "
+                             "after the Retry-After header's seconds; or not started yet",
+              "headers": {"Retry-After": {"description": "Seconds to wait",
+                                          "schema": {"type": "integer"}}}},
     },
 )
 async def query(
     settings: SettingsDep,
     session: SessionDep,
     model: ModelDep,
-    index: IndexDep,
+    index: SearchableIndexDep,
     cache: ViewCacheDep,
+    metrics: MetricsDep,
     image: Annotated[UploadFile, File(description="Perspective photo (JPEG/PNG/WebP)")],
     top_n: Annotated[int, Form(ge=1, le=100, description="Number of positions returned")] = 5,
     fov_deg: Annotated[
@@ -48,7 +65,8 @@ async def query(
 ) -> QueryResponsePublic:
     """Matches the photo against every sliding window of every ready panorama. Results are
     distinct positions (panoramas closer than `PANOLOC_POSITION_MERGE_M` are one position,
-    scored by its best panorama), best first; an empty database gives `results: []`."""
+    scored by its best panorama), best first; an empty database gives `results: []`. Every
+    panorama reported `ready` is searched (the index catches up with the DB first)."""
     prior_given = [v is not None for v in (lat, lon, radius_m)]
     if any(prior_given) and not all(prior_given):
         raise InvalidInputError(
@@ -58,9 +76,11 @@ async def query(
     prior = search.GpsPrior(lat, lon, radius_m) if all(prior_given) else None
     staged = await ingest.stage_upload(image.read, settings)
     try:
-        return await run_in_threadpool(
+        answer = await run_in_threadpool(
             search.locate, session, settings, model, index, cache, staged.path,
             top_n=top_n, fov_deg=fov_deg, prior=prior,
         )
     finally:
         staged.path.unlink(missing_ok=True)
+    metrics.observe_query_stages(answer.timings_ms.model_dump())
+    return answer

@@ -1,0 +1,228 @@
+"""``panoloc ingest DIR``: bulk-upload a folder of panoramas to a running service over HTTP.
+
+Resumable: what was sent is kept in a state file in the working directory, and a re-run skips
+it. Each failure is reported with its reason; the first upload refused for its API key (401,
+403) or one that cannot reach the service stops the run, since every other file would fail
+the same way. ``--wait`` then follows the uploads until each is ready or failed, with one
+listing request per poll and a progress bar.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+#: Manifest column names accepted for each field (first match wins).
+FILE_COLUMNS = ("file", "path", "image", "filename")
+EXTERNAL_ID_COLUMNS = ("external_id", "place_id")
+
+
+def read_manifest(path: Path) -> list[dict[str, Any]]:
+    """Rows of a manifest CSV: ``file`` (or path/image/filename), ``lat``, ``lon`` and
+    optionally ``heading_deg``, ``captured_at``, ``external_id`` (or ``place_id``). A row
+    without a file is skipped; the values are checked by the service."""
+    from app.core.manifest import first_value, read_manifest_csv
+    from app.exceptions import InvalidInputError
+
+    try:
+        table = read_manifest_csv(path, (FILE_COLUMNS, "lat", "lon"))
+    except InvalidInputError as exc:
+        raise SystemExit(f"error: manifest {exc.message}") from None
+    rows = []
+    for line_no, row in table.rows:
+        file = first_value(row, FILE_COLUMNS)
+        if not file:
+            continue
+        rows.append({
+            "line": line_no,
+            "file": file,
+            "fields": {
+                "lat": row.get("lat", ""),
+                "lon": row.get("lon", ""),
+                "heading_deg": row.get("heading_deg", ""),
+                "captured_at": row.get("captured_at", ""),
+                "external_id": first_value(row, EXTERNAL_ID_COLUMNS) or "",
+            },
+        })
+    return rows
+
+
+def default_state_path(directory: Path) -> Path:
+    """The resume state of ``ingest DIR``: a file in the working directory named after DIR
+    (the data set's own folder is left untouched; it may be shared or read-only)."""
+    resolved = directory.resolve()
+    tag = hashlib.sha256(str(resolved).encode()).hexdigest()[:8]
+    return Path.cwd() / f".panoloc-ingest-{resolved.name}-{tag}.json"
+
+
+def _load_state(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError):
+        logger.warning("ingest state file %s is unreadable: starting afresh", path)
+        return {}
+
+
+def _save_state(path: Path, state: dict[str, Any]) -> None:
+    from app.core.files import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(state, indent=1, sort_keys=True).encode())
+
+
+def _file_key(path: Path) -> str:
+    stat = path.stat()
+    return f"{stat.st_size}:{int(stat.st_mtime)}"
+
+
+class _Stop(Exception):
+    """Every further upload would fail the same way (refused key, service unreachable)."""
+
+
+def _upload_all(client, rows, directory: Path, state, state_path: Path, args, failures,
+                counts) -> None:
+    import httpx
+    from tqdm import tqdm
+
+    from app.client import describe_http_error, error_detail, upload_panorama
+
+    for row in tqdm(rows, desc="ingest", unit="pano", disable=args.no_progress):
+        file_path = directory / row["file"]
+        name = row["file"]
+        if not file_path.is_file():
+            failures.append((name, f"manifest line {row['line']}: file not found"))
+            continue
+        key = _file_key(file_path)
+        done = state.get(name)
+        if done and done.get("key") == key and not args.force:
+            counts["skipped"] += 1
+            continue
+        try:
+            response = upload_panorama(client, file_path, row["fields"])
+        except httpx.ConnectError as exc:
+            failures.append((name, f"request failed: {describe_http_error(exc)}"))
+            raise _Stop("the service cannot be reached (--api, or PANOLOC_API_URL)") from None
+        except httpx.HTTPError as exc:
+            failures.append((name, f"request failed: {describe_http_error(exc)}"))
+            continue
+        if response.status_code in (200, 202):
+            body = response.json()
+            counts["existing" if response.status_code == 200 else "uploaded"] += 1
+            state[name] = {"key": key, "id": body["id"], "status_url": body["status_url"]}
+            _save_state(state_path, state)
+            continue
+        failures.append((name, f"HTTP {response.status_code}: {error_detail(response)}"))
+        if response.status_code in (401, 403):
+            raise _Stop("the service refused the API key (--api-key, or PANOLOC_API_KEY)")
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from app.client import connect
+    from app.exceptions import ServiceUnavailableError
+
+    directory: Path = args.directory
+    if not directory.is_dir():
+        print(f"error: {directory} is not a directory", file=sys.stderr)
+        return 2
+    manifest = args.manifest or directory / "manifest.csv"
+    rows = read_manifest(manifest)
+    state_path = args.state or default_state_path(directory)
+    state = _load_state(state_path)
+    failures: list[tuple[str, str]] = []
+    counts = {"uploaded": 0, "existing": 0, "skipped": 0}
+    stopped = None
+    with connect(args.api, args.api_key, args.timeout) as client:
+        try:
+            _upload_all(client, rows, directory, state, state_path, args, failures, counts)
+        except _Stop as stop:
+            stopped = str(stop)
+        if args.wait and stopped is None:
+            try:
+                failures += _wait_ready(client, state, [r["file"] for r in rows], args)
+            except ServiceUnavailableError as exc:
+                failures.append(("(--wait)", exc.message))
+    print(
+        f"ingest: {counts['uploaded']} uploaded, {counts['existing']} already in the "
+        f"database, {counts['skipped']} skipped (done in an earlier run; state {state_path}), "
+        f"{len(failures)} failed",
+        file=sys.stderr,
+    )
+    for name, reason in failures:
+        print(f"FAILED {name}: {reason}", file=sys.stderr)
+    if stopped is not None:
+        print(f"stopped at the first such failure: {stopped}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
+    """Follow the uploaded panoramas until every one is ready or failed (or --wait-timeout),
+    with a progress bar of the settled ones; prints the final count."""
+    from tqdm import tqdm
+
+    from app.client import wait_until_settled
+
+    waiting = {n: state[n]["id"] for n in names if n in state}
+    with tqdm(total=len(waiting), desc="processing", unit="pano",
+              disable=args.no_progress) as bar:
+
+        def progress(outcomes) -> None:
+            n_ready = sum(o.status == "ready" for o in outcomes.values())
+            # failed, or deleted meanwhile: settled, not ready
+            bar.set_postfix(ready=n_ready, failed=len(outcomes) - n_ready, refresh=False)
+            bar.update(len(outcomes) - bar.n)
+
+        outcomes = wait_until_settled(client, waiting.values(), args.wait_timeout,
+                                      poll_s=args.poll, on_progress=progress)
+    failures: list[tuple[str, str]] = []
+    for name, pano_id in waiting.items():
+        outcome = outcomes[pano_id]
+        if outcome.status == "deleted":
+            failures.append((name, f"panorama {pano_id} was deleted"))
+            state.pop(name, None)
+        elif outcome.status == "failed":
+            failures.append((name, f"processing failed: {outcome.error}"))
+        elif outcome.status == "pending":
+            failures.append((name, f"panorama {pano_id} not ready after {args.wait_timeout:.0f} s"))
+    by_status = {s: sum(o.status == s for o in outcomes.values())
+                 for s in ("ready", "failed", "deleted", "pending")}
+    print(f"wait: {by_status['ready']} ready, {by_status['failed']} failed, "
+          f"{by_status['deleted']} deleted, {by_status['pending']} still processing "
+          f"(of {len(outcomes)})", file=sys.stderr)
+    return failures
+
+
+def add_parser(sub, default_api: str, api_help: str) -> None:
+    ingest = sub.add_parser(
+        "ingest", help="bulk-upload a folder of panoramas over HTTP",
+        description="Upload every file of a manifest CSV to the service at --api. Resumable "
+        "(a state file in the working directory); stops at the first upload refused for its "
+        "API key or one that cannot reach the service; --wait then follows the uploads "
+        "until each is ready or failed.",
+    )
+    ingest.add_argument("directory", type=Path, help="folder holding the panorama files")
+    ingest.add_argument("--manifest", type=Path, default=None,
+                        help="CSV with file, lat, lon[, heading_deg, captured_at, external_id]"
+                        " (default DIR/manifest.csv)")
+    ingest.add_argument("--api", default=default_api, help=api_help)
+    ingest.add_argument("--api-key", default=os.environ.get("PANOLOC_API_KEY"),
+                        help="X-API-Key (default: $PANOLOC_API_KEY)")
+    ingest.add_argument("--state", type=Path, default=None,
+                        help="resume state file (default ./.panoloc-ingest-<DIR name>-<hash>.json)")
+    ingest.add_argument("--force", action="store_true", help="re-send files done before")
+    ingest.add_argument("--wait", action="store_true",
+                        help="then wait until every panorama is ready or failed")
+    ingest.add_argument("--wait-timeout", type=float, default=1800.0, help="seconds")
+    ingest.add_argument("--poll", type=float, default=1.0,
+                        help="seconds between two status requests while waiting")
+    ingest.add_argument("--timeout", type=float, default=120.0, help="HTTP timeout, seconds")
+    ingest.add_argument("--no-progress", action="store_true")
+    ingest.set_defaults(func=cmd_ingest)
