@@ -1,5 +1,6 @@
-"""``panoloc`` CLI: ingest (resumable, failures reported, exit code), query, reindex, worker,
-against a real server on 127.0.0.1."""
+"""``panoloc`` CLI: ingest (resumable, failures reported, exit code, one listing request per
+poll with a progress bar, stops at a refused key), query, reindex, worker, --version, the
+service URL in --help, against a real server on 127.0.0.1."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import build_parser, default_state_path, main
+from app.cli import build_parser, main
+from app.cli_ingest import default_state_path
 from app.vision.projection import render_perspective
 from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
 from tests.support.images import encode, synthetic_panorama
@@ -94,12 +96,80 @@ def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys
     assert len(answer["results"]) == 2 and "timings_ms" in answer
 
 
-def test_ingest_unreachable_api_fails(tmp_path, capsys, monkeypatch):
+def test_ingest_unreachable_api_fails_once_naming_the_url(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     data = tmp_path / "set"
-    _write_dataset(data, n=1, broken=False)
+    _write_dataset(data, n=3, broken=False)
     assert main(["ingest", str(data), "--api", "http://127.0.0.1:9", "--no-progress"]) == 1
-    assert "request failed" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "request failed: cannot connect to http://127.0.0.1:9/panoramas" in err
+    assert err.count("FAILED") == 1 and "1 failed" in err  # not once per file
+    assert "stopped at the first such failure" in err and "PANOLOC_API_URL" in err
+    image = data / "pano_0.jpg"
+    assert main(["query", str(image), "--api", "http://127.0.0.1:9"]) == 2
+    assert "cannot connect to http://127.0.0.1:9/query" in capsys.readouterr().err
+
+
+def _requests_total(metrics_text: str, method: str, route: str) -> float:
+    prefix = f'panoloc_http_requests_total{{method="{method}",route="{route}",'
+    return sum(float(line.rsplit(" ", 1)[1]) for line in metrics_text.splitlines()
+               if line.startswith(prefix))
+
+
+def test_ingest_wait_polls_one_listing_per_poll_with_progress(live_server, tmp_path, capsys,
+                                                              monkeypatch):
+    import httpx
+
+    monkeypatch.chdir(tmp_path)
+    api = live_server(with_worker=True, pano_height_px=PANO_H)
+    data = tmp_path / "set"
+    _write_dataset(data, n=3, broken=False)
+    assert main(["ingest", str(data), "--api", api, "--wait", "--poll", "0.2"]) == 0
+    err = capsys.readouterr().err
+    assert "wait: 3 ready, 0 failed" in err
+    assert "processing" in err and "ready=3" in err  # the progress bar and its counts
+    metrics = httpx.get(f"{api}/metrics").text
+    assert _requests_total(metrics, "GET", "/panoramas/{panorama_id}") == 0  # none per panorama
+    polls = _requests_total(metrics, "GET", "/panoramas")
+    assert 1 <= polls <= 200  # one request per poll, whatever the number of panoramas
+
+
+def test_ingest_stops_at_the_first_refused_key(live_server, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("PANOLOC_API_KEY", raising=False)
+    api = live_server(api_key="the-right-key", pano_height_px=PANO_H)
+    data = tmp_path / "set"
+    _write_dataset(data, n=3, broken=False)
+    argv = ["ingest", str(data), "--api", api, "--no-progress", "--wait"]
+    assert main(argv + ["--api-key", "a-wrong-key"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("FAILED") == 1 and "HTTP 403" in err
+    assert "stopped at the first such failure" in err and "PANOLOC_API_KEY" in err
+    assert main(argv) == 1
+    assert capsys.readouterr().err.count("HTTP 401") == 1
+
+
+def test_version_and_the_service_url_in_help(capsys, monkeypatch):
+    import app
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"panoloc {app.__version__}"
+    assert "PANOLOC_API_URL" in build_parser().format_help()
+    with pytest.raises(SystemExit):
+        main(["ingest", "--help"])
+    assert "PANOLOC_API_URL" in capsys.readouterr().out
+    monkeypatch.setenv("PANOLOC_API_URL", "http://10.1.2.3:9000")
+    assert build_parser().parse_args(["query", "q.jpg"]).api == "http://10.1.2.3:9000"
+    assert build_parser().parse_args(["ingest", "d"]).api == "http://10.1.2.3:9000"
+
+
+def test_reindex_without_data_says_so_and_creates_nothing(settings_env, tmp_path, capsys):
+    assert main(["reindex"]) == 2
+    err = capsys.readouterr().err
+    assert "nothing to reindex" in err and "PANOLOC_DATA_DIR" in err
+    assert not (tmp_path / "data").exists()
 
 
 def test_query_errors_have_nonzero_exit(live_server, tmp_path, capsys):

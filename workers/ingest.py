@@ -113,14 +113,6 @@ class Worker:
 
     def process(self, panorama_id: int) -> str:
         """Process a claimed panorama; returns its new status (or ``"lost"``)."""
-        started = time.monotonic()
-        status = self._process(panorama_id)
-        if self.metrics is not None:
-            outcome = "retry" if status == PanoramaStatus.QUEUED.value else status
-            self.metrics.observe(outcome, time.monotonic() - started)
-        return status
-
-    def _process(self, panorama_id: int) -> str:
         lease_lost = threading.Event()
         done = threading.Event()
         renew_every_s = max(0.05, self.settings.worker_lease_s / 3)
@@ -188,7 +180,11 @@ class Worker:
         if panorama_id is None:
             return False
         logger.info("worker %s claimed panorama %d", self.worker_id, panorama_id)
-        self.process(panorama_id)
+        started = time.monotonic()
+        status = self.process(panorama_id)
+        if self.metrics is not None:
+            outcome = "retry" if status == PanoramaStatus.QUEUED.value else status
+            self.metrics.observe(outcome, time.monotonic() - started)
         return True
 
     def run_until_empty(self) -> int:

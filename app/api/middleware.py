@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 import time
 import uuid
+from collections.abc import Callable
 from urllib.parse import urlsplit
 
 from fastapi import FastAPI
@@ -47,7 +48,9 @@ def install_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> No
             expose_headers=["X-Request-ID", "Location", "Retry-After", "X-Panoloc-Existing"],
             max_age=600,
         )
-    app.add_middleware(SecurityHeadersMiddleware, tile_url=settings.map_tile_url)
+    # The tile URL is read per request from the app's settings (cheap: the policy is cached).
+    app.add_middleware(SecurityHeadersMiddleware,
+                       tile_url=lambda: app.state.settings.map_tile_url)
     app.add_middleware(RequestIdMiddleware)
 
 
@@ -130,15 +133,23 @@ class SecurityHeadersMiddleware:
     a Content-Security-Policy on every response (scripts, styles and connections from this
     origin only; images also from the map's tile server when one is set)."""
 
-    def __init__(self, app: ASGIApp, tile_url: str | None = None):
+    def __init__(self, app: ASGIApp, tile_url: Callable[[], str | None] = lambda: None):
         self.app = app
-        self.page_policy, self.docs_policy = content_security_policies(tile_url)
+        self.tile_url = tile_url
+        self._policies: tuple[str | None, tuple[str, str]] | None = None
+
+    def _policy(self, path: str) -> str:
+        tile_url = self.tile_url()
+        if self._policies is None or self._policies[0] != tile_url:
+            self._policies = (tile_url, content_security_policies(tile_url))
+        page, docs = self._policies[1]
+        return docs if path in DOCS_PATHS else page
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        policy = self.docs_policy if scope.get("path") in DOCS_PATHS else self.page_policy
+        policy = self._policy(scope.get("path", ""))
 
         async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
@@ -203,6 +214,11 @@ def _route_template(scope: Scope) -> str:
     route = scope.get("route")
     if isinstance(route, Mount):
         return f"{route.path}/{{path}}"
+    if route is None and scope.get("endpoint") is not None:
+        # A mounted app (FastAPI's router sets no "route" for it): its prefix is the part of
+        # root_path the mount added.
+        prefix = scope.get("root_path", "")[len(scope.get("app_root_path", "")):]
+        return f"{prefix}/{{path}}"
     path = getattr(route, "path", None)
     return path if isinstance(path, str) else "<unmatched>"
 

@@ -59,3 +59,15 @@ def test_swagger_ui_lists_the_endpoints(live_server, browser):
         ".map(e => e.src || e.href)"
     )
     assert sources and all(s.startswith(base_url) for s in sources), sources
+    # The X-API-Key security scheme gives the page its Authorize button.
+    assert browser.find_elements(By.CSS_SELECTOR, ".auth-wrapper .authorize")
+    # Its Content-Security-Policy lets Swagger UI and ReDoc run: nothing of theirs is refused
+    # (only ReDoc's "powered by" logo from its CDN, which the page must not fetch anyway).
+    browser.get(f"{base_url}/redoc")
+    WebDriverWait(browser, 30).until(
+        ec.presence_of_all_elements_located((By.CSS_SELECTOR, ".api-content h2"))
+    )
+    refused = [e["message"] for e in browser.get_log("browser")
+               if ("Content Security Policy" in e["message"] or "Refused to" in e["message"])
+               and "https://cdn.redoc.ly/" not in e["message"]]
+    assert refused == []

@@ -145,3 +145,79 @@ def test_oversized_chunked_body_is_refused_while_streaming(make_client):
     r = client.post("/panoramas", content=chunks(),
                     headers={"content-type": "multipart/form-data; boundary=b"})
     assert r.status_code == 413 and "PANOLOC_MAX_UPLOAD_BYTES" in r.json()["detail"]
+
+
+def test_probes_answer_head_too(client):
+    for path in ("/healthz", "/readyz"):
+        r = client.head(path)
+        assert r.status_code == 200 and r.content == b"", path
+    client.app.state.index, index = None, client.app.state.index
+    try:
+        assert client.head("/readyz").status_code == 503
+    finally:
+        client.app.state.index = index
+
+
+def test_readyz_reads_the_monitors_last_answer_and_a_hung_check_is_not_ready(client):
+    monitor = client.app.state.readiness
+    assert monitor.results() == {"database": "ok"}
+    monitor.stale_after_s = 0.0  # as if the DB ping had hung since the last answer
+    try:
+        r = client.get("/readyz")
+        assert r.status_code == 503 and r.json()["checks"]["database"].startswith("no answer")
+    finally:
+        monitor.stale_after_s = 10.0
+    assert client.get("/readyz").status_code == 200
+
+
+def test_metrics_have_the_process_and_python_collectors(client):
+    text = client.get("/metrics").text
+    for name in ("process_resident_memory_bytes", "process_cpu_seconds_total", "python_info",
+                 "python_gc_collections_total", "panoloc_queries_pending",
+                 "panoloc_queries_rejected_total", 'panoloc_ingest_panoramas_total{outcome="ready"}'):
+        assert name in text, name
+
+
+def test_in_process_worker_records_ingestion_in_the_apps_metrics(tmp_path, db_url):
+    from tests.support import open_client, wait_for
+
+    settings = make_api_settings(tmp_path / "data", database_url=db_url)
+    with open_client(settings, with_worker=True) as client:
+        pid = upload(client, synthetic_panorama(7)).json()["id"]
+        assert wait_for(lambda: client.get(f"/panoramas/{pid}").json()["status"] == "ready", 30)
+        text = client.get("/metrics").text
+    assert 'panoloc_ingest_panoramas_total{outcome="ready"} 1.0' in text
+    assert 'panoloc_ingest_duration_seconds_count{outcome="ready"} 1.0' in text
+
+
+def test_operation_ids_are_the_function_names(client):
+    schema = client.get("/openapi.json").json()
+    ids = {(path, method): op["operationId"] for path, ops in schema["paths"].items()
+           for method, op in ops.items()}
+    assert ids[("/panoramas", "post")] == "upload_panorama"
+    assert ids[("/query", "post")] == "query"
+    assert ids[("/panoramas", "get")] == "list_panoramas"
+    assert ids[("/panoramas/{panorama_id}", "get")] == "get_panorama"
+    assert ids[("/panoramas/{panorama_id}", "delete")] == "delete_panorama"
+    assert ids[("/healthz", "head")] == "healthz_head"
+    assert len(set(ids.values())) == len(ids)  # unique
+
+
+def test_openapi_declares_the_api_key_scheme_and_the_422_errors_list(client):
+    schema = client.get("/openapi.json").json()
+    scheme = schema["components"]["securitySchemes"]["APIKey"]
+    assert scheme == {**scheme, "type": "apiKey", "in": "header", "name": "X-API-Key"}
+    paths = schema["paths"]
+    for path, method in (("/panoramas", "post"), ("/panoramas/{panorama_id}", "delete"),
+                         ("/query", "post")):
+        assert paths[path][method]["security"] == [{"APIKey": []}], (path, method)
+    assert "security" not in paths["/panoramas"]["get"]
+    error = schema["components"]["schemas"]["ValidationErrorPublic"]
+    assert {"detail", "errors"} <= set(error["properties"])
+    for path, ops in paths.items():
+        for method, op in ops.items():
+            if "422" in op["responses"]:
+                ref = op["responses"]["422"]["content"]["application/json"]["schema"]["$ref"]
+                assert ref.endswith("/ValidationErrorPublic"), (path, method, ref)
+    assert "HTTPValidationError" not in schema["components"]["schemas"]
+    assert "Retry-After" in paths["/query"]["post"]["responses"]["503"]["headers"]

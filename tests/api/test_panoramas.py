@@ -142,6 +142,17 @@ def test_list_is_paginated_newest_first_and_filters_by_status(client, process_qu
     assert client.get("/panoramas", params={"limit": 0}).status_code == 422
 
 
+def test_list_filters_by_ids_for_one_request_per_poll(client):
+    ids = [upload(client, synthetic_panorama(20 + i)).json()["id"] for i in range(3)]
+    page = client.get("/panoramas", params={"id": [ids[0], ids[2], 999_999]}).json()
+    assert page["total"] == 2 and [p["id"] for p in page["items"]] == [ids[2], ids[0]]
+    both = client.get("/panoramas", params={"id": ids[1], "status": "queued"}).json()
+    assert [p["id"] for p in both["items"]] == [ids[1]]
+    assert client.get("/panoramas", params={"id": "x"}).status_code == 422
+    assert client.get("/panoramas", params={"id": [0]}).status_code == 422
+    assert client.get("/panoramas", params={"id": list(range(1, 502))}).status_code == 422
+
+
 def test_ready_after_worker_and_delete_removes_everything(client, process_queue):
     pano_id = upload(client, synthetic_panorama(20)).json()["id"]
     process_queue()

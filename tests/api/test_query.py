@@ -216,6 +216,30 @@ def test_new_panorama_searchable_within_2_s_and_deleted_one_gone_at_once(client)
     assert query(client, view).json()["results"] == []
 
 
+def test_a_panorama_polled_ready_is_in_the_very_next_answer(make_client):
+    """Ready means searchable: with the refresher thread far off (an hour), the query itself
+    brings the index up to date with the DB's ready set first."""
+    from workers.ingest import Worker
+
+    client = make_client(pano_height_px=QUERY_PANO_H, index_refresh_s=3600.0)
+    rgb = synthetic_panorama(301, QUERY_PANO_H)
+    pano_id = upload(client, rgb).json()["id"]
+    state = client.app.state
+    Worker(state.settings, engine=state.engine, model=state.model).run_until_empty()
+    assert client.get(f"/panoramas/{pano_id}").json()["status"] == "ready"
+    answer = query(client, render_perspective(rgb, 20.0, 0.0, 90.0, 192, 144)).json()
+    assert answer["n_panoramas"] == 1
+    assert [r["panorama_id"] for r in answer["results"]] == [pano_id]
+
+
+def test_query_stage_times_are_in_the_metrics(client, three_panoramas):
+    rgb, _ = next(iter(three_panoramas.values()))
+    timings = query(client, render_perspective(rgb, 0.0, 0.0, 90.0, 192, 144)).json()["timings_ms"]
+    text = client.get("/metrics").text
+    for stage in timings:  # decode, cnn, search, load, rank, total (and any later stage)
+        assert f'panoloc_query_stage_seconds_count{{stage="{stage}"}} 1.0' in text, stage
+
+
 def test_query_error_paths(client):
     img = synthetic_panorama(2)[:, :128]
     cases = [

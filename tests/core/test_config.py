@@ -29,3 +29,28 @@ def test_environment_overrides_and_database_url_alias(monkeypatch, tmp_path):
 def test_bad_window_fovs_are_refused():
     with pytest.raises(ValidationError, match="window_fovs_deg"):
         Settings(_env_file=None, window_fovs_deg=[0.0])
+
+
+def test_an_empty_api_key_is_unset_with_a_warning(monkeypatch, caplog):
+    monkeypatch.setenv("PANOLOC_API_KEY", "")
+    monkeypatch.setenv("PANOLOC_QUERY_API_KEY", "   ")
+    with caplog.at_level("WARNING", logger="app.core.config"):
+        s = Settings(_env_file=None)
+    assert s.api_key is None and s.query_api_key is None
+    messages = " ".join(r.getMessage() for r in caplog.records)
+    assert "PANOLOC_API_KEY is set but empty" in messages
+    assert "PANOLOC_QUERY_API_KEY is set but empty" in messages
+    monkeypatch.setenv("PANOLOC_API_KEY", "k")
+    assert Settings(_env_file=None).api_key.get_secret_value() == "k"
+
+
+def test_cors_origins_from_a_comma_separated_or_json_list(monkeypatch):
+    assert Settings(_env_file=None).cors_allow_origins == []
+    monkeypatch.setenv("PANOLOC_CORS_ALLOW_ORIGINS", "https://a.example, http://b.example:8080/")
+    assert Settings(_env_file=None).cors_allow_origins == ["https://a.example",
+                                                           "http://b.example:8080"]
+    monkeypatch.setenv("PANOLOC_CORS_ALLOW_ORIGINS", '["https://c.example"]')
+    assert Settings(_env_file=None).cors_allow_origins == ["https://c.example"]
+    monkeypatch.setenv("PANOLOC_CORS_ALLOW_ORIGINS", "c.example")
+    with pytest.raises(ValidationError, match="not an origin"):
+        Settings(_env_file=None)

@@ -87,6 +87,27 @@ def test_no_key_configured_means_open_and_a_warning(make_settings, caplog) -> No
     assert any("PANOLOC_API_KEY" in r.getMessage() for r in caplog.records)
 
 
+def test_an_empty_api_key_leaves_writes_open_with_a_warning(make_settings, caplog) -> None:
+    """``PANOLOC_API_KEY=`` used to require a key nobody could send while /readyz said ok."""
+    caplog.set_level(logging.WARNING)
+    with open_client(make_settings(api_key="", query_api_key="")) as client:
+        assert client.get("/readyz").status_code == 200
+        assert _upload(client).status_code == 202
+        assert _query(client).status_code == 200
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("PANOLOC_API_KEY is set but empty" in m for m in messages), messages
+
+
+def test_security_headers_on_the_page_and_the_api(client) -> None:
+    for path in ("/", "/panoramas", "/docs"):
+        r = client.get(path)
+        assert r.headers["X-Content-Type-Options"] == "nosniff"
+        assert r.headers["X-Frame-Options"] == "DENY"
+        assert "frame-ancestors 'none'" in r.headers["Content-Security-Policy"]
+    assert "access-control-allow-origin" not in client.get(
+        "/panoramas", headers={"Origin": "https://attacker.example"}).headers
+
+
 def test_keys_are_compared_in_constant_time(keyed_client, monkeypatch) -> None:
     """The check must go through compare_digest (hmac or secrets), never ``==``."""
     calls: list[tuple] = []

@@ -67,7 +67,7 @@ class ServerProcess:
         self._log = open(log_path, "wb") if log_path else subprocess.DEVNULL
         # Not the repository root: a developer's `.env` there must not leak into the test.
         cwd = cwd or Path(env["PANOLOC_DATA_DIR"]).parent
-        self.proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=self._log,
+        self.proc = subprocess.Popen(cmd, cwd=cwd, env=importable_env(env), stdout=self._log,
                                      stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:

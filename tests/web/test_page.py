@@ -236,10 +236,13 @@ def _page_settings(live, **changes):
     before = overrides[get_settings_dep]
     changed = live.settings.model_copy(update=changes)
     overrides[get_settings_dep] = lambda: changed
+    # The security headers (the page's CSP allows the tile server) read the app's settings.
+    before_state, live.app.state.settings = live.app.state.settings, changed
     try:
         yield
     finally:
         overrides[get_settings_dep] = before
+        live.app.state.settings = before_state
 
 
 def _wait(driver, condition, what: str):
@@ -660,3 +663,23 @@ def test_favicon_is_served(live, browser):
     assert ico.status_code == 200
     image = Image.open(io.BytesIO(ico.content))
     assert image.format == "ICO" and {(16, 16), (32, 32)} <= set(image.info["sizes"])
+
+
+def _csp_violations(driver) -> list[str]:
+    return [e["message"] for e in driver.get_log("browser")
+            if "Content Security Policy" in e["message"] or "Refused to" in e["message"]]
+
+
+def test_the_page_works_under_its_content_security_policy(live, browser, query_path):
+    page = httpx.get(live.url + "/")
+    assert "script-src 'self'" in page.headers["Content-Security-Policy"]
+    assert page.headers["X-Frame-Options"] == "DENY"
+    _csp_violations(browser)  # read (and so clear) what earlier tests left in the log
+    _open(browser, live)
+    _locate(browser, query_path, QUERY_FOV_DEG)  # the photo preview is a blob: URL
+    results = _wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#results .result"),
+                    "results")
+    view = results[0].find_element(By.CSS_SELECTOR, "img.view")
+    _wait(browser, lambda d: d.execute_script(
+        "return arguments[0].complete && arguments[0].naturalWidth > 0", view), "the view")
+    assert _csp_violations(browser) == []

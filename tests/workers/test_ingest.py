@@ -233,3 +233,70 @@ def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, d
     assert index.panorama_ids == {pid}
     assert len(index) == len(DescriptorStore(db_settings).load(pid).windows)  # no duplicates
     assert sorted(os.listdir(db_settings.descriptors_dir)) == [f"{pid}.npz"]
+
+
+def _sample(registry, name: str, outcome: str) -> float:
+    return registry.get_sample_value(name, {"outcome": outcome}) or 0.0
+
+
+def test_each_job_is_counted_and_timed_by_outcome(db_settings, db_engine, queue_panorama, model):
+    from prometheus_client import CollectorRegistry
+
+    from app.services.metrics import IngestMetrics
+
+    registry = CollectorRegistry()
+    metrics = IngestMetrics(registry)
+    queue_panorama(11)
+    insert_panorama(db_settings, db_engine, b"not an image", ext="jpg")
+    worker = Worker(db_settings, engine=db_engine, model=model, metrics=metrics)
+    assert worker.run_until_empty() == 2
+    retrying = Worker(db_settings, engine=db_engine, model=_Exploding(model), metrics=metrics)
+    queue_panorama(12)
+    assert retrying.run_once()
+    total = "panoloc_ingest_panoramas_total"
+    assert [_sample(registry, total, o) for o in ("ready", "failed", "retry", "lost")] == [1, 1, 1, 0]
+    count = "panoloc_ingest_duration_seconds_count"
+    assert _sample(registry, count, "ready") == 1 and _sample(registry, count, "failed") == 1
+    assert _sample(registry, "panoloc_ingest_duration_seconds_sum", "ready") > 0
+
+
+def test_a_standalone_worker_serves_its_metrics_when_asked(db_settings, db_url, db_engine,
+                                                           queue_panorama, tmp_path):
+    """A worker in its own process: the API cannot see its counters, so it serves them."""
+    import httpx
+
+    from tests.support.processes import free_port
+
+    pid = queue_panorama(13)
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PANOLOC_")}
+    env.pop("DATABASE_URL", None)
+    env.update({
+        "PANOLOC_DATA_DIR": str(db_settings.data_dir),
+        "PANOLOC_BACKBONE": TEST_SETTINGS["backbone"],
+        "PANOLOC_PANO_HEIGHT_PX": str(TEST_SETTINGS["pano_height_px"]),
+        "PANOLOC_WORKER_METRICS_PORT": str(port), "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": str(REPO_ROOT),
+    })
+    if db_url:
+        env["PANOLOC_DATABASE_URL"] = db_url
+    log = open(tmp_path / "worker.log", "wb")
+    proc = subprocess.Popen(worker_command(["--poll-s", "0.05"]), cwd=tmp_path, env=env,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        text = ""
+        while 'panoloc_ingest_panoramas_total{outcome="ready"} 1.0' not in text:
+            assert proc.poll() is None, (tmp_path / "worker.log").read_text()
+            assert time.monotonic() < deadline, text or (tmp_path / "worker.log").read_text()
+            time.sleep(0.2)
+            try:
+                text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=2).text
+            except httpx.HTTPError:
+                continue
+        assert "process_resident_memory_bytes" in text
+        assert row_of(db_engine, pid).status == PanoramaStatus.READY.value
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+        log.close()
