@@ -160,6 +160,10 @@ class SecurityHeadersMiddleware:
                 # them) ask for the page's origin in the Referer.
                 headers.setdefault("Referrer-Policy", "strict-origin-when-cross-origin")
                 headers.setdefault("Content-Security-Policy", policy)
+                if headers.get("content-type", "").startswith("text/html"):
+                    # Revalidated on every load: the policy follows the settings (the tile
+                    # server), and a page cached by heuristics would keep an old one.
+                    headers.setdefault("Cache-Control", "no-cache")
             await send(message)
 
         await self.app(scope, receive, send_with_headers)

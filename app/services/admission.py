@@ -39,19 +39,27 @@ class QueryGate:
         latency_s = self._latency_s or 1.0
         return int(min(RETRY_AFTER_MAX_S, max(1, math.ceil(latency_s))))
 
+    @property
+    def full(self) -> bool:
+        return self.pending >= self.max_pending
+
+    def refusal(self) -> OverloadedError:
+        """The error of a refused query (counted in ``rejected_total``)."""
+        self.rejected_total += 1
+        return OverloadedError(
+            f"too many queries at once: {self.pending} are running or waiting for the model "
+            f"(PANOLOC_MAX_PENDING_QUERIES={self.max_pending}); retry in "
+            f"{self.retry_after_s()} s",
+            retry_after_s=self.retry_after_s(),
+        )
+
     @contextmanager
     def slot(self) -> Iterator[None]:
         """Hold one of the ``max_pending`` places for the duration of a query, or raise
         `OverloadedError` when all are taken."""
         with self._lock:
-            if self.pending >= self.max_pending:
-                self.rejected_total += 1
-                raise OverloadedError(
-                    f"too many queries at once: {self.pending} are running or waiting for the "
-                    f"model (PANOLOC_MAX_PENDING_QUERIES={self.max_pending}); retry in "
-                    f"{self.retry_after_s()} s",
-                    retry_after_s=self.retry_after_s(),
-                )
+            if self.full:
+                raise self.refusal()
             self.pending += 1
         started = time.monotonic()
         try:

@@ -73,6 +73,9 @@ def test_the_page_may_load_images_from_the_tile_server_only_when_one_is_set(make
     img_src = _csp(tiled.get("/"))["img-src"].split()
     assert img_src == ["'self'", "data:", "blob:", "https://*.tile.example.org"]
     assert _csp(tiled.get("/"))["connect-src"] == "'self'"
+    # The page is revalidated on each load, so a changed tile server is never blocked by the
+    # policy of a cached copy.
+    assert tiled.get("/").headers["Cache-Control"] == "no-cache"
 
 
 @pytest.mark.parametrize(("url", "source"), [

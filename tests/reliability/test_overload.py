@@ -98,13 +98,16 @@ def test_queries_past_the_bound_get_503_with_retry_after(server):
     with ThreadPoolExecutor(2) as pool, _BusyModel(app.state.model):
         admitted = [pool.submit(_post_query, srv.base_url, image) for _ in range(2)]
         assert wait_for(lambda: app.state.query_gate.pending == 2, 30)
-        started = time.perf_counter()
-        refused = _post_query(srv.base_url, image, timeout_s=10.0)
-        elapsed_s = time.perf_counter() - started
-        assert refused.status_code == 503 and elapsed_s < PROBE_DEADLINE_S, elapsed_s
-        assert int(refused.headers["Retry-After"]) >= 1
-        assert "PANOLOC_MAX_PENDING_QUERIES" in refused.json()["detail"]
-        assert refused.headers["X-Request-ID"]
+        with httpx.Client(base_url=srv.base_url, timeout=10.0) as client:
+            started = time.perf_counter()
+            refused = client.post("/query", files={"image": ("q.jpg", image, "image/jpeg")})
+            elapsed_s = time.perf_counter() - started
+            assert refused.status_code == 503 and elapsed_s < PROBE_DEADLINE_S, elapsed_s
+            assert int(refused.headers["Retry-After"]) >= 1
+            assert "PANOLOC_MAX_PENDING_QUERIES" in refused.json()["detail"]
+            assert refused.headers["X-Request-ID"]
+            # The refused upload was drained: the same keep-alive connection serves on.
+            assert client.get("/healthz").status_code == 200
     assert [f.result().status_code for f in admitted] == [200, 200]
     metrics = httpx.get(srv.base_url + "/metrics", timeout=10).text
     assert "panoloc_queries_rejected_total 1.0" in metrics

@@ -233,7 +233,7 @@ def _page_settings(live, **changes):
     from app.api.deps import get_settings_dep
 
     overrides = live.app.dependency_overrides
-    before = overrides[get_settings_dep]
+    before = overrides.get(get_settings_dep)
     changed = live.settings.model_copy(update=changes)
     overrides[get_settings_dep] = lambda: changed
     # The security headers (the page's CSP allows the tile server) read the app's settings.
@@ -241,7 +241,10 @@ def _page_settings(live, **changes):
     try:
         yield
     finally:
-        overrides[get_settings_dep] = before
+        if before is None:
+            overrides.pop(get_settings_dep, None)
+        else:
+            overrides[get_settings_dep] = before
         live.app.state.settings = before_state
 
 

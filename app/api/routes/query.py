@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from collections.abc import Callable, Coroutine
+from typing import Annotated, Any
 
-from fastapi import APIRouter, File, Form, UploadFile
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile
+from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
@@ -21,7 +23,29 @@ from app.exceptions import InvalidInputError
 from app.schemas import ErrorPublic, QueryResponsePublic, ValidationErrorPublic
 from app.services import ingest, search
 
-router = APIRouter(tags=["query"])
+
+
+class QueryRoute(APIRoute):
+    """When the query gate is full, a query is refused before its upload is parsed: the body
+    is drained (read and dropped, so that the keep-alive connection stays usable) and the 503
+    goes out at once. Under overload, parsing the multipart bodies of refused queries took the
+    CPU that the admitted ones needed. The place itself is taken by `QuerySlotDep`."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def refuse_early_when_full(request: Request) -> Response:
+            gate = getattr(request.app.state, "query_gate", None)
+            if gate is not None and gate.full:
+                async for _chunk in request.stream():
+                    pass
+                raise gate.refusal()
+            return await handler(request)
+
+        return refuse_early_when_full
+
+
+router = APIRouter(tags=["query"], route_class=QueryRoute)
 
 
 @router.post(
