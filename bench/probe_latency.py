@@ -4,9 +4,10 @@ Seeds N READY panoramas with synthetic descriptors (the seeding helper of the re
 tests), starts the real server (``panoloc serve``) on 127.0.0.1 in a subprocess, then for each
 concurrency level runs that many clients sending ``POST /query`` back to back for a bounded
 time (and at most ``--max-requests``), while a separate process asks ``/healthz`` and
-``/readyz`` every 0.1 s (so that the clients' threads do not slow the probe down). Prints, per level: queries answered (200), refused for load (503 +
-Retry-After), other failures, p50/p95 of the answered queries' latency, and p50/p95/max of
-each probe.
+``/readyz`` every 0.1 s (so that the clients' threads do not slow the probe down). Prints,
+per level: queries answered (200), refused for load (503 + Retry-After; a client then waits
+that long, or 50 ms with ``--hammer``), other failures, p50/p95 of the answered queries'
+latency, and p50/p95/max of each probe. Both the clients and the server run on this machine.
 
     nice -n 19 python bench/probe_latency.py                       # tiny-test, 8/48/96, 10 s each
     python bench/probe_latency.py --backbone efficientnet-lite0 --panoramas 200
@@ -23,6 +24,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +69,7 @@ def _probe(base_url: str, duration_s: float, out: Path) -> int:
 
 
 def _run_level(base_url: str, concurrency: int, photo: bytes, duration_s: float,
-               max_requests: int, work_dir: Path) -> dict:
+               max_requests: int, work_dir: Path, hammer: bool = False) -> dict:
     import json
 
     import httpx
@@ -101,7 +103,7 @@ def _run_level(base_url: str, concurrency: int, photo: bytes, duration_s: float,
                 r = client.post("/query", files={"image": ("q.jpg", photo, "image/jpeg")})
             except httpx.HTTPError as exc:
                 with lock:
-                    failures.append(type(exc).__name__)
+                    failures.append(f"{type(exc).__name__}: {exc}"[:120])
                 continue
             elapsed = time.perf_counter() - started
             with lock:
@@ -111,10 +113,10 @@ def _run_level(base_url: str, concurrency: int, photo: bytes, duration_s: float,
                     refused.append(elapsed)
                     retry_after.append(int(r.headers["Retry-After"]))
                 else:
-                    failures.append(str(r.status_code))
+                    failures.append(f"HTTP {r.status_code}: {r.text[:100]}")
             if r.status_code == 503:
-                # Not the whole Retry-After: the load must stay at this level.
-                time.sleep(0.05)
+                # A well-behaved client waits as told; --hammer: 50 ms, to keep the load on.
+                time.sleep(0.05 if hammer else float(r.headers.get("Retry-After", 1)))
 
     threads = [threading.Thread(target=client_loop, daemon=True) for _ in range(concurrency)]
     for t in threads:
@@ -148,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="PANOLOC_MAX_PENDING_QUERIES of the server (default: its default)")
     parser.add_argument("--server-repo", type=Path, default=REPO,
                         help="checkout whose app the server runs (default: this one)")
+    parser.add_argument("--hammer", action="store_true",
+                        help="clients retry a 503 after 50 ms instead of its Retry-After")
     parser.add_argument("--probe", metavar="URL", help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -197,12 +201,15 @@ def main(argv: list[str] | None = None) -> int:
         photo = photo_jpeg(seed=7, width=320, height=240)
         httpx.post(base_url + "/query", files={"image": ("q.jpg", photo)}, timeout=60)  # warm
         print(f"server: {args.server_repo}, {args.backbone}, {args.panoramas} panoramas, "
-              f"{os.cpu_count()} CPUs, {args.duration_s:.0f} s per level")
+              f"{os.cpu_count()} CPUs, {args.duration_s:.0f} s per level, a 503 retried after "
+              f"{'50 ms' if args.hammer else 'its Retry-After'}")
         print("| concurrency | queries 200 | 503 (Retry-After s) | other errors | query p50 / p95 ms "
               "| /healthz p50 / p95 / max ms | /readyz p50 / p95 / max ms | probe failures |")
         print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+        notes: list[str] = []
         for level in (int(x) for x in args.levels.split(",")):
-            r = _run_level(base_url, level, photo, args.duration_s, args.max_requests, data_dir)
+            r = _run_level(base_url, level, photo, args.duration_s, args.max_requests, data_dir,
+                           hammer=args.hammer)
             answered_ms = np.asarray(r["answered"]) * 1000.0
             query = (f"{np.percentile(answered_ms, 50):.0f} / {np.percentile(answered_ms, 95):.0f}"
                      if len(answered_ms) else "—")
@@ -211,6 +218,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{len(r['failures'])} | {query} | {_percentiles_ms(r['probes']['/healthz'])} | "
                   f"{_percentiles_ms(r['probes']['/readyz'])} | {len(r['probe_failures'])} |",
                   flush=True)
+            notes.extend(f"concurrency {level}: {what} x{n}" for what, n in
+                         Counter(r["failures"] + r["probe_failures"]).most_common())
+        for note in notes:
+            print(note)
     finally:
         server.terminate()
         try:
