@@ -56,7 +56,8 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     state = app.state
     if settings.api_key is None:
         logger.warning("PANOLOC_API_KEY is not set: anyone who can reach this service can "
-                       "upload and delete panoramas")
+                       "upload and delete panoramas, and any web page its users open can "
+                       "upload (see the README)")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
     state.engine = engine = make_engine(settings)

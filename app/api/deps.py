@@ -9,6 +9,7 @@ loaded, a 503 that says so). Tests choose settings by passing them to
 from __future__ import annotations
 
 import hmac
+import logging
 from collections.abc import AsyncIterator, Iterator
 from typing import Annotated, Any
 
@@ -28,6 +29,8 @@ from app.services.metrics import Metrics
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache
 from app.storage import DescriptorStore, ImageStore
+
+logger = logging.getLogger(__name__)
 
 
 def get_settings_dep(request: Request) -> Settings:
@@ -88,13 +91,17 @@ def get_view_cache(request: Request) -> PanoramaCache:
 
 def get_searchable_index(request: Request) -> PanoramaIndex:
     """The index, first brought up to date with the DB when the DB's ready set differs from
-    the one it last synced (one aggregate query when nothing changed; see the README,
-    "Freshness"): a panorama the API reports ``ready`` is in the very next query's answer,
+    the one it last synced (one aggregate query when nothing changed; README, "Ready
+    means searchable"): a panorama the API reports ``ready`` is in the very next query's answer,
     not only after the refresher's next pass. A plain def: it queries the DB."""
     index = get_index(request)
     refresher = getattr(request.app.state, "refresher", None)
     if refresher is not None:
-        refresher.refresh_now()
+        try:
+            refresher.refresh_now()
+        except Exception:  # the DB hiccupped: answer from the index as it is, as before
+            logger.warning("index sync before a query failed; searching the index as it is",
+                           exc_info=True)
     return index
 
 

@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import exceptions as exc
+from app.core.logs import request_id_var
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +88,13 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
         return JSONResponse({"detail": detail}, status_code=error.status_code,
                             headers=getattr(error, "headers", None))
     logger.error("unhandled error on %s", where, exc_info=error)
-    return JSONResponse({"detail": "internal error"}, status_code=500)
+    # Starlette sends this 500 from outside every middleware of the app: the request id (and
+    # nosniff) are added here, so that the answer can be matched with the logged traceback.
+    headers = {"X-Content-Type-Options": "nosniff"}
+    request_id = request_id_var.get()
+    if request_id:
+        headers["X-Request-ID"] = request_id
+    return JSONResponse({"detail": "internal error"}, status_code=500, headers=headers)
 
 
 def install_exception_handlers(app: FastAPI) -> None:

@@ -88,10 +88,10 @@ class RequestIdMiddleware:
             await send(message)
 
         token = request_id_var.set(request_id)
-        try:
-            await self.app(scope, receive, send_with_id)
-        finally:
-            request_id_var.reset(token)
+        await self.app(scope, receive, send_with_id)
+        # Not reset when the app raised: Starlette's 500 handler runs after this, in the same
+        # task, and its log line and answer carry the id (each request has a task of its own).
+        request_id_var.reset(token)
 
 
 # --- security headers --------------------------------------------------------------------

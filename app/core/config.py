@@ -11,12 +11,13 @@ pooling, ranking), its default is read from that option's own default, written o
 
 from __future__ import annotations
 
+import json
 import logging
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import AliasChoices, Field, SecretStr, field_validator
+from pydantic import AliasChoices, Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.vision.localize import RankOptions
@@ -161,7 +162,7 @@ class Settings(BaseSettings):
 
     @field_validator("api_key", "query_api_key", mode="before")
     @classmethod
-    def _empty_key_is_unset(cls, value: object, info) -> object:
+    def _empty_key_is_unset(cls, value: object, info: ValidationInfo) -> object:
         # `PANOLOC_API_KEY=` (e.g. a blank line in .env or compose) used to require a key
         # nobody could send, locking every write while /readyz said ok.
         if isinstance(value, SecretStr):
@@ -180,8 +181,6 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             text = value.strip()
             if text.startswith("["):  # a JSON list, like the other list settings
-                import json
-
                 return json.loads(text)
             return [part.strip() for part in text.split(",") if part.strip()]
         return value

@@ -97,11 +97,16 @@ def test_unexpected_error_is_500_internal_error_and_logged(client, caplog, monke
     def boom(*args, **kwargs):
         raise RuntimeError("secret internals")
 
+    from app.core.logs import RequestIdFilter
+
     monkeypatch.setattr(ingest, "list_panoramas", boom)
+    caplog.handler.addFilter(RequestIdFilter())
     with caplog.at_level(logging.ERROR, logger="app.api.errors"):
-        r = client.get("/panoramas")
+        r = client.get("/panoramas", headers={"X-Request-ID": "req-500"})
     assert r.status_code == 500 and r.json() == {"detail": "internal error"}
-    assert any("unhandled error" in rec.message for rec in caplog.records)
+    logged = [rec for rec in caplog.records if "unhandled error" in rec.message]
+    # The answer and the logged traceback share the request id.
+    assert logged and logged[0].request_id == "req-500" and r.headers["X-Request-ID"] == "req-500"
 
 
 def test_unknown_route_and_method_have_readable_details(client):

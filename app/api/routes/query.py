@@ -24,7 +24,6 @@ from app.schemas import ErrorPublic, QueryResponsePublic, ValidationErrorPublic
 from app.services import ingest, search
 
 
-
 class QueryRoute(APIRoute):
     """When the query gate is full, a query is refused before its upload is parsed: the body
     is drained (read and dropped, so that the keep-alive connection stays usable) and the 503
