@@ -18,6 +18,10 @@ leases, guarded state changes) is `app.jobs`; this module is its consumer:
   success), so a full disk delays the queue instead of failing it.
 - A panorama deleted while it was being extracted leaves no descriptor file behind: when the
   final update finds the row gone, the worker removes the file it wrote.
+- Each processed panorama is counted, and timed, by outcome (`IngestMetrics`): in the API's
+  registry for the in-process worker (``panoloc serve --with-worker``: its ``/metrics``); a
+  standalone worker cannot reach the API's, so it serves its own on
+  ``PANOLOC_WORKER_METRICS_PORT`` when that is set.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from sqlalchemy import Engine
 from app.core.config import Settings, get_settings
 from app.core.db import get_engine, run_migrations, session_scope
 from app.core.files import is_transient_os_error
+from app.core.logs import configure_logging
 from app.exceptions import (
     InvalidInputError,
     PanolocError,
@@ -66,8 +71,10 @@ class Worker:
     """One ingestion worker. ``run_once`` claims and processes at most one panorama."""
 
     def __init__(self, settings: Settings, worker_id: str | None = None, engine: Engine | None = None,
-                 model=None):
+                 model=None, metrics=None):
         self.settings = settings
+        #: `app.services.metrics.IngestMetrics` to record each job in, or None.
+        self.metrics = metrics
         self.worker_id = worker_id or default_worker_id()
         self.engine = engine or get_engine(settings)
         self.jobs = JobQueue(self.engine, self.worker_id, settings.worker_lease_s,
@@ -220,7 +227,11 @@ class Worker:
         if panorama_id is None:
             return False
         logger.info("worker %s claimed panorama %d", self.worker_id, panorama_id)
-        self.process(panorama_id)
+        started = time.monotonic()
+        status = self.process(panorama_id)
+        if self.metrics is not None:
+            outcome = "retry" if status == PanoramaStatus.QUEUED.value else status
+            self.metrics.observe(outcome, time.monotonic() - started)
         return True
 
     def run_until_empty(self) -> int:
@@ -246,6 +257,21 @@ class Worker:
         logger.info("worker %s stopped", self.worker_id)
 
 
+def serve_metrics(host: str, port: int):
+    """Serve this process's ingestion metrics (and process/Python collectors) at
+    ``http://host:port/metrics`` from a daemon thread; returns the `IngestMetrics`."""
+    from prometheus_client import CollectorRegistry, start_http_server
+
+    from app.services.metrics import IngestMetrics, add_runtime_collectors
+
+    registry = CollectorRegistry()
+    add_runtime_collectors(registry)
+    metrics = IngestMetrics(registry)
+    start_http_server(port, addr=host, registry=registry)
+    logger.info("worker metrics on http://%s:%d/metrics", host, port)
+    return metrics
+
+
 def main(argv: list[str] | None = None, make_worker: Callable[..., Worker] = Worker) -> int:
     """``panoloc-worker``; ``make_worker(settings, worker_id=...)`` builds the worker (a test
     passes a subclass that sleeps mid-job, so that it can kill the process there)."""
@@ -258,13 +284,12 @@ def main(argv: list[str] | None = None, make_worker: Callable[..., Worker] = Wor
     settings = get_settings()
     if args.poll_s is not None:
         settings = settings.model_copy(update={"worker_poll_s": args.poll_s})
-    logging.basicConfig(
-        level=settings.log_level.upper(),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(settings.log_level, settings.log_json)
     logging.getLogger("alembic").setLevel(logging.WARNING)
     run_migrations(settings)
     worker = make_worker(settings, worker_id=args.worker_id)
+    if settings.worker_metrics_port is not None:
+        worker.metrics = serve_metrics(settings.worker_metrics_host, settings.worker_metrics_port)
     if args.once:
         worker.run_once()
         return 0

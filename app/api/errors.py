@@ -27,6 +27,7 @@ from starlette.requests import Request as StarletteRequest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import exceptions as exc
+from app.core.logs import request_id_var
 
 logger = logging.getLogger(__name__)
 
@@ -71,11 +72,15 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
     where = f"{request.method} {request.url.path}"
     if isinstance(error, exc.PanolocError):
         status = http_status_for(error)
-        if status == 503:  # expected while starting or when the disk is full: not a bug
+        headers = None
+        if isinstance(error, exc.OverloadedError):  # expected under load: the client retries
+            logger.info("503 on %s: %s", where, error.message)
+            headers = {"Retry-After": str(error.retry_after_s)}
+        elif status == 503:  # expected while starting or when the disk is full: not a bug
             logger.warning("503 on %s: %s", where, error.message)
         elif status >= 500:
             logger.error("%s on %s: %s", type(error).__name__, where, error.message)
-        return JSONResponse({"detail": error.message}, status_code=status)
+        return JSONResponse({"detail": error.message}, status_code=status, headers=headers)
     if isinstance(error, RequestValidationError):
         errors = [
             {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}
@@ -92,7 +97,13 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
         return JSONResponse({"detail": detail}, status_code=error.status_code,
                             headers=getattr(error, "headers", None))
     logger.error("unhandled error on %s", where, exc_info=error)
-    return JSONResponse({"detail": "internal error"}, status_code=500)
+    # Starlette sends this 500 from outside every middleware of the app: the request id (and
+    # nosniff) are added here, so that the answer can be matched with the logged traceback.
+    headers = {"X-Content-Type-Options": "nosniff"}
+    request_id = request_id_var.get()
+    if request_id:
+        headers["X-Request-ID"] = request_id
+    return JSONResponse({"detail": "internal error"}, status_code=500, headers=headers)
 
 
 class UnhandledErrorMiddleware:

@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile, status
 from fastapi.responses import JSONResponse
+from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
@@ -29,10 +30,13 @@ from app.schemas import (
     PanoramaPublic,
     PanoramaStatusName,
     PanoramaUpdate,
+    ValidationErrorPublic,
 )
 from app.services import ingest, views
 
-router = APIRouter(prefix="/panoramas", tags=["panoramas"])
+#: Every route here has parameters: its 422 is our error body (not FastAPI's default schema).
+router = APIRouter(prefix="/panoramas", tags=["panoramas"], responses={
+    422: {"model": ValidationErrorPublic, "description": "A parameter is missing or invalid"}})
 
 _ERRORS = {
     401: {"model": ErrorPublic, "description": "X-API-Key missing (PANOLOC_API_KEY is set)"},
@@ -47,6 +51,8 @@ PanoramaId = Annotated[
 #: A page cannot start beyond the number of ids there can be; a larger offset (2^63) would
 #: overflow the driver's 64-bit integer (a 500) instead of a clear 422.
 OFFSET_MAX = PANORAMA_ID_MAX
+#: The largest page of GET /panoramas (and the most ids it filters on at once).
+LIST_MAX = 500
 
 
 def panorama_public(panorama) -> PanoramaPublic:
@@ -85,7 +91,7 @@ def parse_captured_at(value: str | None) -> dt.date | None:
         **_ERRORS,
         413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
         415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image, or truncated"},
-        422: {"model": ErrorPublic,
+        422: {"model": ValidationErrorPublic,
               "description": "Bad field, a field sent twice, or the image is not 2:1 or too small"},
         503: {"model": ErrorPublic, "description": "Data directory or database not writable"},
     },
@@ -152,10 +158,16 @@ def list_panoramas(
         PanoramaStatusName | None,
         Query(alias="status", description="Only panoramas in this state"),
     ] = None,
-    limit: Annotated[int, Query(ge=1, le=500), PLAIN_INTEGER] = 50,
+    ids: Annotated[
+        list[Annotated[int, Field(ge=1, le=PANORAMA_ID_MAX)]] | None,
+        Query(alias="id", max_length=LIST_MAX,
+              description="Only these panoramas (repeat: `?id=3&id=7`); unknown ids are left "
+              "out, so a client waiting for its uploads polls them all in one request"),
+    ] = None,
+    limit: Annotated[int, Query(ge=1, le=LIST_MAX), PLAIN_INTEGER] = 50,
     offset: Annotated[int, Query(ge=0, le=OFFSET_MAX), PLAIN_INTEGER] = 0,
 ) -> PanoramaListPublic:
-    items, total = ingest.list_panoramas(session, status_filter, limit, offset)
+    items, total = ingest.list_panoramas(session, status_filter, limit, offset, ids=ids)
     return PanoramaListPublic(
         items=[panorama_public(p) for p in items], total=total, limit=limit, offset=offset
     )
@@ -179,7 +191,7 @@ def get_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic
     responses={
         **_ERRORS,
         404: {"model": ErrorPublic, "description": "No such panorama"},
-        422: {"model": ErrorPublic, "description": "Bad field"},
+        422: {"model": ValidationErrorPublic, "description": "Bad field"},
     },
 )
 def update_panorama(
@@ -253,7 +265,7 @@ def delete_panorama(
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "JPEG, 4:3"},
         404: {"model": ErrorPublic, "description": "No such panorama"},
-        422: {"model": ErrorPublic,
+        422: {"model": ValidationErrorPublic,
               "description": "Bad parameter, or wider than PANOLOC_MAX_VIEW_WIDTH_PX"},
     },
 )
