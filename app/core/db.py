@@ -1,8 +1,10 @@
 """The database engine, transactions and migrations.
 
-One engine per database URL per process (`get_engine`); every write happens inside
-`session_scope` (one transaction: commit on success, rollback on error). The schema is made
-only by Alembic (`run_migrations`), never by ``create_all``.
+One engine per database URL per process (`get_engine`). Every write is one transaction, made
+one of three ways: the API's services on the request's session (`app.api.deps.SessionDep`),
+committing it themselves; the job queue (`app.jobs`) and the reconcile in ``engine.begin()``;
+other code in `session_scope` (commit on success, rollback on error). The schema is made only
+by Alembic (`run_migrations`), never by ``create_all``.
 
 SQLite runs in WAL mode with a busy timeout so the API and several workers can share one file.
 """
