@@ -3,6 +3,12 @@
 The panoramas are uploaded (``POST /panoramas``; an image already there returns its id), the
 tool waits until every one is ``ready``, then sends each query (``POST /query`` with its FOV
 when known). One row: the service's own pipeline, whatever its settings are.
+
+A query's ``exclude_file`` panoramas stay in the service (it has one database for all
+queries); they are filtered out of that query's answer instead: a result whose best
+panorama is left out is dropped, and so is a left-out member of a merged position. Run the
+service with ``PANOLOC_POSITION_MERGE_M=0`` for such a set, or a left-out capture merged
+with a neighbour within the merge distance still lifts that position.
 """
 
 from __future__ import annotations
@@ -67,8 +73,10 @@ def evaluate_via_api(api_url: str, ds: Dataset, api_key: str | None, max_n: int,
         time.sleep(2.0)  # the API refreshes its index from the DB within ~1 s
 
         outcomes, model = [], "api"
-        for q in tqdm(ds.queries, desc="querying", unit="query", disable=not progress):
-            data = {"top_n": min(max_n, 100)}
+        excluded = ds.excluded_indices()
+        for q, exclude in zip(tqdm(ds.queries, desc="querying", unit="query",
+                                   disable=not progress), excluded):
+            data = {"top_n": min(max_n + len(exclude), 100)}
             if q.fov_deg is not None:
                 data["fov_deg"] = q.fov_deg
             t = time.perf_counter()
@@ -77,13 +85,15 @@ def evaluate_via_api(api_url: str, ds: Dataset, api_key: str | None, max_n: int,
             ms = 1e3 * (time.perf_counter() - t)
             model = body.get("model", model)
             ranked = []
-            for r in body["results"]:
+            kept = [r for r in body["results"]
+                    if id_to_index.get(str(r["panorama_id"])) not in exclude]
+            for r in kept:
                 members = [r["panorama_id"], *r.get("member_panorama_ids", [])]
                 for m in members:
                     idx = id_to_index.get(str(m))
-                    if idx is not None and idx not in ranked:
+                    if idx is not None and idx not in ranked and idx not in exclude:
                         ranked.append(idx)
                         break
-            heading = body["results"][0]["heading_deg"] if body["results"] else None
+            heading = kept[0]["heading_deg"] if kept else None
             outcomes.append(QueryOutcome(ranked, heading, ms))
     return outcomes, extract_s, f"service at {api_url} ({model})"

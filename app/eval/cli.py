@@ -1,4 +1,5 @@
-"""`panoloc eval make-queries | run` — the evaluation harness on the command line.
+"""`panoloc eval make-queries | make-cross-capture | run` — the evaluation harness on the
+command line.
 
 `app/cli.py` hooks this in for `panoloc eval ...`: it creates the `eval` command and passes
 that command's subparsers to `add_subparsers`, then calls `run(args)` for it. Standalone:
@@ -42,6 +43,33 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     mq.add_argument("--no-progress", action="store_true")
     mq.set_defaults(eval_command="make-queries")
 
+    cc = subparsers.add_parser(
+        "make-cross-capture",
+        help="the CROSS-CAPTURE dataset: queries from one capture of a place, that capture "
+        "left out, another capture to be found",
+        description="Render queries from every member of every series (random yaw, pitch "
+        "±10°, FOV 60-100°, photometric change); each query leaves its own member out of "
+        "the database (exclude_file); database = all members + the distractors; correct = "
+        "the same series (the dataset carries its radius, dataset.json).",
+    )
+    cc.add_argument("--series", required=True, type=Path,
+                    help="folder of panorama series with a manifest.csv (e.g. "
+                    "../shared/data/cc0-series)")
+    cc.add_argument("--distractors", type=Path, default=None,
+                    help="folder of distractor panoramas with a manifest.csv (e.g. "
+                    "../shared/data/cc0-panoramas)")
+    cc.add_argument("--out", required=True, type=Path, help="output dataset folder")
+    cc.add_argument("--n-per-member", type=int, default=6)
+    cc.add_argument("--seed", type=int, default=0)
+    cc.add_argument("--width-px", type=int, default=640)
+    cc.add_argument("--threshold-m", type=float, default=None,
+                    help="correct radius written to dataset.json (default 100 m)")
+    cc.add_argument("--keep-distractor-copies", action="store_true",
+                    help="keep distractors that are copies of a series member (left out by "
+                    "default: the same capture at a wrong position)")
+    cc.add_argument("--no-progress", action="store_true")
+    cc.set_defaults(eval_command="make-cross-capture")
+
     rn = subparsers.add_parser(
         "run",
         help="evaluate the paper's baselines and our pipeline on a dataset",
@@ -58,8 +86,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                     help=f"rows to run (default all): {' '.join(METHOD_KEYS)}")
     rn.add_argument("--backbone", default=None, help="backbone name (default: the setting)")
     rn.add_argument("--device", default=None, help="torch device (default: the setting)")
-    rn.add_argument("--threshold-m", type=float, default=25.0,
-                    help="a retrieved panorama is correct within this distance (m)")
+    rn.add_argument("--threshold-m", type=float, default=None,
+                    help="a retrieved panorama is correct within this distance (m); default: "
+                    "the dataset's own (dataset.json), else 25")
     rn.add_argument("--max-queries", type=int, default=None, help="use only the first N queries")
     rn.add_argument("--no-progress", action="store_true")
     rn.set_defaults(eval_command="run")
@@ -70,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.eval_command == "make-queries":
             return _make_queries(args)
+        if args.eval_command == "make-cross-capture":
+            return _make_cross_capture(args)
         if args.eval_command == "run":
             return _run(args)
     except PanolocError as exc:
@@ -85,6 +116,21 @@ def _make_queries(args: argparse.Namespace) -> int:
     config = QueryRenderConfig(n_per_pano=args.n_per_pano, seed=args.seed, width_px=args.width_px)
     path = make_queries(args.panoramas, args.out, config, sanity=args.sanity,
                         render_from=args.render_from, progress=not args.no_progress)
+    print(f"wrote {path}")
+    return 0
+
+
+def _make_cross_capture(args: argparse.Namespace) -> int:
+    from app.eval.cross_capture import CROSS_CAPTURE_THRESHOLD_M, make_cross_capture
+    from app.eval.make_queries import QueryRenderConfig
+
+    config = QueryRenderConfig(n_per_pano=args.n_per_member, seed=args.seed,
+                               width_px=args.width_px)
+    threshold_m = CROSS_CAPTURE_THRESHOLD_M if args.threshold_m is None else args.threshold_m
+    path = make_cross_capture(args.series, args.distractors, args.out, config,
+                              threshold_m=threshold_m,
+                              keep_distractor_copies=args.keep_distractor_copies,
+                              progress=not args.no_progress)
     print(f"wrote {path}")
     return 0
 

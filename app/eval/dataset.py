@@ -29,14 +29,24 @@ ignored, so the shared ``cc0-panoramas/manifest.csv`` is read as a panoramas.csv
                   heading error is measured for that query)
     fov_deg       horizontal field of view; empty = unknown (EXIF is tried, else the
                   service's default FOV)
+    exclude_file  panoramas left OUT of the database for this query (``;``-separated paths,
+                  resolved like ``file``; each must be a panorama of panoramas.csv): e.g.
+                  the capture the query was rendered from
+    kind          a group name (e.g. ``time_of_day``, ``viewpoint``): the report gives
+                  Recall@N per kind as well as overall
 
 A query is correct at N when one of the top-N panoramas lies within a distance threshold
-(default 25 m) of the query's position.
+of the query's position: 25 m, or the ``threshold_m`` of the folder's optional
+``dataset.json`` (a dataset that knows its own correct radius), unless ``--threshold-m``
+is given.
 
 Lines starting with ``#`` are comments. A queries.csv whose queries were rendered from the
 database panoramas themselves (``panoloc eval make-queries --sanity``) starts with the comment
 line ``# SANITY CHECK (same capture) ...``; every report made on it carries that label, since
-such numbers are NOT an accuracy of long-term localization.
+such numbers are NOT an accuracy of long-term localization. A cross-capture set
+(``panoloc eval make-cross-capture``: queries rendered from one capture of a place, that
+capture left out, another capture of the place to be found) starts with
+``# CROSS-CAPTURE ...`` and its reports carry that label.
 
 Public P2E datasets (e.g. Pitts250k-P2E, YQ360) are run the same way once on disk: write a
 panoramas.csv for the database panoramas and a queries.csv for the query photos with their
@@ -47,6 +57,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +72,16 @@ SANITY_COMMENT = (
     f"# {SANITY_LABEL}: queries rendered from the database panoramas themselves; "
     "not an accuracy of long-term localization"
 )
+
+#: The comment line (and report label) of a cross-capture query set.
+CROSS_CAPTURE_LABEL = "CROSS-CAPTURE (another capture of the same place)"
+CROSS_CAPTURE_COMMENT = (
+    f"# {CROSS_CAPTURE_LABEL}: each query rendered from one capture, that capture left out "
+    "of the database (exclude_file); correct = another capture of the same place"
+)
+#: Optional file of a dataset folder: {"threshold_m": ...} and a description.
+DATASET_INFO_FILE = "dataset.json"
+DEFAULT_THRESHOLD_M = 25.0
 
 PANORAMA_COLUMNS = ("file", "lat", "lon", "heading_deg", "captured_at", "place_id")
 QUERY_COLUMNS = ("file", "lat", "lon", "heading_deg", "fov_deg")
@@ -102,10 +123,39 @@ class Dataset:
     panoramas: list[PanoramaRecord]
     queries: list[QueryRecord]
     sanity_check: bool = False
+    cross_capture: bool = False
+    #: The dataset's own correct radius (dataset.json), None = not given.
+    threshold_m: float | None = None
 
     @property
     def label(self) -> str:
-        return SANITY_LABEL if self.sanity_check else "real queries"
+        if self.sanity_check:
+            return SANITY_LABEL
+        return CROSS_CAPTURE_LABEL if self.cross_capture else "real queries"
+
+    def excluded_indices(self) -> list[frozenset[int]]:
+        """Per query, the indices (into ``panoramas``) of its ``exclude_file`` panoramas."""
+        index = {p.path.resolve(): i for i, p in enumerate(self.panoramas)}
+        out = []
+        for q in self.queries:
+            names = [n.strip() for n in q.extra.get("exclude_file", "").split(";") if n.strip()]
+            excluded = set()
+            for name in names:
+                path = Path(name) if Path(name).is_absolute() else self.root / name
+                i = index.get(path.resolve())
+                if i is None:
+                    raise InvalidInputError(
+                        f"query {q.name}: exclude_file {name!r} is not a panorama of "
+                        f"{self.root / 'panoramas.csv'}", field="exclude_file")
+                excluded.add(i)
+            out.append(frozenset(excluded))
+        return out
+
+    @property
+    def groups(self) -> list[str] | None:
+        """Per query, its ``kind`` (None when the queries carry no kind column)."""
+        kinds = [q.extra.get("kind", "") for q in self.queries]
+        return kinds if any(kinds) else None
 
 
 # --- CSV reading ---------------------------------------------------------------------------
@@ -227,7 +277,30 @@ def load_dataset(root: str | Path, check_files: bool = True) -> Dataset:
         raise InvalidInputError(f"dataset folder {root} does not exist")
     panoramas = load_panoramas(root / "panoramas.csv", check_files)
     queries, sanity = load_queries(root / "queries.csv", check_files)
-    return Dataset(root=root, panoramas=panoramas, queries=queries, sanity_check=sanity)
+    head = (root / "queries.csv").read_text(encoding="utf-8-sig").splitlines()
+    cross = any(ln.lstrip().startswith("#") and CROSS_CAPTURE_LABEL in ln for ln in head)
+    ds = Dataset(root=root, panoramas=panoramas, queries=queries, sanity_check=sanity,
+                 cross_capture=cross and not sanity, threshold_m=_info_threshold_m(root))
+    ds.excluded_indices()  # a bad exclude_file fails here, before any work
+    return ds
+
+
+def _info_threshold_m(root: Path) -> float | None:
+    """``threshold_m`` of ``root/dataset.json`` (None when there is no such file or key)."""
+    path = root / DATASET_INFO_FILE
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise InvalidInputError(f"{path} is not valid JSON: {exc}") from None
+    value = info.get("threshold_m") if isinstance(info, dict) else None
+    if value is None:
+        return None
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise InvalidInputError(f"{path}: threshold_m={value!r} must be a positive number",
+                                field="threshold_m")
+    return float(value)
 
 
 # --- geometry --------------------------------------------------------------------------------

@@ -233,8 +233,11 @@ class Ranker:
         nearest = self._fovs[int(np.argmin(np.abs(self._fovs - query.fov_deg)))]
         return np.concatenate([s.fov_deg == nearest for s in self.sets])
 
-    def rank(self, query, max_n: int) -> tuple[list[int], float | None]:
-        """-> (panorama indices best first, at most ``max_n``; compass heading of the first)."""
+    def rank(self, query, max_n: int, exclude: frozenset[int] = frozenset()
+             ) -> tuple[list[int], float | None]:
+        """-> (panorama indices best first, at most ``max_n``; compass heading of the first).
+
+        ``exclude``: panoramas left out of the database for this query (never candidates)."""
         q = np.asarray(query.descriptor, dtype=np.float32)
         if self.whitening is not None:
             q = self.whitening.apply(q[None])[0]
@@ -244,8 +247,10 @@ class Ranker:
             scores = np.where(mask, scores, -np.inf)
         best = np.full(self.matrix.n_panos, -np.inf, dtype=np.float32)
         np.maximum.at(best, self.matrix.pano_of_row, scores)
-        n_cand = min(len(best), max_n + self.spec.rank_options.rerank_k + 10)
-        top = np.argsort(-best, kind="stable")[:n_cand]
+        order = np.argsort(-best, kind="stable")
+        if exclude:
+            order = order[~np.isin(order, list(exclude))]
+        top = order[:max_n + self.spec.rank_options.rerank_k + 10]
         ranked = self.model.run(rank_candidates, query, [self.candidates[i] for i in top],
                                 self.spec.rank_options, self.model.backbone, self.model.pooling,
                                 self.model.pano_width_px, whitening=self.whitening)

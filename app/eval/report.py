@@ -15,6 +15,8 @@ from app.eval.dataset import SANITY_LABEL, haversine_m, heading_error_deg
 logger = logging.getLogger(__name__)
 
 RECALL_NS = (1, 5, 10, 20)
+#: Recall@N reported per query kind (``kind`` column).
+GROUP_RECALL_NS = (1, 5, 10)
 HEADING_OK_DEG = 10.0
 
 
@@ -40,6 +42,8 @@ class MethodResult:
     n_queries: int
     notes: str = ""
     per_query: list[dict] = field(default_factory=list)
+    #: kind -> {"n_queries": n, "recall_at": {N: fraction}} (queries with a ``kind`` only).
+    recall_by_group: dict[str, dict] = field(default_factory=dict)
 
 
 def score_method(
@@ -52,9 +56,11 @@ def score_method(
     threshold_m: float = 25.0,
     max_n: int = 20,
     notes: str = "",
+    groups: list[str] | None = None,
 ) -> MethodResult:
     """Recall@N (a top-N panorama within ``threshold_m``) and heading error on correct top-1
-    answers whose truth heading is known (circular difference in degrees)."""
+    answers whose truth heading is known (circular difference in degrees); with ``groups``
+    (one kind per query, "" = none), Recall@N per kind as well."""
     if len(outcomes) != len(query_latlon):
         raise ValueError(f"{len(outcomes)} outcomes for {len(query_latlon)} queries")
     first_hit = np.full(len(outcomes), np.inf)  # rank (1-based) of the first correct panorama
@@ -80,6 +86,17 @@ def score_method(
             "query_ms": round(out.query_ms, 3),
         })
     curve = [float(np.mean(first_hit <= n)) for n in range(1, max_n + 1)]
+    by_group = {}
+    if groups is not None:
+        if len(groups) != len(outcomes):
+            raise ValueError(f"{len(groups)} groups for {len(outcomes)} queries")
+        for i, g in enumerate(groups):
+            per_query[i]["kind"] = g
+        for g in sorted({g for g in groups if g}):
+            sel = first_hit[np.asarray(groups) == g]
+            by_group[g] = {"n_queries": int(len(sel)),
+                           "recall_at": {n: float(np.mean(sel <= n)) for n in GROUP_RECALL_NS
+                                         if n <= max_n}}
     errors_arr = np.asarray(errors)
     return MethodResult(
         name=name,
@@ -93,6 +110,7 @@ def score_method(
         n_queries=len(outcomes),
         notes=notes,
         per_query=per_query,
+        recall_by_group=by_group,
     )
 
 
@@ -103,12 +121,16 @@ def _pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
 
-def markdown_table(results: list[MethodResult], title: str, sanity: bool) -> str:
-    """The results table; a same-capture set is labelled as the sanity check it is."""
+def markdown_table(results: list[MethodResult], title: str, sanity: bool = False,
+                   banner: str | None = None) -> str:
+    """The results table (and R@N per kind when the queries carry one); a same-capture set
+    is labelled as the sanity check it is, another set by its ``banner`` line."""
     lines = []
     if sanity:
-        lines.append(f"**{SANITY_LABEL}** — queries rendered from the database panoramas; "
-                     "not an accuracy of long-term localization.")
+        banner = (f"**{SANITY_LABEL}** — queries rendered from the database panoramas; "
+                  "not an accuracy of long-term localization.")
+    if banner:
+        lines.append(banner)
         lines.append("")
     lines.append(f"{title}")
     lines.append("")
@@ -123,10 +145,30 @@ def markdown_table(results: list[MethodResult], title: str, sanity: bool) -> str
                + [med, _pct(r.heading_within_10_deg), f"{r.extraction_s_per_pano:.3f}",
                   f"{r.query_ms:.1f}"])
         lines.append("| " + " | ".join(row) + " |")
+    lines += _group_table(results)
     notes = [f"- {r.name}: {r.notes}" for r in results if r.notes]
     if notes:
         lines += ["", *notes]
     return "\n".join(lines) + "\n"
+
+
+def _group_table(results: list[MethodResult]) -> list[str]:
+    """Recall@N per query kind, one row per method (empty when no query has a kind)."""
+    kinds = sorted({g for r in results for g in r.recall_by_group})
+    if not kinds:
+        return []
+    first = results[0].recall_by_group
+    ns = [n for n in GROUP_RECALL_NS if n in first.get(kinds[0], {}).get("recall_at", {})]
+    counts = ", ".join(f"{k}: {first[k]['n_queries']}" for k in kinds if k in first)
+    header = ["Method"] + [f"{k} R@{n}" for k in kinds for n in ns]
+    lines = ["", f"Recall@N per query kind (queries: {counts}):", "",
+             "| " + " | ".join(header) + " |",
+             "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
+    for r in results:
+        cells = [_pct(r.recall_by_group[k]["recall_at"][n]) if k in r.recall_by_group else "–"
+                 for k in kinds for n in ns]
+        lines.append("| " + " | ".join([r.name] + cells) + " |")
+    return lines
 
 
 def write_json(path: Path, results: list[MethodResult], meta: dict) -> Path:

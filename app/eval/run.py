@@ -19,7 +19,13 @@ from tqdm import tqdm
 
 from app.core.config import Settings, get_settings
 from app.eval import methods as M
-from app.eval.dataset import SANITY_LABEL, Dataset, load_dataset
+from app.eval.dataset import (
+    CROSS_CAPTURE_LABEL,
+    DEFAULT_THRESHOLD_M,
+    SANITY_LABEL,
+    Dataset,
+    load_dataset,
+)
 from app.eval.make_queries import read_rgb
 from app.eval.report import (
     MethodResult,
@@ -75,18 +81,29 @@ def run_evaluation(
     methods: list[str] | None = None,
     backbone: str | None = None,
     device: str | None = None,
-    threshold_m: float = 25.0,
+    threshold_m: float | None = None,
     api_url: str | None = None,
     api_key: str | None = None,
     max_queries: int | None = None,
     progress: bool = True,
     settings: Settings | None = None,
 ) -> EvalSummary:
-    """Run the evaluation of ``dataset`` and write table.md, results.json and recall.png."""
+    """Run the evaluation of ``dataset`` and write table.md, results.json and recall.png.
+
+    ``threshold_m``: the correct radius; None = the dataset's own (dataset.json), else 25 m.
+    Each query's ``exclude_file`` panoramas are left out of the database for that query."""
     t_start = time.perf_counter()
     ds = load_dataset(dataset)
     if max_queries is not None:
         ds.queries = ds.queries[:max_queries]
+    if threshold_m is not None:
+        threshold_source = "command line"
+    elif ds.threshold_m is not None:
+        threshold_m, threshold_source = ds.threshold_m, "dataset.json"
+    else:
+        threshold_m, threshold_source = DEFAULT_THRESHOLD_M, "default"
+    excluded = ds.excluded_indices()
+    groups = ds.groups
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     settings = settings or _settings(backbone, device)
@@ -98,23 +115,36 @@ def run_evaluation(
         from app.eval.api_client import evaluate_via_api
 
         outcomes, extract_s, name = evaluate_via_api(api_url, ds, api_key, MAX_N, progress)
+        notes = f"through the service at {api_url} (its own settings)"
+        if any(excluded):
+            notes += "; each query's exclude_file panoramas filtered out of its answer"
         results = [score_method(name, outcomes, query_latlon, truth_heading, pano_latlon,
-                                extract_s, threshold_m, MAX_N,
-                                notes=f"through the service at {api_url} (its own settings)")]
+                                extract_s, threshold_m, MAX_N, notes=notes, groups=groups)]
         model_name = name
     else:
         results, model_name = _evaluate_direct(ds, settings, methods, threshold_m, progress,
-                                               pano_latlon, query_latlon, truth_heading)
+                                               pano_latlon, query_latlon, truth_heading,
+                                               excluded, groups)
 
     wall_s = time.perf_counter() - t_start
+    label = (SANITY_LABEL if ds.sanity_check
+             else CROSS_CAPTURE_LABEL if ds.cross_capture else None)
     title = (f"{ds.root.name}: {len(ds.panoramas)} panoramas, {len(ds.queries)} queries, "
              f"backbone {model_name}, correct within {threshold_m:g} m"
-             + (f" — {SANITY_LABEL}" if ds.sanity_check else ""))
-    table = markdown_table(results, title, ds.sanity_check)
+             + (f" — {label}" if label else ""))
+    banner = None
+    if ds.cross_capture:
+        banner = (f"**{CROSS_CAPTURE_LABEL}** — each query rendered from one capture, that "
+                  "capture left out of the database; correct = another capture of its place "
+                  f"(within {threshold_m:g} m).")
+    table = markdown_table(results, title, ds.sanity_check, banner=banner)
     meta = {
         "dataset": str(ds.root), "label": ds.label, "sanity_check": ds.sanity_check,
+        "cross_capture": ds.cross_capture,
         "n_panoramas": len(ds.panoramas), "n_queries": len(ds.queries),
-        "backbone": model_name, "threshold_m": threshold_m, "api_url": api_url,
+        "n_queries_with_exclusions": sum(1 for e in excluded if e),
+        "backbone": model_name, "threshold_m": threshold_m,
+        "threshold_source": threshold_source, "api_url": api_url,
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "wall_s": wall_s,
         "settings": json.loads(settings.model_dump_json(exclude={"api_key", "query_api_key",
                                                                  "database_url"})),
@@ -128,7 +158,7 @@ def run_evaluation(
 
 
 def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, query_latlon,
-                     truth_heading) -> tuple[list[MethodResult], str]:
+                     truth_heading, excluded, groups) -> tuple[list[MethodResult], str]:
     model = VisionModel.from_settings(settings)
     specs = M.method_specs(model, settings.whitening, tuple(keys) if keys else None)
     passes_needed = sorted({s.feature_pass for s in specs if s.kind == "sliding"})
@@ -173,21 +203,33 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
             sliding = passes[spec.feature_pass]
             sets, pool_s = M.windows_for(sliding, model, spec.window_config)
             extract_s = sliding.seconds_per_pano + pool_s
-        whitening = None
-        if spec.whitening:
-            wkey = (spec.feature_pass, spec.window_config)
-            if wkey not in whitenings:
-                whitenings[wkey] = PCAWhitening.fit(
-                    np.concatenate([s.descriptors for s in sets]), settings.whitening_dim)
-            whitening = whitenings[wkey]
-        ranker = M.Ranker(model, spec, sets, sliding, images, headings, whitening)
+        rankers: dict[frozenset[int], M.Ranker] = {}
+
+        def ranker_for(exclude: frozenset[int]) -> M.Ranker:
+            # Whitening is learned from the database, so a left-out panorama must not shape
+            # it: one whitening (and ranker) per distinct left-out set. Without whitening one
+            # ranker serves every query (its exclusions are applied at ranking).
+            key = exclude if spec.whitening else frozenset()
+            if key not in rankers:
+                whitening = None
+                if spec.whitening:
+                    wkey = (spec.feature_pass, spec.window_config, key)
+                    if wkey not in whitenings:
+                        whitenings[wkey] = PCAWhitening.fit(np.concatenate(
+                            [s.descriptors for i, s in enumerate(sets) if i not in key]),
+                            settings.whitening_dim)
+                    whitening = whitenings[wkey]
+                rankers[key] = M.Ranker(model, spec, sets, sliding, images, headings, whitening)
+            return rankers[key]
+
         outcomes = []
-        for qf, cnn_ms in zip(qfeats, q_cnn_ms):
+        for qf, cnn_ms, exclude in zip(qfeats, q_cnn_ms, excluded):
+            ranker = ranker_for(exclude)
             t0 = time.perf_counter()
-            ranked, heading = ranker.rank(qf, MAX_N)
+            ranked, heading = ranker.rank(qf, MAX_N, exclude)
             outcomes.append(QueryOutcome(ranked, heading, cnn_ms + 1e3 * (time.perf_counter() - t0)))
             bar.update(1)
         results.append(score_method(spec.name, outcomes, query_latlon, truth_heading, pano_latlon,
-                                    extract_s, threshold_m, MAX_N, spec.notes))
+                                    extract_s, threshold_m, MAX_N, spec.notes, groups=groups))
     bar.close()
     return results, model.name

@@ -43,3 +43,18 @@ def test_outputs(tmp_path):
     assert data["methods"][0]["recall_at"]["1"] == 1.0
     png = plot_recall(tmp_path / "r.png", [r], "t")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_recall_per_kind():
+    outcomes = [QueryOutcome([1], None, 1), QueryOutcome([2, 1, 0], None, 1),
+                QueryOutcome([2], None, 1), QueryOutcome([1, 2], None, 1)]
+    r = score_method("m", outcomes, QUERIES, [None] * 4, PANOS, 0.1, max_n=20,
+                     groups=["a", "b", "a", "b"])
+    # a: correct at 1 and 1; b: correct at 3 and never
+    assert r.recall_by_group == {"a": {"n_queries": 2, "recall_at": {1: 1.0, 5: 1.0, 10: 1.0}},
+                                 "b": {"n_queries": 2, "recall_at": {1: 0.0, 5: 0.5, 10: 0.5}}}
+    assert [q["kind"] for q in r.per_query] == ["a", "b", "a", "b"]
+    table = markdown_table([r], "t", banner="**X**")
+    assert table.startswith("**X**") and "| m | 100.0 | 100.0 | 100.0 | 0.0 | 50.0 | 50.0 |" in table
+    assert "per query kind" not in markdown_table([score_method(
+        "m", outcomes, QUERIES, [None] * 4, PANOS, 0.1)], "t")
