@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import textwrap
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -192,7 +193,8 @@ def plot_recall(path: Path, results: list[MethodResult], title: str) -> Path:
                 markersize=3.5, linewidth=1.3, label=r.name)
     ax.set_xlabel("N (number of top retrieved panoramas)")
     ax.set_ylabel("Recall@N (%)")
-    ax.set_title(title, fontsize=9)
+    # Wrapped: the dataset's label comes last in the title and must not be cut off.
+    ax.set_title("\n".join(textwrap.wrap(title, 95)), fontsize=9)
     ax.set_xlim(1, max(len(r.recall_curve) for r in results) if results else 20)
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)

@@ -55,6 +55,7 @@ def test_recall_per_kind():
                                  "b": {"n_queries": 2, "recall_at": {1: 0.0, 5: 0.5, 10: 0.5}}}
     assert [q["kind"] for q in r.per_query] == ["a", "b", "a", "b"]
     table = markdown_table([r], "t", banner="**X**")
-    assert table.startswith("**X**") and "| m | 100.0 | 100.0 | 100.0 | 0.0 | 50.0 | 50.0 |" in table
+    assert table.startswith("**X**")
+    assert "| m | 100.0 | 100.0 | 100.0 | 0.0 | 50.0 | 50.0 |" in table
     assert "per query kind" not in markdown_table([score_method(
         "m", outcomes, QUERIES, [None] * 4, PANOS, 0.1)], "t")
