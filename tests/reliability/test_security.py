@@ -201,12 +201,12 @@ def test_upload_service_stages_in_chunks_under_data_dir() -> None:
     """The staging code copies in bounded chunks into data_dir/tmp (read(n) with n fixed)."""
     import inspect
 
-    from app.services import ingest
+    from app.services import uploads
 
-    source = inspect.getsource(ingest.stage_upload)
+    source = inspect.getsource(uploads.stage_upload)
     assert "uploads_tmp_dir" in source
     assert re.search(r"await read\(\s*CHUNK_BYTES\s*\)", source)
-    assert 0 < ingest.CHUNK_BYTES <= 8 * 1024 * 1024
+    assert 0 < uploads.CHUNK_BYTES <= 8 * 1024 * 1024
 
 
 # --- the container files ------------------------------------------------------------------------

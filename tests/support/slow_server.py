@@ -13,13 +13,13 @@ import uvicorn
 
 from app.core.config import get_settings
 from app.main import create_app
-from app.services import ingest
+from app.services import uploads
 
 STAGE_CHUNK_BYTES = 64 * 1024
 
 
 def main(slow_s: float, port: int) -> None:
-    real_stage_upload = ingest.stage_upload
+    real_stage_upload = uploads.stage_upload
 
     async def slow_stage_upload(read, settings):
         async def slow_read(n: int) -> bytes:
@@ -29,7 +29,7 @@ def main(slow_s: float, port: int) -> None:
 
         return await real_stage_upload(slow_read, settings)
 
-    ingest.stage_upload = slow_stage_upload  # the route looks it up on the module
+    uploads.stage_upload = slow_stage_upload  # the route looks it up on the module
     uvicorn.run(create_app(get_settings()), host="127.0.0.1", port=port, log_level="warning")
 
 

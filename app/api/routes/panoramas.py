@@ -32,7 +32,7 @@ from app.schemas import (
     PanoramaUpdate,
     ValidationErrorPublic,
 )
-from app.services import ingest, views
+from app.services import ingest, uploads, views
 
 #: Every route here has parameters: its 422 is our error body (not FastAPI's default schema).
 router = APIRouter(prefix="/panoramas", tags=["panoramas"], responses={
@@ -128,7 +128,7 @@ async def upload_panorama(
     from them: change them with `PATCH /panoramas/{id}`. A panorama that had **failed** is
     requeued by uploading it again (**202**, `requeued: true`)."""
     captured = parse_captured_at(captured_at)
-    staged = await ingest.stage_upload(image.read, settings)
+    staged = await uploads.stage_upload(image.read, settings)
     accepted = await run_in_threadpool(
         ingest.accept_panorama, session, settings, image_store, staged,
         lat=lat, lon=lon, heading_deg=heading_deg, captured_at=captured,

@@ -22,7 +22,7 @@ from app.api.deps import (
 from app.api.forms import PLAIN_DECIMAL, PLAIN_INTEGER, SingleFieldsDep
 from app.exceptions import InvalidInputError
 from app.schemas import ErrorPublic, QueryResponsePublic, ValidationErrorPublic
-from app.services import ingest, search
+from app.services import search, uploads
 
 
 class QueryRoute(APIRoute):
@@ -109,7 +109,7 @@ async def query(
         )
     prior = search.GpsPrior(lat, lon, radius_m) if all(prior_given) else None
     # In memory, never on disk: a full or read-only data directory must not fail queries.
-    photo = await ingest.read_in_memory(image.read, settings)
+    photo = await uploads.read_in_memory(image.read, settings)
     answer = await run_in_threadpool(
         search.locate, session, settings, model, index, cache, photo,
         top_n=top_n, fov_deg=fov_deg, prior=prior,
