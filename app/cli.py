@@ -60,8 +60,11 @@ def cmd_reindex(args: argparse.Namespace) -> int:
     _configure_logging(settings.log_level)
     # Re-extraction runs here, in a worker of this process.
     worker = Worker(settings, worker_id=f"reindex:{default_worker_id()}")
-    result = reindex(settings, worker.model.fingerprint_hash, engine=worker.engine,
-                     re_extract=args.re_extract, process_queue=worker.run_until_empty)
+    model = worker.model
+    result = reindex(settings, model.fingerprint_hash, engine=worker.engine,
+                     re_extract=args.re_extract, process_queue=worker.run_until_empty,
+                     extract_local=(model.extract_panorama_local
+                                    if settings.geometric_verification else None))
     print(json.dumps(result, default=str) if result is not None else "reindexed")
     return 0
 
@@ -288,7 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     reindex = sub.add_parser("reindex", help="rebuild the FAISS index from stored descriptors")
     reindex.add_argument("--re-extract", action="store_true",
-                         help="re-run the CNN on every panorama first (after a model change)")
+                         help="first re-run the CNN on panoramas described by another model, "
+                         "and add missing or stale local features (geometric verification)")
     reindex.set_defaults(func=cmd_reindex)
 
     _add_eval(sub)

@@ -152,6 +152,10 @@ class QueryTimingsPublic(BaseModel):
     cnn: float
     search: float
     total: float
+    verify: float | None = Field(
+        None, description="Geometric verification: the photo's local features plus matching "
+        "and fitting the top candidates; null when it is off (PANOLOC_GEOMETRIC_VERIFICATION).",
+    )
 
 
 class QueryResponsePublic(BaseModel):

@@ -2,8 +2,10 @@
 
 - Images: ``<data_dir>/images/<sha256[:2]>/<sha256>.<ext>`` (the same bytes are stored once).
 - Descriptors: ``<data_dir>/descriptors/<panorama_id>.npz``, the source of truth from which the
-  FAISS index is derived; each file records the model fingerprint that made it. A
-  `DescriptorCache` keeps the recently read ones in memory for the ranking.
+  FAISS index is derived; each file records the model fingerprint that made it, and
+  optionally the panorama's local features (for geometric verification) with the
+  `LocalFeatureConfig` that made them. A `DescriptorCache` keeps the recently read ones in
+  memory for the ranking.
 
 Every write goes to ``<data_dir>/tmp`` first and is moved into place with ``os.replace``
 (`app.core.files.atomic_write`; an upload the API staged there is adopted by the rename alone,
@@ -25,7 +27,7 @@ import tempfile
 import threading
 import zipfile
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -34,6 +36,8 @@ import numpy as np
 from app.core.config import Settings
 from app.core.files import atomic_write, fsync_file
 from app.exceptions import StorageError
+from app.vision.local_features import ARRAY_KEYS as LOCAL_ARRAY_KEYS
+from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures
 from app.vision.windows import WindowSet
 
 if TYPE_CHECKING:  # importing it at run time would pull in torch (via the backbones)
@@ -44,6 +48,12 @@ logger = logging.getLogger(__name__)
 _CHUNK_BYTES = 1 << 20
 #: Bumped when the descriptor file layout changes; older files are then re-extracted.
 DESCRIPTOR_FORMAT_VERSION = 1
+#: Key of the JSON `LocalFeatureConfig` stored next to the local feature arrays.
+LOCAL_CONFIG_KEY = "local_config"
+
+
+def local_config_json(config: LocalFeatureConfig) -> str:
+    return json.dumps(asdict(config), sort_keys=True)
 
 
 @contextlib.contextmanager
@@ -162,6 +172,9 @@ class StoredDescriptors:
     width_px: int
     height_px: int
     fingerprint: dict[str, Any]
+    #: The panorama's local features when the file holds them, made with the store's current
+    #: `LocalFeatureConfig`; None otherwise (geometric verification then skips it).
+    local_features: PanoramaLocalFeatures | None = None
 
     @property
     def meta(self) -> dict[str, int]:
@@ -189,12 +202,20 @@ class StoredDescriptors:
 
 class DescriptorStore:
     """``<data_dir>/descriptors/<panorama_id>.npz``: windows (float32), band (float16 on disk,
-    float32 when read) and the model fingerprint."""
+    float32 when read), the model fingerprint and, optionally, local features
+    (``local_lonlat_deg`` float16, ``local_sift`` uint8, ``local_config`` JSON).
 
-    def __init__(self, settings: Settings):
+    The local features are NOT part of the model fingerprint: files without them (or made
+    with another ``local_config``) stay searchable; only their verification is skipped until
+    ``panoloc reindex --re-extract`` adds current ones (`add_local_features`)."""
+
+    def __init__(self, settings: Settings, local_config: LocalFeatureConfig | None = None):
         self.data_dir = Path(settings.data_dir)
         self.descriptors_dir = Path(settings.descriptors_dir)
         self.tmp_dir = Path(settings.uploads_tmp_dir)
+        #: Local features stored with another config than this one load as None.
+        self.local_config = local_config or LocalFeatureConfig()
+        self._local_config_json = local_config_json(self.local_config)
 
     @staticmethod
     def relative_path(panorama_id: int) -> str:
@@ -203,8 +224,10 @@ class DescriptorStore:
     def path(self, panorama_id: int) -> Path:
         return self.data_dir / self.relative_path(panorama_id)
 
-    def save(self, panorama_id: int, features: PanoramaFeatures, fingerprint: dict[str, Any]) -> str:
-        """Write the descriptors atomically; returns the path relative to ``data_dir``."""
+    def save(self, panorama_id: int, features: PanoramaFeatures, fingerprint: dict[str, Any],
+             local_features: PanoramaLocalFeatures | None = None) -> str:
+        """Write the descriptors (and the local features, made with ``self.local_config``, when
+        given) atomically; returns the path relative to ``data_dir``."""
         windows = features.windows
         arrays = {
             "format_version": np.int32(DESCRIPTOR_FORMAT_VERSION),
@@ -221,9 +244,50 @@ class DescriptorStore:
             "height_px": np.int32(features.height_px),
             "fingerprint": np.array(json.dumps(fingerprint, sort_keys=True, default=str)),
         }
+        if local_features is not None:
+            arrays.update(self._local_arrays(local_features))
+        return self._write(panorama_id, arrays)
+
+    def _local_arrays(self, local_features: PanoramaLocalFeatures) -> dict[str, np.ndarray]:
+        return {**local_features.to_arrays(), LOCAL_CONFIG_KEY: np.array(self._local_config_json)}
+
+    def _write(self, panorama_id: int, arrays: dict[str, np.ndarray]) -> str:
         with _atomic_file(self.path(panorama_id), self.tmp_dir, "descriptors") as fh:
             np.savez(fh, **arrays)
         return self.relative_path(panorama_id)
+
+    def add_local_features(self, panorama_id: int, local_features: PanoramaLocalFeatures) -> None:
+        """Rewrite a stored file with ``local_features`` (made with ``self.local_config``) in
+        place of any it held, the rest unchanged (atomic, like `save`): a backfill that keeps
+        the panorama searchable. `StorageError` when the file is missing or unreadable."""
+        path = self.path(panorama_id)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files
+                          if k not in (*LOCAL_ARRAY_KEYS, LOCAL_CONFIG_KEY)}
+        except FileNotFoundError as exc:
+            raise StorageError(f"descriptor file {path} is missing") from exc
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+            raise StorageError(f"descriptor file {path} is unreadable or corrupt: {exc}") from exc
+        arrays.update(self._local_arrays(local_features))
+        self._write(panorama_id, arrays)
+
+    def has_current_local_features(self, panorama_id: int) -> bool:
+        """True when the file holds local features made with ``self.local_config`` (reads
+        only the config entry); False when they are absent or stale, or the file unreadable."""
+        try:
+            with np.load(self.path(panorama_id), allow_pickle=False) as data:
+                return self._local_current(data)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+            return False
+
+    def _local_current(self, data) -> bool:
+        if LOCAL_CONFIG_KEY not in data.files or any(k not in data.files for k in LOCAL_ARRAY_KEYS):
+            return False
+        try:
+            return json.loads(str(data[LOCAL_CONFIG_KEY])) == json.loads(self._local_config_json)
+        except json.JSONDecodeError:
+            return False
 
     def load(self, panorama_id: int) -> StoredDescriptors:
         """Read a descriptor file; a missing or unreadable one raises `StorageError`."""
@@ -246,6 +310,8 @@ class DescriptorStore:
                     width_px=int(data["width_px"]),
                     height_px=int(data["height_px"]),
                     fingerprint=json.loads(str(data["fingerprint"])),
+                    local_features=(PanoramaLocalFeatures.from_arrays(data)
+                                    if self._local_current(data) else None),
                 )
         except FileNotFoundError as exc:
             raise StorageError(f"descriptor file {path} is missing (run `panoloc reindex --re-extract`)") from exc

@@ -1,9 +1,12 @@
-"""Content-addressed images (copied or adopted), atomic descriptor files, the descriptor cache."""
+"""Content-addressed images (copied or adopted), atomic descriptor files (with local features),
+the descriptor cache."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
+import json
 import os
 
 import numpy as np
@@ -11,6 +14,7 @@ import pytest
 
 from app.exceptions import StorageError
 from app.storage import DescriptorCache, DescriptorStore, ImageStore
+from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures
 from app.vision.panorama import PanoramaFeatures
 from app.vision.windows import WindowSet
 from tests.support import make_test_settings
@@ -162,3 +166,53 @@ def test_descriptor_cache_serves_from_memory_until_forgotten(settings):
     store.delete(2)
     with pytest.raises(StorageError, match="missing"):
         cache.load(2)
+
+
+# --- local features (geometric verification) ---------------------------------------------------
+
+
+def fake_local(n: int = 40, seed: int = 0) -> PanoramaLocalFeatures:
+    rng = np.random.default_rng(seed)
+    lonlat = np.column_stack([rng.uniform(-180, 180, n), rng.uniform(-50, 50, n)])
+    return PanoramaLocalFeatures(lonlat, rng.integers(0, 256, (n, 128)))
+
+
+def test_local_features_round_trip_in_the_descriptor_file(settings):
+    store = DescriptorStore(settings)
+    local = fake_local()
+    store.save(1, fake_features(), {"m": 1}, local)
+    stored = store.load(1)
+    assert stored.local_features is not None and len(stored.local_features) == 40
+    np.testing.assert_array_equal(stored.local_features.descriptors, local.descriptors)
+    # lon/lat are stored as float16: within 0.125 deg at |lon| <= 180
+    np.testing.assert_allclose(stored.local_features.lonlat_deg, local.lonlat_deg, atol=0.07)
+    assert store.has_current_local_features(1)
+    with np.load(store.path(1)) as data:  # the config that made them travels with them
+        assert json.loads(str(data["local_config"])) == dataclasses.asdict(LocalFeatureConfig())
+
+
+def test_absent_or_stale_local_features_load_as_none(settings):
+    store = DescriptorStore(settings)
+    store.save(1, fake_features(), {})  # none (e.g. stored before they existed)
+    assert store.load(1).local_features is None and not store.has_current_local_features(1)
+    other = DescriptorStore(settings, LocalFeatureConfig(max_keypoints=100))
+    other.save(2, fake_features(), {}, fake_local())  # another detection config: stale
+    assert other.load(2).local_features is not None
+    assert store.load(2).local_features is None and not store.has_current_local_features(2)
+    assert not store.has_current_local_features(3)  # no file at all
+
+
+def test_local_features_are_added_in_place_keeping_the_descriptors(settings):
+    store = DescriptorStore(settings)
+    store.save(1, fake_features(seed=4), {"m": 1})
+    before = store.load(1)
+    store.add_local_features(1, fake_local(seed=2))
+    after = store.load(1)
+    assert len(after.local_features) == 40 and after.fingerprint == {"m": 1}
+    np.testing.assert_array_equal(after.windows.descriptors, before.windows.descriptors)
+    np.testing.assert_array_equal(after.band, before.band)
+    store.add_local_features(1, fake_local(n=7, seed=3))  # replaced, not appended
+    assert len(store.load(1).local_features) == 7
+    with pytest.raises(StorageError, match="missing"):
+        store.add_local_features(9, fake_local())
+    assert os.listdir(settings.uploads_tmp_dir) == []

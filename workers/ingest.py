@@ -82,7 +82,8 @@ class Worker:
 
     # --- processing ----------------------------------------------------------------------
     def _extract(self, panorama_id: int, lease_lost: threading.Event) -> tuple[str, str]:
-        """Image -> descriptors file; returns (descriptor_path, fingerprint hash)."""
+        """Image -> descriptors file (with local features when geometric verification is on);
+        returns (descriptor_path, fingerprint hash)."""
         from app.vision.imageio import decode_image
 
         with session_scope(self.engine) as session:
@@ -99,9 +100,12 @@ class Worker:
         decoded = decode_image(data, self.settings.max_panorama_pixels)
         model = self.model
         features = model.extract_panorama(decoded.rgb)
+        # Local features for geometric verification, only while it is on (~0.1 s, 63 KB).
+        local = (model.extract_panorama_local(decoded.rgb)
+                 if self.settings.geometric_verification else None)
         if lease_lost.is_set():
             raise LeaseLost(f"lease on panorama {panorama_id} lost during extraction")
-        descriptor_path = self.descriptors.save(panorama_id, features, model.fingerprint)
+        descriptor_path = self.descriptors.save(panorama_id, features, model.fingerprint, local)
         return descriptor_path, model.fingerprint_hash
 
     def process(self, panorama_id: int) -> str:

@@ -26,6 +26,7 @@ from app.vision.whitening import DEFAULT_DIM as DEFAULT_WHITENING_DIM
 from app.vision.windows import WindowConfig
 
 _PANORAMA, _WINDOWS, _RANK = PanoramaConfig(), WindowConfig(), RankOptions()
+_VERIFY = _RANK.verify_config
 
 
 class Settings(BaseSettings):
@@ -122,6 +123,25 @@ class Settings(BaseSettings):
     rerank_blend: float = Field(
         _RANK.rerank_blend, ge=0, le=1,
         description="0 = window score only, 1 = rendered-view score only.",
+    )
+    # Measured (issue 10): never lowered R@1 on any benchmark, heading error 0.9 -> 0.02 deg
+    # where a candidate verifies; ~8-17 ms CPU per query, ~120 ms and 63 KB per panorama.
+    geometric_verification: bool = Field(
+        _RANK.geometric_verification,
+        description="Verify the top verify_k by local features (SIFT) and a robust geometric "
+        "fit: decisively verified ones move first, with the fitted heading. Panoramas are "
+        "ingested with local features while it is on.",
+    )
+    verify_k: int = Field(_RANK.verify_k, ge=1, description="Candidates geometrically verified.")
+    verify_min_inliers: int = Field(
+        _VERIFY.min_inliers, ge=0,
+        description="Geometric verification: a candidate is verified with at least this many "
+        "inliers ...",
+    )
+    verify_z_min: float = Field(
+        _VERIFY.z_min, ge=0,
+        description="... and at least this many robust deviations above the median inliers of the "
+        "other verified candidates (their chance level).",
     )
     position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
 

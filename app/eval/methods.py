@@ -9,7 +9,9 @@ the brute-force candidate retrieval from ``app.vision.localize``.
 Costs are shared where the methods share work: ONE CNN pass per panorama and feature-pass
 kind (the paper's plain full pass; our seamless band pass) serves every sliding row of that
 kind (its time is measured once and reported for each of them); the query features are
-computed once per query (all rows use the same pixels per degree).
+computed once per query (all rows use the same pixels per degree). Likewise the local
+features (geometric verification) are extracted once per panorama, from the original image
+as the worker does, and once per query; their time counts only in the rows that verify.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from app.services.model import VisionModel
+from app.vision.local_features import PanoramaLocalFeatures
 from app.vision.localize import Candidate, RankOptions
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize
@@ -34,7 +37,7 @@ logger = logging.getLogger(__name__)
 #: Row keys, in table order (``--methods``).
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
-    "heading-verify", "spatial-verify", "default", "rerank",
+    "heading-verify", "spatial-verify", "geometric", "default", "default-no-geometric", "rerank",
 )
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
@@ -61,7 +64,8 @@ class MethodSpec:
 
 def _stages_off(options: RankOptions) -> RankOptions:
     """The model's rank options with every optional stage switched off."""
-    return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0)
+    return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0,
+                   geometric_verification=False)
 
 
 def method_specs(model: VisionModel, whitening_default: bool,
@@ -105,9 +109,19 @@ def method_specs(model: VisionModel, whitening_default: bool,
         MethodSpec("spatial-verify", "multi-FOV + spatial re-scoring + heading verification",
                    "sliding", window_config=multi,
                    rank_options=replace(base, spatial_rescoring=True, heading_verify=True)),
+        MethodSpec("geometric", "multi-FOV + geometric verification", "sliding",
+                   window_config=multi,
+                   rank_options=replace(base, geometric_verification=True),
+                   notes=f"local features (SIFT) of the top {base.verify_k} matched and fitted; "
+                   "decisively verified candidates first, with the fitted heading"),
         MethodSpec("default", "default pipeline", "sliding", window_config=wc,
                    whitening=whitening_default, rank_options=model.rank_options,
                    notes="the settings' window config, whitening and rank options"),
+        MethodSpec("default-no-geometric", "default pipeline without geometric verification",
+                   "sliding", window_config=wc, whitening=whitening_default,
+                   rank_options=replace(model.rank_options, geometric_verification=False),
+                   notes="the default with geometric verification off: its heading is the "
+                   "ranking's, not the fitted one"),
         MethodSpec("rerank", "default pipeline + re-ranking by rendered views (blend 0.5)",
                    "sliding", window_config=wc, whitening=whitening_default,
                    rank_options=replace(model.rank_options, rerank_blend=0.5),
@@ -147,6 +161,14 @@ def extract_sliding_pass(model: VisionModel, images: list[np.ndarray], pano_conf
         if progress is not None:
             progress.update(1)
     return SlidingPass(features, (time.perf_counter() - t0) / max(len(images), 1))
+
+
+@dataclass
+class LocalPass:
+    """Every panorama's local features, extracted once, shared by the rows that verify."""
+
+    features: list[PanoramaLocalFeatures]
+    seconds_per_pano: float
 
 
 def windows_for(sliding: SlidingPass, model: VisionModel,
@@ -192,13 +214,14 @@ class Ranker:
     ``app.vision.localize.rank_candidates`` on the best candidates.
 
     Stage a of localize sorts by best-window score and the later stages re-order only the top
-    ``rerank_k``, so ranking the best ``max_n + rerank_k + 10`` panoramas by that same score
-    gives the same top ``max_n`` as ranking them all.
+    ``rerank_k`` (``verify_k``), so ranking the best ``max_n + max(rerank_k, verify_k) + 10``
+    panoramas by that same score gives the same top ``max_n`` as ranking them all.
     """
 
     def __init__(self, model: VisionModel, spec: MethodSpec, sets: list[WindowSet],
                  sliding: SlidingPass | None, images: list[np.ndarray],
-                 pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None):
+                 pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None,
+                 local: LocalPass | None = None):
         self.model = model
         self.spec = spec
         self.whitening = whitening
@@ -214,6 +237,7 @@ class Ranker:
                 map_height_cells=0 if feat is None else feat.map_height_cells,
                 pano_heading_deg=pano_headings_deg[i],
                 load_image=(lambda im=images[i]: im),
+                local_features=None if local is None else local.features[i],
             ))
         self._fovs = np.unique(np.concatenate([s.fov_deg for s in self.sets]))
 
@@ -240,7 +264,8 @@ class Ranker:
             scores = np.where(mask, scores, -np.inf)
         best = np.full(self.matrix.n_panos, -np.inf, dtype=np.float32)
         np.maximum.at(best, self.matrix.pano_of_row, scores)
-        n_cand = min(len(best), max_n + self.spec.rank_options.rerank_k + 10)
+        opts = self.spec.rank_options
+        n_cand = min(len(best), max_n + max(opts.rerank_k, opts.verify_k) + 10)
         top = np.argsort(-best, kind="stable")[:n_cand]
         ranked = self.model.rank(query, [self.candidates[i] for i in top], self.spec.rank_options)
         keys = [int(r.key) for r in ranked[:max_n]]

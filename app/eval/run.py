@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -55,18 +55,24 @@ def _settings(backbone: str | None, device: str | None) -> Settings:
     return get_settings().model_copy(update=overrides)
 
 
-def _describe_queries(model: VisionModel, settings: Settings, ds: Dataset, bar) -> tuple[
-        list[QueryFeatures], np.ndarray]:
-    """Every query described once (decode + FOV + CNN) -> (features, CNN ms per query)."""
-    feats, cnn_ms = [], []
+def _describe_queries(model: VisionModel, settings: Settings, ds: Dataset, bar,
+                      with_local: bool) -> tuple[list[QueryFeatures], np.ndarray, np.ndarray]:
+    """Every query described once (decode + FOV + CNN, and with ``with_local`` its local
+    features in ``QueryFeatures.local``) -> (features, CNN ms, local-feature ms per query)."""
+    feats, cnn_ms, local_ms = [], [], []
     for q in ds.queries:
         decoded = decode_image(q.path.read_bytes(), settings.max_query_pixels)
         fov, source = choose_fov(q.fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
         t0 = time.perf_counter()
-        feats.append(model.describe_query(decoded.rgb, fov, source))
-        cnn_ms.append(1e3 * (time.perf_counter() - t0))
+        qf = model.describe_query(decoded.rgb, fov, source, with_local=False)
+        t1 = time.perf_counter()
+        if with_local:
+            qf = replace(qf, local=model.describe_query_local(decoded.rgb, fov))
+        feats.append(qf)
+        cnn_ms.append(1e3 * (t1 - t0))
+        local_ms.append(1e3 * (time.perf_counter() - t1))
         bar.update(1)
-    return feats, np.asarray(cnn_ms)
+    return feats, np.asarray(cnn_ms), np.asarray(local_ms)
 
 
 def run_evaluation(
@@ -133,16 +139,23 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
     specs = M.method_specs(model, settings.whitening, tuple(keys) if keys else None)
     passes_needed = sorted({s.feature_pass for s in specs if s.kind == "sliding"})
     views_needed = sorted({s.n_views for s in specs if s.kind == "views"})
+    local_needed = any(s.rank_options.geometric_verification for s in specs if s.kind == "sliding")
     n_p, n_q = len(ds.panoramas), len(ds.queries)
     total = n_p * (1 + len(passes_needed) + len(views_needed)) + n_q * (1 + len(specs))
     bar = tqdm(total=total, desc="eval", unit="step", disable=not progress)
 
-    bar.set_postfix_str("loading panoramas")
-    images = []
+    bar.set_postfix_str("loading panoramas" + (" + local features" if local_needed else ""))
+    images, local_features, local_s = [], [], 0.0
     for p in ds.panoramas:
-        images.append(resize_panorama(read_rgb(p.path), model.pano_config.height_px))
+        rgb = read_rgb(p.path)
+        if local_needed:  # from the original, as the worker does
+            t0 = time.perf_counter()
+            local_features.append(model.extract_panorama_local(rgb))
+            local_s += time.perf_counter() - t0
+        images.append(resize_panorama(rgb, model.pano_config.height_px))
         bar.update(1)
     headings = [p.heading_deg for p in ds.panoramas]
+    local = M.LocalPass(local_features, local_s / max(n_p, 1)) if local_needed else None
 
     passes: dict[str, M.SlidingPass] = {}
     for kind in passes_needed:
@@ -160,7 +173,7 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
         views[n] = (sets, (time.perf_counter() - t0) / max(n_p, 1))
 
     bar.set_postfix_str("query CNN")
-    qfeats, q_cnn_ms = _describe_queries(model, settings, ds, bar)
+    qfeats, q_cnn_ms, q_local_ms = _describe_queries(model, settings, ds, bar, local_needed)
 
     results = []
     whitenings: dict[tuple, PCAWhitening] = {}
@@ -180,12 +193,19 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
                 whitenings[wkey] = PCAWhitening.fit(
                     np.concatenate([s.descriptors for s in sets]), settings.whitening_dim)
             whitening = whitenings[wkey]
-        ranker = M.Ranker(model, spec, sets, sliding, images, headings, whitening)
+        verifies = spec.kind == "sliding" and spec.rank_options.geometric_verification
+        if verifies:
+            extract_s += local.seconds_per_pano
+        ranker = M.Ranker(model, spec, sets, sliding, images, headings, whitening,
+                          local if verifies else None)
         outcomes = []
-        for qf, cnn_ms in zip(qfeats, q_cnn_ms):
+        for qf, cnn_ms, local_ms in zip(qfeats, q_cnn_ms, q_local_ms):
+            if not verifies:
+                qf, local_ms = replace(qf, local=None), 0.0
             t0 = time.perf_counter()
             ranked, heading = ranker.rank(qf, MAX_N)
-            outcomes.append(QueryOutcome(ranked, heading, cnn_ms + 1e3 * (time.perf_counter() - t0)))
+            query_ms = cnn_ms + local_ms + 1e3 * (time.perf_counter() - t0)
+            outcomes.append(QueryOutcome(ranked, heading, query_ms))
             bar.update(1)
         results.append(score_method(spec.name, outcomes, query_latlon, truth_heading, pano_latlon,
                                     extract_s, threshold_m, MAX_N, spec.notes))

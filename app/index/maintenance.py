@@ -1,5 +1,8 @@
 """Index maintenance: ``panoloc reindex`` rebuilds the FAISS snapshot from the stored
-descriptors (the descriptors are the source of truth; the index is derived from them)."""
+descriptors (the descriptors are the source of truth; the index is derived from them), and
+with ``--re-extract`` first brings stale descriptors up to date: another model's are
+re-extracted (queued again), and missing or stale local features are added in place
+(`backfill_local_features`: the panorama stays searchable meanwhile)."""
 
 from __future__ import annotations
 
@@ -7,13 +10,16 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from sqlalchemy import Engine, select
 
 from app.core.config import Settings
 from app.core.db import get_engine, run_migrations, session_scope
 from app.index import PanoramaIndex
+from app.exceptions import PanolocError
 from app.models import Panorama, PanoramaStatus
-from app.storage import DescriptorStore
+from app.storage import DescriptorStore, ImageStore
+from app.vision.local_features import PanoramaLocalFeatures
 
 logger = logging.getLogger(__name__)
 
@@ -36,29 +42,75 @@ def requeue_stale(engine: Engine, descriptors: DescriptorStore, fingerprint_hash
     return requeued
 
 
+def backfill_local_features(
+    settings: Settings, engine: Engine, fingerprint_hash: str,
+    extract_local: Callable[[np.ndarray], PanoramaLocalFeatures],
+) -> tuple[int, int]:
+    """Add current local features to every ready panorama of the model ``fingerprint_hash``
+    whose descriptor file lacks them (ingested while geometric verification was off or before
+    it existed) or holds ones of another `LocalFeatureConfig`. ``extract_local``: the vision
+    model's ``extract_panorama_local``. The file is rewritten atomically in place; the panorama
+    stays ready and searchable. Returns ``(added, failed)``; failures are logged, not fatal.
+
+    A running API holds recently read descriptors in memory: restart it to verify against the
+    backfilled ones at once (otherwise they are read as its cache turns over).
+    """
+    from app.vision.imageio import decode_image
+
+    store, images = DescriptorStore(settings), ImageStore(settings)
+    with session_scope(engine) as session:
+        rows = session.execute(
+            select(Panorama.id, Panorama.image_path).where(
+                Panorama.status == PanoramaStatus.READY.value,
+                Panorama.model_fingerprint == fingerprint_hash,
+            )
+        ).all()
+    added = failed = 0
+    for pid, image_path in rows:
+        if not store.exists(pid) or store.has_current_local_features(pid):
+            continue
+        try:
+            rgb = decode_image(images.read_bytes(image_path), settings.max_panorama_pixels).rgb
+            store.add_local_features(pid, extract_local(rgb))
+            added += 1
+        except (OSError, PanolocError) as exc:  # image gone, file unreadable: skip this one
+            logger.warning("panorama %d: local features not added: %s", pid,
+                           getattr(exc, "message", exc))
+            failed += 1
+    return added, failed
+
+
 def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = None,
             re_extract: bool = False,
-            process_queue: Callable[[], int] | None = None) -> dict[str, Any]:
+            process_queue: Callable[[], int] | None = None,
+            extract_local: Callable[[np.ndarray], PanoramaLocalFeatures] | None = None,
+            ) -> dict[str, Any]:
     """Rebuild the index of the model ``fingerprint_hash`` from the stored descriptors and
     write its snapshot; returns counts for the operator.
 
     With ``re_extract`` first re-queue the stale panoramas (`requeue_stale`) and run
     ``process_queue`` (a worker's ``run_until_empty``: returns how many it processed), so the
-    new index holds them.
+    new index holds them; then, with ``extract_local`` (given while geometric verification is
+    on), `backfill_local_features`.
     """
     engine = engine or get_engine(settings)
     run_migrations(settings, engine)
-    requeued = processed = 0
+    requeued = processed = local_added = local_failed = 0
     if re_extract:
         requeued = requeue_stale(engine, DescriptorStore(settings), fingerprint_hash)
         if process_queue is not None:
             processed = process_queue()
+        if extract_local is not None:
+            local_added, local_failed = backfill_local_features(
+                settings, engine, fingerprint_hash, extract_local)
     index = PanoramaIndex(settings, fingerprint_hash)
     index.rebuild(engine)
     index.snapshot()
     summary = {
         "requeued": requeued,
         "processed": processed,
+        "local_features_added": local_added,
+        "local_features_failed": local_failed,
         "panoramas": index.n_panoramas,
         "vectors": len(index),
     }

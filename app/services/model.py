@@ -3,7 +3,9 @@
 The API, the worker and the evaluation tool all get their backbone, pooling and configs
 from here, so a panorama indexed by the worker and a query described by the API are always
 made by the same model. The `fingerprint` records everything that changes the descriptors;
-stored descriptors carry it and the index refuses to mix fingerprints.
+stored descriptors carry it and the index refuses to mix fingerprints. The local features
+(for geometric verification) are not in it: their own config is stored with them
+(`app.storage.DescriptorStore`), so a change there never makes descriptors unsearchable.
 """
 
 from __future__ import annotations
@@ -21,6 +23,14 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
+from app.vision.geometry import VerifyConfig
+from app.vision.local_features import (
+    LocalFeatureConfig,
+    PanoramaLocalFeatures,
+    QueryLocalFeatures,
+    extract_panorama_local,
+    extract_query_local,
+)
 from app.vision.localize import Candidate, RankedCandidate, RankOptions, rank_candidates
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama
 from app.vision.pooling import Pooling, create_pooling
@@ -74,6 +84,10 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
         heading_verify_results=settings.heading_verify_results,
         rerank_k=settings.rerank_k,
         rerank_blend=settings.rerank_blend,
+        geometric_verification=settings.geometric_verification,
+        verify_k=settings.verify_k,
+        verify_config=VerifyConfig(min_inliers=settings.verify_min_inliers,
+                                   z_min=settings.verify_z_min),
     )
 
 
@@ -87,6 +101,8 @@ class VisionModel:
     window_config: WindowConfig
     rank_options: RankOptions
     fingerprint: dict[str, Any]
+    #: How local features (geometric verification) are detected, panoramas and queries.
+    local_config: LocalFeatureConfig = field(default_factory=LocalFeatureConfig)
     #: Every torch call of the process runs on this ONE thread. Each thread that runs torch
     #: gets its own OpenMP team whose idle threads spin; with the API's request threads and an
     #: in-process worker, several teams fight for 2 cores (measured: a Lite0 query pass took
@@ -161,25 +177,41 @@ class VisionModel:
             extract_panorama, image, self.backbone, self.pooling, self.pano_config, self.window_config
         )
 
+    def extract_panorama_local(self, image: np.ndarray) -> PanoramaLocalFeatures:
+        """Equirectangular RGB (any size) -> local features of its band, on the model's
+        thread (OpenCV's SIFT is multi-threaded too: one heavy call at a time)."""
+        return self.run(extract_panorama_local, image, self.local_config)
+
+    def describe_query_local(self, image: np.ndarray, fov_deg: float) -> QueryLocalFeatures:
+        """Perspective RGB photo -> its local features (bearings), on the model's thread."""
+        return self.run(extract_query_local, image, fov_deg, self.local_config)
+
     def describe_query(
-        self, image: np.ndarray, fov_deg: float, fov_source: str = "request"
+        self, image: np.ndarray, fov_deg: float, fov_source: str = "request",
+        with_local: bool | None = None,
     ) -> QueryFeatures:
-        """Perspective RGB photo -> its descriptor at the panoramas' pixels per degree."""
-        return self.run(
+        """Perspective RGB photo -> its descriptor at the panoramas' pixels per degree and,
+        with ``with_local`` (default: when the rank options verify geometrically), its local
+        features (``QueryFeatures.local``)."""
+        query = self.run(
             describe_query, image, self.backbone, self.pooling, fov_deg, self.pano_width_px,
             fov_source=fov_source,
         )
+        if self.rank_options.geometric_verification if with_local is None else with_local:
+            query.local = self.describe_query_local(image, fov_deg)
+        return query
 
     def rank(
         self,
         query: QueryFeatures,
         candidates: Sequence[Candidate],
         options: RankOptions | None = None,
+        timings_ms: dict[str, float] | None = None,
     ) -> list[RankedCandidate]:
         """`app.vision.localize.rank_candidates` with this model's backbone, pooling and
         panorama width, and its rank options unless ``options`` are given, on the torch
         thread (the rendering stages run the CNN)."""
         return self.run(
             rank_candidates, query, candidates, self.rank_options if options is None else options,
-            self.backbone, self.pooling, self.pano_width_px,
+            self.backbone, self.pooling, self.pano_width_px, timings_ms=timings_ms,
         )

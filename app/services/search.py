@@ -124,10 +124,13 @@ def locate(
                            "PANOLOC_MAX_QUERY_PIXELS")
     fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
     t = lap("decode", t)
-    query = model.describe_query(decoded.rgb, fov, fov_source)
+    query = model.describe_query(decoded.rgb, fov, fov_source, with_local=False)
     # The ranking compares the query with windows in the index's space (whitened or not).
     query = replace(query, search_descriptor=index.to_search_space(query.descriptor[None])[0])
     t = lap("cnn", t)
+    if model.rank_options.geometric_verification:
+        query = replace(query, local=model.describe_query_local(decoded.rgb, fov))
+        t = lap("verify", t)  # + the verification stage's own time, below
 
     allowed = ids_within(session, prior) if prior is not None else None
     positions: list[_Position] = []
@@ -146,8 +149,12 @@ def locate(
             ]
             candidates = [c for c in candidates if c is not None]
             t = lap("load", t)
-            ranked = model.rank(query, candidates)
+            stage_ms: dict[str, float] = {}
+            ranked = model.rank(query, candidates, timings_ms=stage_ms)
             t = lap("rank", t)
+            if "verify" in stage_ms:  # reported under "verify"; "rank" is the other stages
+                timings["rank"] -= stage_ms["verify"]
+                timings["verify"] = timings.get("verify", 0.0) + stage_ms["verify"]
             positions = group_positions(ranked, rows, settings.position_merge_m)
             # Enough positions, or nothing more to fetch: done.
             if len(positions) >= top_n or len(hits) < n_candidates:
@@ -196,6 +203,7 @@ def _candidate(
         pano_heading_deg=row.heading_deg,
         # Rendering stages skip a candidate whose original image is gone.
         load_image=(lambda: cache.get(image_path, pano_width_px)) if has_image else None,
+        local_features=stored.local_features,
     )
 
 

@@ -17,6 +17,17 @@ b. ``spatial_stage`` (``spatial_rescoring``): for the top ``rerank_k`` candidate
 c. ``blend_stage`` (``rerank_blend > 0``): for the top ``rerank_k`` candidates with an image,
    render the view at their current yaw and FOV (at the query's pixel size), describe it like
    a query, score = ``(1 - b) * score + b * rendered``.
+c0. ``geometric_verify_stage`` (``geometric_verification``; needs ``QueryFeatures.local`` and
+   the candidates' ``local_features``): the top ``verify_k`` candidates' local features are
+   matched with the query's inside their current heading window and a robust model is
+   fitted (``geometry.verify_candidates``); ``geometry.gate`` decides which are DECISIVELY
+   verified (inliers above an absolute floor and far above the other candidates' chance
+   level). Decisive candidates move first (most inliers first) with ``score = 1 + inliers /
+   (inliers + 50)`` (in (1, 2): above every unverified score, which is a cosine) and the
+   verified yaw; the others keep their order, score and yaw. Nothing decisive: nothing
+   changes. Stages written per verified candidate: ``inliers``, ``verified`` (1.0 decisive,
+   else 0.0) and, when the model gave a heading, ``verified_yaw_deg``. The later rendering
+   stages leave decisive candidates alone (their score and heading are the geometry's).
 d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_results``
    results, choose the heading among up to ``verify_candidates`` distinct window headings
    (``heading.candidate_yaws``, at least ``min_sep_deg`` apart) by rendered views, then refine
@@ -25,8 +36,9 @@ d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_r
    through the last three rendered scores. The score is not changed by this stage; the
    heading is.
 
-Stages b and c re-order only the top ``rerank_k`` block: the candidates below it keep their
-window order and stay below it (their scores are on the window scale only).
+Stages b and c re-order only the top ``rerank_k`` block, c0 only the top ``verify_k``: the
+candidates below keep their window order and stay below (their scores are on the window
+scale only). Stage c0 runs after b and before c.
 
 The window stage compares ``query.window_descriptor`` with the candidates' windows: the
 caller hands both in the same space (raw, or both whitened by the index's transform). Rendered
@@ -36,14 +48,17 @@ views are compared with the RAW ``query.descriptor`` (they are raw pooled descri
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.vision import heading, rerank
+from app.vision import geometry, heading, rerank
+from app.vision.geometry import VerifyConfig
 from app.vision.heading import HeadingEstimate
+from app.vision.local_features import PanoramaLocalFeatures
 from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
 from app.vision.verify import cosine_to, describe_views, render_views
@@ -57,9 +72,10 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class Candidate:
-    """One panorama to rank. ``band`` etc. are needed by the spatial stage only, ``load_image``
-    (returning the panorama's ``H x W x 3`` RGB at any resolution) by the rendering stages;
-    stages skip candidates that lack them."""
+    """One panorama to rank. ``band`` etc. are needed by the spatial stage only,
+    ``local_features`` by the geometric verification, ``load_image`` (returning the panorama's
+    ``H x W x 3`` RGB at any resolution) by the rendering stages; stages skip candidates that
+    lack them."""
 
     key: Any
     windows: WindowSet
@@ -68,6 +84,7 @@ class Candidate:
     map_height_cells: int = 0
     pano_heading_deg: float | None = None
     load_image: Callable[[], np.ndarray] | None = None
+    local_features: PanoramaLocalFeatures | None = None
 
 
 @dataclass(frozen=True)
@@ -94,6 +111,11 @@ class RankOptions:
     refine_max_steps: int = 3
     #: Then one more parabola at a quarter stride (3 renders).
     refine_fine: bool = True
+    #: Geometric verification of the top ``verify_k`` (stage c0); runs only when the query
+    #: has local features (``QueryFeatures.local``).
+    geometric_verification: bool = True
+    verify_k: int = 10
+    verify_config: VerifyConfig = VerifyConfig()
 
     def scoring_fov_deg(self, query: QueryFeatures) -> float | None:
         """The FOV whose windows alone are scored for ``query`` (the search may look at those
@@ -104,10 +126,12 @@ class RankOptions:
     def __post_init__(self) -> None:
         if not 0.0 <= self.rerank_blend <= 1.0:
             raise ValueError(f"rerank_blend must be in [0, 1], got {self.rerank_blend}")
-        if self.rerank_k < 1 or self.heading_verify_results < 0 or self.verify_candidates < 1:
+        if (self.rerank_k < 1 or self.heading_verify_results < 0 or self.verify_candidates < 1
+                or self.verify_k < 1):
             raise ValueError(
-                f"rerank_k >= 1, heading_verify_results >= 0 and verify_candidates >= 1 needed, got "
-                f"{self.rerank_k}, {self.heading_verify_results}, {self.verify_candidates}"
+                f"rerank_k >= 1, heading_verify_results >= 0, verify_candidates >= 1 and "
+                f"verify_k >= 1 needed, got {self.rerank_k}, {self.heading_verify_results}, "
+                f"{self.verify_candidates}, {self.verify_k}"
             )
 
 
@@ -233,10 +257,44 @@ def spatial_stage(work: list[_Work], query: QueryFeatures, options: RankOptions)
     return _resort_top(work, options.rerank_k)
 
 
+def _decisive(w: _Work) -> bool:
+    return w.stages.get("verified", 0.0) == 1.0
+
+
+def verified_score(inliers: float) -> float:
+    """The score of a decisively verified candidate: ``1 + inliers / (inliers + 50)``, in
+    (1, 2), above every cosine, and more inliers score higher."""
+    return 1.0 + float(inliers) / (float(inliers) + 50.0)
+
+
+def geometric_verify_stage(work: list[_Work], query: QueryFeatures, options: RankOptions) -> list[_Work]:
+    """Stage c0: verify the top ``verify_k`` geometrically and move the decisive ones first
+    (see the module docstring)."""
+    top = work[: options.verify_k]
+    if query.local is None or not any(w.candidate.local_features is not None for w in top):
+        return work
+    config = options.verify_config
+    verifications = geometry.verify_candidates(
+        query.local, [w.candidate.local_features for w in top], [w.yaw_deg for w in top], config
+    )
+    order, decisive = geometry.gate(verifications, config)
+    for w, v, d in zip(top, verifications, decisive):
+        if v is None:  # no local features (e.g. stored before they existed)
+            continue
+        w.stages["inliers"] = float(v.inliers)
+        w.stages["verified"] = 1.0 if d else 0.0
+        if v.yaw_deg is not None:
+            w.stages["verified_yaw_deg"] = float(v.yaw_deg)
+        if d and v.yaw_deg is not None:
+            w.yaw_deg = float(heading.wrap_deg(v.yaw_deg))
+            w.score = verified_score(v.inliers)
+    return [top[i] for i in order] + work[options.verify_k :]
+
+
 def blend_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) -> list[_Work]:
     """Stage c: blend the score with the rendered view's at the current yaw (top ``rerank_k``)."""
     b = options.rerank_blend
-    chosen = [w for w in work[: options.rerank_k] if w.image() is not None]
+    chosen = [w for w in work[: options.rerank_k] if not _decisive(w) and w.image() is not None]
     rendered = renderer.scores([(w.image(), w.yaw_deg, w.fov_deg) for w in chosen])
     for w, r in zip(chosen, rendered):
         w.stages["rendered"] = float(r)
@@ -339,7 +397,8 @@ def verify_heading(w: _Work, renderer: _Renderer, options: RankOptions) -> None:
 def heading_verify_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) -> list[_Work]:
     """Stage d: verify and refine the heading of the top ``heading_verify_results``."""
     for w in work[: options.heading_verify_results]:
-        verify_heading(w, renderer, options)
+        if not _decisive(w):  # the fitted geometry's heading is finer than rendered views'
+            verify_heading(w, renderer, options)
     return work
 
 
@@ -353,18 +412,25 @@ def rank_candidates(
     backbone: Backbone,
     pooling: Pooling,
     pano_width_px: int,
+    timings_ms: dict[str, float] | None = None,
 ) -> list[RankedCandidate]:
     """Rank ``candidates`` for ``query`` through the stages ``options`` switch on; best first.
 
     ``pano_width_px`` is the width panoramas were resized to for their feature band (the
     rendering stages render at that resolution). The candidates' windows must be in the space
-    of ``query.window_descriptor`` (see the module docstring).
+    of ``query.window_descriptor`` (see the module docstring). ``timings_ms``, when given,
+    gets the milliseconds of the geometric verification stage (key ``"verify"``) when it ran.
     """
     q = np.asarray(query.window_descriptor, dtype=np.float32)
     work = score_windows(q, candidates, options.min_sep_deg, options.scoring_fov_deg(query))
     renderer = _Renderer(backbone, pooling, pano_width_px, query)
     if options.spatial_rescoring:
         work = spatial_stage(work, query, options)
+    if options.geometric_verification and query.local is not None:
+        t0 = time.perf_counter()
+        work = geometric_verify_stage(work, query, options)
+        if timings_ms is not None:
+            timings_ms["verify"] = timings_ms.get("verify", 0.0) + 1e3 * (time.perf_counter() - t0)
     if options.rerank_blend > 0:
         work = blend_stage(work, renderer, options)
     if options.heading_verify and options.heading_verify_results > 0:

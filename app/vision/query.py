@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from app.exceptions import InvalidInputError
+from app.vision.local_features import QueryLocalFeatures
 from app.vision.pooling import Pooling
 
 if TYPE_CHECKING:  # a type only: the backbones load torch (Settings import localize, and so this)
@@ -35,7 +36,8 @@ class QueryFeatures:
     """A described query: ``descriptor (K,)`` L2-normalised (NOT whitened), ``fmap (K x h x
     w)``, the ``fov_deg`` it was resized for and where that came from (``fov_source``:
     "request", "exif" or "default", see `choose_fov`), and its ``size_px`` ``(width,
-    height)`` after the resize."""
+    height)`` after the resize. ``local``: its local features (SIFT bearings) for the
+    geometric verification stage, None when they were not extracted (verification off)."""
 
     descriptor: np.ndarray
     fmap: np.ndarray
@@ -46,6 +48,7 @@ class QueryFeatures:
     #: the windows there (a whitened index: ``PanoramaIndex.to_search_space``); None: the
     #: windows are raw and so is ``descriptor``. Rendered views are always compared raw.
     search_descriptor: np.ndarray | None = None
+    local: QueryLocalFeatures | None = None
 
     @property
     def fov_known(self) -> bool:

@@ -86,6 +86,45 @@ def test_view_of_one_panorama_finds_it_first_with_its_heading(client, three_pano
     assert view_r.status_code == 200 and view_r.headers["content-type"] == "image/jpeg"
 
 
+def test_geometric_verification_gives_the_fitted_heading_and_its_timing(
+    client, process_queue, monkeypatch
+):
+    """Panoramas with SIFT texture (ingested with local features): a view of one is verified
+    against it, so its heading is the fitted one (a fraction of a degree; the tiny CNN's
+    windows are 22.5° apart), and the response times the stage."""
+    from dataclasses import replace
+
+    from tests.vision.test_geometry import textured_panorama
+
+    ids = {}
+    for i, seed in enumerate((1, 2, 3)):
+        rgb = textured_panorama(seed)  # 1152 x 576, the local features' detection size
+        r = upload(client, rgb, lat=47.0, lon=8.0 + 0.0013 * i, heading_deg=30.0)
+        assert r.status_code == 202, r.text
+        ids[r.json()["id"]] = rgb
+    assert process_queue() == 3
+    target = list(ids)[1]
+    yaw = 37.0
+    view = render_perspective(ids[target], yaw, 3.0, 80.0, 640, 480)
+    r = query(client, view, fov_deg=80, top_n=3)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    best = body["results"][0]
+    assert best["panorama_id"] == target
+    assert heading_error_deg(best["heading_deg"], 30.0 + yaw) < 0.5, best
+    assert best["yaw_deg"] == pytest.approx(yaw, abs=0.5)
+    assert best["score"] > 1.0  # a verified result scores above every cosine
+    timings = body["timings_ms"]
+    assert timings["verify"] > 0 and timings["total"] >= timings["verify"]
+    # Off: no verification time, and the heading is the ranking's own (the window grid's).
+    state = client.app.state
+    monkeypatch.setattr(state.model, "rank_options",
+                        replace(state.model.rank_options, geometric_verification=False))
+    off = query(client, view, fov_deg=80, top_n=3).json()
+    assert off["timings_ms"]["verify"] is None
+    assert off["results"][0]["score"] <= 1.0
+
+
 REAL_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cc0-panoramas"
 
 

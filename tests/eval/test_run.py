@@ -42,8 +42,19 @@ def settings():
     return Settings(backbone="tiny-test", pano_height_px=128, whitening_dim=16)
 
 
-def test_all_rows_in_one_run(dataset, settings, tmp_path):
+def test_all_rows_in_one_run(dataset, settings, tmp_path, monkeypatch):
+    calls = []
+    extract_local = VisionModel.extract_panorama_local
+
+    def counting(self, image):
+        calls.append(image.shape)
+        return extract_local(self, image)
+
+    monkeypatch.setattr(VisionModel, "extract_panorama_local", counting)
     summary = run_evaluation(dataset, tmp_path / "out", settings=settings, progress=False)
+    # three rows verify geometrically; each panorama's local features are extracted once,
+    # from the original image (as the worker does)
+    assert calls == [(128, 256, 3)] * 3
     names = [r.name for r in summary.results]
     assert names == [
         "4 views (cubemap)", "8 views", "paper sliding window, no wrap, stride 2",
@@ -51,7 +62,9 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path):
         "+ multi-FOV windows", "multi-FOV + whitening", "multi-FOV + spatial re-scoring",
         "multi-FOV + heading verification & refinement by rendered views",
         "multi-FOV + spatial re-scoring + heading verification",
+        "multi-FOV + geometric verification",
         "default pipeline",
+        "default pipeline without geometric verification",
         "default pipeline + re-ranking by rendered views (blend 0.5)",
     ]
     for r in summary.results:
@@ -62,6 +75,9 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path):
     # the two paper rows share one CNN pass: same cost apart from the (cheap) pooling
     assert by["paper sliding window, no wrap, stride 2"].extraction_s_per_pano == pytest.approx(
         by["paper sliding window, no wrap, stride 3"].extraction_s_per_pano, rel=0.5)
+    # the local features' cost counts in the rows that verify only
+    assert (by["default pipeline"].extraction_s_per_pano
+            > by["default pipeline without geometric verification"].extraction_s_per_pano)
     assert "SANITY CHECK (same capture)" in summary.table_path.read_text()
     meta = json.loads(summary.json_path.read_text())["meta"]
     assert meta["sanity_check"] and meta["n_queries"] == 3 and meta["backbone"] == "tiny-test"

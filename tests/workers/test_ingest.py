@@ -10,6 +10,7 @@ import subprocess
 import threading
 import time
 
+import numpy as np
 import pytest
 from sqlalchemy import update
 
@@ -18,7 +19,8 @@ from app.index.maintenance import reindex
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus, utcnow
 from app.services.model import VisionModel
-from app.storage import DescriptorStore
+from app.storage import DescriptorStore, ImageStore
+from app.vision.imageio import decode_image
 from tests.support import REPO_ROOT, TEST_SETTINGS, insert_panorama, make_test_settings
 from tests.support.processes import worker_command
 from workers.ingest import Worker
@@ -187,6 +189,44 @@ def test_reindex_re_extracts_other_models_descriptors_and_snapshots(
     assert row_of(db_engine, ids[0]).model_fingerprint == model.fingerprint_hash
     loaded = PanoramaIndex(db_settings, model.fingerprint_hash)
     assert loaded.load_or_rebuild(db_engine) == "loaded"
+
+
+def test_the_worker_stores_local_features_while_geometric_verification_is_on(
+    db_settings, db_engine, queue_panorama, model
+):
+    on, off = queue_panorama(11), queue_panorama(12)
+    assert db_settings.geometric_verification  # the default
+    assert Worker(db_settings, engine=db_engine, model=model).run_once()
+    stored = DescriptorStore(db_settings).load(on)
+    assert stored.local_features is not None and len(stored.local_features) > 20
+    expected = model.extract_panorama_local(decode_image(
+        ImageStore(db_settings).read_bytes(row_of(db_engine, on).image_path), 1 << 26).rgb)
+    np.testing.assert_array_equal(stored.local_features.descriptors, expected.descriptors)
+    without = db_settings.model_copy(update={"geometric_verification": False})
+    assert Worker(without, engine=db_engine, model=model).run_once()
+    assert row_of(db_engine, off).status == PanoramaStatus.READY.value
+    assert DescriptorStore(db_settings).load(off).local_features is None
+
+
+def test_reindex_re_extract_adds_missing_local_features_in_place(
+    db_settings, db_engine, queue_panorama, model
+):
+    ids = [queue_panorama(seed) for seed in (21, 22)]
+    without = db_settings.model_copy(update={"geometric_verification": False})
+    Worker(without, engine=db_engine, model=model).run_until_empty()
+    store = DescriptorStore(db_settings)
+    before = store.load(ids[0])
+    summary = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True,
+                      extract_local=model.extract_panorama_local)
+    assert summary["requeued"] == 0 and summary["local_features_added"] == 2
+    assert summary["local_features_failed"] == 0 and summary["panoramas"] == 2
+    for pid in ids:  # still ready (never re-queued), now with local features
+        assert row_of(db_engine, pid).status == PanoramaStatus.READY.value
+        assert store.has_current_local_features(pid)
+    np.testing.assert_array_equal(store.load(ids[0]).windows.descriptors, before.windows.descriptors)
+    again = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True,
+                    extract_local=model.extract_panorama_local)
+    assert again["local_features_added"] == 0  # nothing stale left
 
 
 def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, db_engine, queue_panorama, model):
