@@ -4,7 +4,16 @@ Seeds N READY panoramas whose descriptors are synthetic (one real extraction by 
 model, perturbed per panorama; the seeding helper of the reliability tests), starts the real
 server on 127.0.0.1 in a subprocess on that data directory, and sends M perspective photos
 rendered from a shared panorama (one at a time, FOV given) over HTTP. Prints p50/p95 of the
-end-to-end latency and of each stage the server reports (timings_ms).
+end-to-end latency and of each stage the server reports (timings_ms), and the server's CPU
+time per query (all its threads, from /proc: steadier than wall time on a shared machine).
+
+So that geometric verification does its real work, the seeded panoramas carry REAL local
+features (``--local-features``): ``real`` (default) those of the shared cc0-panoramas, panorama
+``i`` the ``i % 49``-th, so the queries' own panorama (ph_potsdamer_platz) is among them and a
+query's top 10 holds it about as often as chance gives (one in five queries): mostly wrong
+candidates, as in a real database; ``same``: every panorama carries the queries' panorama's,
+so every candidate matches and is fitted (the stage's worst case); ``none``: none stored.
+Run with ``PANOLOC_GEOMETRIC_VERIFICATION=false`` on the same ``--data-dir`` for the baseline.
 
     python bench/query_at_scale.py --panoramas 10000 --queries 60
 """
@@ -34,11 +43,31 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _local_features(kind: str):
+    """The real local features the seeded panoramas carry (see the module docstring)."""
+    if kind == "none":
+        return None
+    from app.eval.dataset import load_manifest
+    from app.eval.make_queries import read_rgb
+    from app.vision.local_features import extract_panorama_local
+
+    names = ["ph_potsdamer_platz.jpg"] if kind == "same" else [r.path.name for r in load_manifest(SHARED)]
+    return [extract_panorama_local(read_rgb(SHARED / name)) for name in names]
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process, all its threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--panoramas", type=int, default=10_000)
     parser.add_argument("--queries", type=int, default=60)
     parser.add_argument("--data-dir", type=Path, default=None, help="reuse a seeded directory")
+    parser.add_argument("--local-features", choices=["real", "same", "none"], default="real",
+                        help="local features stored with the seeded panoramas (see above)")
     args = parser.parse_args(argv)
 
     import cv2
@@ -53,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(_env_file=None, data_dir=data_dir)
     if not (data_dir / "panoloc.db").exists():
         t0 = time.perf_counter()
-        seed_synthetic_panoramas(settings, args.panoramas)
-        print(f"seeded {args.panoramas} panoramas in {time.perf_counter() - t0:.0f} s ({data_dir})")
+        seed_synthetic_panoramas(settings, args.panoramas,
+                                 local_features=_local_features(args.local_features))
+        print(f"seeded {args.panoramas} panoramas ({args.local_features} local features) in "
+              f"{time.perf_counter() - t0:.0f} s ({data_dir})")
 
     port = _free_port()
     env = {**os.environ, "PANOLOC_DATA_DIR": str(data_dir)}
@@ -82,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         e2e, stages = [], {}
         with httpx.Client(timeout=60) as client:
             for i, jpeg in enumerate(photos):
+                if i == 3:
+                    cpu0 = _cpu_s(server.pid)
                 t = time.perf_counter()
                 r = client.post(f"{url}/query", files={"image": ("q.jpg", jpeg, "image/jpeg")},
                                 data={"fov_deg": "90", "top_n": "5"})
@@ -90,17 +123,26 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 e2e.append(1e3 * (time.perf_counter() - t))
                 for k, v in r.json()["timings_ms"].items():
-                    stages.setdefault(k, []).append(v)
+                    if v is not None:
+                        stages.setdefault(k, []).append(v)
+        cpu_ms = 1e3 * (_cpu_s(server.pid) - cpu0) / len(e2e)
         n = r.json()["n_panoramas"]
         rows = {"end_to_end": e2e, **stages}
-        print(f"\n## Query latency, default pipeline, {n} panoramas indexed, {len(e2e)} queries\n")
+        verifying = "verify" in stages
+        print(f"\n## Query latency, default pipeline (geometric verification "
+              f"{'on' if verifying else 'off'}, {args.local_features} local features), {n} "
+              f"panoramas indexed, {len(e2e)} queries\n")
         print("| part | p50 ms | p95 ms |\n|---|---:|---:|")
         for k, v in rows.items():
             print(f"| {k} | {np.percentile(v, 50):.1f} | {np.percentile(v, 95):.1f} |")
-        out = REPO / "bench" / "results" / f"query_at_scale_{n}.json"
+        print(f"\nserver CPU time per query (all threads): {cpu_ms:.0f} ms")
+        suffix = "" if verifying else "_noverify"
+        out = REPO / "bench" / "results" / f"query_at_scale_{n}{suffix}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({k: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
-                                   for k, v in rows.items()}, indent=1))
+        result = {k: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
+                  for k, v in rows.items()}
+        result["server_cpu_ms_per_query"] = cpu_ms
+        out.write_text(json.dumps(result, indent=1))
     finally:
         server.terminate()
         server.wait(30)

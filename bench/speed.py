@@ -1,7 +1,9 @@
 """Speed benchmark of panoloc (a benchmark script, not a test).
 
 1. Ingestion seconds per panorama: sliding window (one CNN pass on the panorama) vs 4 and
-   8 gnomonic views (render + CNN), same backbone and resolution (the paper's Table 2).
+   8 gnomonic views (render + CNN), same backbone and resolution (the paper's Table 2); the
+   local features of geometric verification alone and with the CNN pass (what the worker
+   does by default), wall and CPU (all threads) time; their bytes in the descriptor file.
 2. Query latency p50/p95 end-to-end over HTTP: starts the app (API + in-process worker) with
    uvicorn on 127.0.0.1 in a subprocess with a temporary data dir, ingests N panoramas, sends
    M queries with httpx, and splits the time into decode / CNN / search (``timings_ms``).
@@ -56,33 +58,65 @@ def bench_ingestion(n_panos: int, device: str) -> list[dict]:
     settings = get_settings().model_copy(update={"device": device})
     model = VisionModel.from_settings(settings)
     records = load_manifest(SHARED)[:n_panos]
-    images = [resize_panorama(read_rgb(r.path), model.pano_config.height_px) for r in records]
+    originals = [read_rgb(r.path) for r in records]  # the worker detects local features on these
+    images = [resize_panorama(im, model.pano_config.height_px) for im in originals]
     # warm-up (first calls allocate)
     model.extract_panorama(images[0])
+    model.extract_panorama_local(originals[0])
     M.view_windows(model, images[0], 4)
 
     def sync():
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
+    band = f"band ±{model.pano_config.band_lat_deg:g}°"
     rows = []
     for name, fn in [
-        (f"sliding window (band ±{model.pano_config.band_lat_deg:g}°, seamless)",
-         lambda im: model.extract_panorama(im)),
+        (f"sliding window ({band}, seamless)", lambda i: model.extract_panorama(images[i])),
         ("sliding window (full panorama, paper)",
-         lambda im: M.extract_sliding_pass(model, [im], M.paper_pano_config(model))),
-        ("4 gnomonic views (cubemap)", lambda im: M.view_windows(model, im, 4)),
-        ("8 gnomonic views", lambda im: M.view_windows(model, im, 8)),
+         lambda i: M.extract_sliding_pass(model, [images[i]], M.paper_pano_config(model))),
+        ("4 gnomonic views (cubemap)", lambda i: M.view_windows(model, images[i], 4)),
+        ("8 gnomonic views", lambda i: M.view_windows(model, images[i], 8)),
+        (f"local features alone (SIFT, {band}, from the original image)",
+         lambda i: model.extract_panorama_local(originals[i])),
+        ("sliding window + local features (the worker's default)",
+         lambda i: (model.extract_panorama(images[i]), model.extract_panorama_local(originals[i]))),
     ]:
         sync()
-        t0 = time.perf_counter()
-        for im in images:
-            fn(im)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i in range(len(images)):
+            fn(i)
         sync()
         rows.append({"method": name, "device": device, "backbone": model.name,
                      "pano_px": f"{model.pano_width_px}x{model.pano_config.height_px}",
-                     "s_per_pano": (time.perf_counter() - t0) / len(images)})
+                     "s_per_pano": (time.perf_counter() - t0) / len(images),
+                     "cpu_s_per_pano": (time.process_time() - c0) / len(images)})
     return rows
+
+
+def local_feature_bytes(n_panos: int) -> dict:
+    """Bytes the local features add to a panorama's descriptor file (``DescriptorStore``)."""
+    from app.core.config import get_settings
+    from app.eval.dataset import load_manifest
+    from app.eval.make_queries import read_rgb
+    from app.services.model import VisionModel
+    from app.storage import DescriptorStore
+
+    settings = get_settings()
+    model = VisionModel.from_settings(settings)
+    added, counts = [], []
+    with tempfile.TemporaryDirectory(prefix="panoloc-bytes-") as tmp:
+        store = DescriptorStore(settings.model_copy(update={"data_dir": Path(tmp)}))
+        for r in load_manifest(SHARED)[:n_panos]:
+            rgb = read_rgb(r.path)
+            features, local = model.extract_panorama(rgb), model.extract_panorama_local(rgb)
+            store.save(0, features, model.fingerprint)
+            without = store.path(0).stat().st_size
+            store.save(0, features, model.fingerprint, local)
+            added.append(store.path(0).stat().st_size - without)
+            counts.append(len(local))
+    return {"n_panoramas": len(added), "bytes_mean": float(np.mean(added)), "bytes_max": int(max(added)),
+            "keypoints_mean": float(np.mean(counts)), "keypoints_max": int(max(counts))}
 
 
 # --- 2. HTTP query latency -------------------------------------------------------------------
@@ -149,7 +183,7 @@ def bench_http(n_panos: int, n_queries: int) -> dict:
                                 render_queries_for_panorama(read_rgb(r.path), r, i, config)]
                 queries = queries[:n_queries]
                 client.post("/query", files={"image": ("q.jpg", queries[0], "image/jpeg")})  # warm-up
-                wall, parts = [], {"decode": [], "cnn": [], "search": [], "total": []}
+                wall, parts = [], {"decode": [], "cnn": [], "search": [], "verify": [], "total": []}
                 for jpeg in queries:
                     t = time.perf_counter()
                     resp = client.post("/query", files={"image": ("q.jpg", jpeg, "image/jpeg")},
@@ -158,7 +192,7 @@ def bench_http(n_panos: int, n_queries: int) -> dict:
                     resp.raise_for_status()
                     timings = resp.json()["timings_ms"]
                     for k in parts:
-                        if k in timings:
+                        if timings.get(k) is not None:
                             parts[k].append(float(timings[k]))
         finally:
             proc.terminate()
@@ -364,9 +398,13 @@ def main(argv: list[str] | None = None) -> int:
             rows += bench_ingestion(n_panos, "cuda")
         report["ingestion"] = rows
         print("\n## Ingestion (Table 2)\n")
-        print(_md(["method", "device", "backbone", "panorama", "s / pano"],
-                  [[r["method"], r["device"], r["backbone"], r["pano_px"], f"{r['s_per_pano']:.3f}"]
-                   for r in rows]))
+        print(_md(["method", "device", "backbone", "panorama", "s / pano", "CPU s / pano"],
+                  [[r["method"], r["device"], r["backbone"], r["pano_px"], f"{r['s_per_pano']:.3f}",
+                    f"{r['cpu_s_per_pano']:.3f}"] for r in rows]))
+        b = report["local_feature_bytes"] = local_feature_bytes(n_panos)
+        print(f"\nlocal features in the descriptor file: {b['bytes_mean']:,.0f} B per panorama on "
+              f"average, at most {b['bytes_max']:,} ({b['keypoints_mean']:.0f} keypoints on average, "
+              f"{b['n_panoramas']} panoramas)")
     if "http" not in args.skip:
         h = bench_http(n_panos=3 if args.quick else 10, n_queries=5 if args.quick else 40)
         report["http"] = h

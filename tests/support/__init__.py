@@ -137,11 +137,13 @@ def insert_panorama(settings: Settings, engine: Engine, image: bytes, lat: float
 
 
 def seed_synthetic_panoramas(settings, n: int, seed: int = 0, lat0: float = 47.0,
-                             spacing_deg: float = 0.001) -> list[int]:
+                             spacing_deg: float = 0.001, local_features=None) -> list[int]:
     """``n`` READY panoramas whose descriptors are synthetic: one panorama really extracted
     by the settings' model, then per panorama its windows and band perturbed with noise
     (re-normalised), written with `DescriptorStore` and recorded in the DB with the model's
-    fingerprint, as the worker would. Returns their ids. All share one stored image."""
+    fingerprint, as the worker would. Returns their ids. All share one stored image.
+    ``local_features`` (a sequence of `PanoramaLocalFeatures`): stored with them, panorama
+    ``i`` gets item ``i % len``; None: none are stored."""
     import dataclasses
     import hashlib
 
@@ -186,7 +188,8 @@ def seed_synthetic_panoramas(settings, n: int, seed: int = 0, lat0: float = 47.0
             windows=WindowSet(descriptors=desc, yaw_deg=windows.yaw_deg, fov_deg=windows.fov_deg,
                               width_cells=windows.width_cells, start_cell=windows.start_cell),
         )
-        rel = store.save(pid, features, model.fingerprint)
+        local = local_features[(pid - ids[0]) % len(local_features)] if local_features else None
+        rel = store.save(pid, features, model.fingerprint, local)
         assert rel == store.relative_path(pid)
     with session_scope(engine) as session:
         for row in session.query(Panorama).filter(Panorama.id.in_(ids)):
