@@ -249,7 +249,9 @@ class DescriptorStore:
         return self._write(panorama_id, arrays)
 
     def _local_arrays(self, local_features: PanoramaLocalFeatures) -> dict[str, np.ndarray]:
-        return {**local_features.to_arrays(), LOCAL_CONFIG_KEY: np.array(self._local_config_json)}
+        # The config as bytes (dtype S): a str array takes 4 bytes per character.
+        config = np.array(self._local_config_json.encode())
+        return {**local_features.to_arrays(), LOCAL_CONFIG_KEY: config}
 
     def _write(self, panorama_id: int, arrays: dict[str, np.ndarray]) -> str:
         with _atomic_file(self.path(panorama_id), self.tmp_dir, "descriptors") as fh:
@@ -285,8 +287,8 @@ class DescriptorStore:
         if LOCAL_CONFIG_KEY not in data.files or any(k not in data.files for k in LOCAL_ARRAY_KEYS):
             return False
         try:
-            return json.loads(str(data[LOCAL_CONFIG_KEY])) == json.loads(self._local_config_json)
-        except json.JSONDecodeError:
+            return json.loads(data[LOCAL_CONFIG_KEY].item()) == json.loads(self._local_config_json)
+        except (json.JSONDecodeError, TypeError, UnicodeDecodeError):
             return False
 
     def load(self, panorama_id: int) -> StoredDescriptors:

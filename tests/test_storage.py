@@ -188,7 +188,7 @@ def test_local_features_round_trip_in_the_descriptor_file(settings):
     np.testing.assert_allclose(stored.local_features.lonlat_deg, local.lonlat_deg, atol=0.07)
     assert store.has_current_local_features(1)
     with np.load(store.path(1)) as data:  # the config that made them travels with them
-        assert json.loads(str(data["local_config"])) == dataclasses.asdict(LocalFeatureConfig())
+        assert json.loads(data["local_config"].item()) == dataclasses.asdict(LocalFeatureConfig())
 
 
 def test_absent_or_stale_local_features_load_as_none(settings):
