@@ -153,8 +153,9 @@ class QueryTimingsPublic(BaseModel):
     search: float
     total: float
     verify: float | None = Field(
-        None, description="Geometric verification: the photo's local features plus matching "
-        "and fitting the top candidates; null when it is off (PANOLOC_GEOMETRIC_VERIFICATION).",
+        None, description="Geometric verification: the photo's local features (extracted while "
+        "the index is searched, so partly hidden in total) plus matching and fitting the top "
+        "candidates; null when it is off (PANOLOC_GEOMETRIC_VERIFICATION) or nothing was ranked.",
     )
 
 

@@ -13,8 +13,9 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any, TypeVar
 
@@ -165,11 +166,15 @@ class VisionModel:
     def run(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Run ``fn`` on the model's torch thread (one call at a time: torch already uses
         every core for one) and return its result; exceptions propagate."""
+        return self.submit(fn, *args, **kwargs).result()
+
+    def submit(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future[T]:
+        """`run` without waiting: the future of ``fn``'s result on the model's thread."""
         def call() -> T:
             with torch.inference_mode():
                 return fn(*args, **kwargs)
 
-        return self._executor.submit(call).result()
+        return self._executor.submit(call)
 
     def extract_panorama(self, image: np.ndarray) -> PanoramaFeatures:
         """Equirectangular RGB -> feature band + sliding-window descriptors (one CNN pass)."""
@@ -184,7 +189,20 @@ class VisionModel:
 
     def describe_query_local(self, image: np.ndarray, fov_deg: float) -> QueryLocalFeatures:
         """Perspective RGB photo -> its local features (bearings), on the model's thread."""
-        return self.run(extract_query_local, image, fov_deg, self.local_config)
+        return self.submit_query_local(image, fov_deg).result()[0]
+
+    def submit_query_local(
+        self, image: np.ndarray, fov_deg: float
+    ) -> Future[tuple[QueryLocalFeatures, float]]:
+        """`describe_query_local` without waiting (the service searches the index meanwhile:
+        FAISS scans one query on one core, SIFT gets the other): a future of ``(features,
+        milliseconds the extraction took)``."""
+        def timed() -> tuple[QueryLocalFeatures, float]:
+            t0 = time.perf_counter()
+            local = extract_query_local(image, fov_deg, self.local_config)
+            return local, 1e3 * (time.perf_counter() - t0)
+
+        return self.submit(timed)
 
     def describe_query(
         self, image: np.ndarray, fov_deg: float, fov_source: str = "request",

@@ -2,10 +2,11 @@
 
 Flow: decode (header-checked) -> choose the FOV (request > EXIF > default) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
-(restricted to the GPS prior when given) -> the vision core's ranking (`app.vision.localize`:
-best window per panorama, optional spatial re-scoring / rendered re-ranking, heading
-refinement) -> group panoramas closer than ``position_merge_m`` into one position, scored
-by its best panorama.
+(restricted to the GPS prior when given; meanwhile the model thread extracts the query's local
+features for geometric verification) -> the vision core's ranking (`app.vision.localize`:
+best window per panorama, optional spatial re-scoring, geometric verification, rendered
+re-ranking, heading refinement) -> group panoramas closer than ``position_merge_m`` into one
+position, scored by its best panorama.
 """
 
 from __future__ import annotations
@@ -128,9 +129,9 @@ def locate(
     # The ranking compares the query with windows in the index's space (whitened or not).
     query = replace(query, search_descriptor=index.to_search_space(query.descriptor[None])[0])
     t = lap("cnn", t)
-    if model.rank_options.geometric_verification:
-        query = replace(query, local=model.describe_query_local(decoded.rgb, fov))
-        t = lap("verify", t)  # + the verification stage's own time, below
+    # The query's local features are extracted while the index is searched (another core).
+    local_job = (model.submit_query_local(decoded.rgb, fov)
+                 if model.rank_options.geometric_verification else None)
 
     allowed = ids_within(session, prior) if prior is not None else None
     positions: list[_Position] = []
@@ -149,6 +150,10 @@ def locate(
             ]
             candidates = [c for c in candidates if c is not None]
             t = lap("load", t)
+            if local_job is not None and query.local is None:
+                local, timings["verify"] = local_job.result()
+                query = replace(query, local=local)
+                t = time.perf_counter()  # its own time (overlapping the search) is "verify"
             stage_ms: dict[str, float] = {}
             ranked = model.rank(query, candidates, timings_ms=stage_ms)
             t = lap("rank", t)
@@ -160,6 +165,8 @@ def locate(
             if len(positions) >= top_n or len(hits) < n_candidates:
                 break
             n_candidates *= 4
+    if local_job is not None:
+        local_job.cancel()  # not needed after all (nothing to rank) and not started yet
     timings.setdefault("search", 0.0)
     results = [_result(p, prior, fov) for p in positions[:top_n]]
     timings["total"] = (time.perf_counter() - started) * 1000.0

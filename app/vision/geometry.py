@@ -136,7 +136,9 @@ def ratio_matches(
     """
     if len(query_desc) == 0 or len(pano_desc) < 2:
         return np.zeros(0, int), np.zeros(0, int)
-    sim = query_desc @ pano_desc.T  # Nq x Np
+    # A contiguous transpose: OpenBLAS's threaded sgemm on the transposed VIEW took ~6 ms of
+    # CPU for 215 x 167 x 128 on 2 busy cores, against 0.2 ms this way.
+    sim = query_desc @ np.ascontiguousarray(pano_desc.T)  # Nq x Np
     rows = np.arange(len(sim))
     best = np.argmax(sim, axis=1)
     s1 = sim[rows, best]

@@ -14,10 +14,7 @@ a. ``score_windows``: every candidate's score is its best window's cosine with t
 b. ``spatial_stage`` (``spatial_rescoring``): for the top ``rerank_k`` candidates with a stored
    band, score = mean(window score, ``rerank.spatial_rescore`` score); the yaw becomes the
    spatial one.
-c. ``blend_stage`` (``rerank_blend > 0``): for the top ``rerank_k`` candidates with an image,
-   render the view at their current yaw and FOV (at the query's pixel size), describe it like
-   a query, score = ``(1 - b) * score + b * rendered``.
-c0. ``geometric_verify_stage`` (``geometric_verification``; needs ``QueryFeatures.local`` and
+b2. ``geometric_verify_stage`` (``geometric_verification``; needs ``QueryFeatures.local`` and
    the candidates' ``local_features``): the top ``verify_k`` candidates' local features are
    matched with the query's inside their current heading window and a robust model is
    fitted (``geometry.verify_candidates``); ``geometry.gate`` decides which are DECISIVELY
@@ -28,6 +25,9 @@ c0. ``geometric_verify_stage`` (``geometric_verification``; needs ``QueryFeature
    changes. Stages written per verified candidate: ``inliers``, ``verified`` (1.0 decisive,
    else 0.0) and, when the model gave a heading, ``verified_yaw_deg``. The later rendering
    stages leave decisive candidates alone (their score and heading are the geometry's).
+c. ``blend_stage`` (``rerank_blend > 0``): for the top ``rerank_k`` candidates with an image,
+   render the view at their current yaw and FOV (at the query's pixel size), describe it like
+   a query, score = ``(1 - b) * score + b * rendered``.
 d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_results``
    results, choose the heading among up to ``verify_candidates`` distinct window headings
    (``heading.candidate_yaws``, at least ``min_sep_deg`` apart) by rendered views, then refine
@@ -36,9 +36,9 @@ d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_r
    through the last three rendered scores. The score is not changed by this stage; the
    heading is.
 
-Stages b and c re-order only the top ``rerank_k`` block, c0 only the top ``verify_k``: the
+Stages b and c re-order only the top ``rerank_k`` block, b2 only the top ``verify_k``: the
 candidates below keep their window order and stay below (their scores are on the window
-scale only). Stage c0 runs after b and before c.
+scale only).
 
 The window stage compares ``query.window_descriptor`` with the candidates' windows: the
 caller hands both in the same space (raw, or both whitened by the index's transform). Rendered
@@ -111,7 +111,7 @@ class RankOptions:
     refine_max_steps: int = 3
     #: Then one more parabola at a quarter stride (3 renders).
     refine_fine: bool = True
-    #: Geometric verification of the top ``verify_k`` (stage c0); runs only when the query
+    #: Geometric verification of the top ``verify_k`` (stage b2); runs only when the query
     #: has local features (``QueryFeatures.local``).
     geometric_verification: bool = True
     verify_k: int = 10
@@ -268,7 +268,7 @@ def verified_score(inliers: float) -> float:
 
 
 def geometric_verify_stage(work: list[_Work], query: QueryFeatures, options: RankOptions) -> list[_Work]:
-    """Stage c0: verify the top ``verify_k`` geometrically and move the decisive ones first
+    """Stage b2: verify the top ``verify_k`` geometrically and move the decisive ones first
     (see the module docstring)."""
     top = work[: options.verify_k]
     if query.local is None or not any(w.candidate.local_features is not None for w in top):

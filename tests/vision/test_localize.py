@@ -137,7 +137,7 @@ def test_bad_options():
         RankOptions(rerank_blend=1.5)
 
 
-# --- geometric verification (stage c0) ---------------------------------------------------------
+# --- geometric verification (stage b2) ---------------------------------------------------------
 
 #: The view is taken at -52°; the CNN windows (15° apart) put it at -60°.
 TRUE_YAW_DEG, WINDOW_YAW_DEG, QUERY_FOV_DEG = -52.0, -60.0, 75.0
