@@ -136,9 +136,11 @@ def ratio_matches(
     """
     if len(query_desc) == 0 or len(pano_desc) < 2:
         return np.zeros(0, int), np.zeros(0, int)
-    # A contiguous transpose: OpenBLAS's threaded sgemm on the transposed VIEW took ~6 ms of
-    # CPU for 215 x 167 x 128 on 2 busy cores, against 0.2 ms this way.
-    sim = query_desc @ np.ascontiguousarray(pano_desc.T)  # Nq x Np
+    # cv2.gemm, not numpy's matmul: OpenBLAS's threaded sgemm took 4-8 ms of CPU for this
+    # 215 x 167 x 128 product on 2 busy cores (its threads wait for a core), cv2.gemm 0.3 ms.
+    sim = cv2.gemm(np.ascontiguousarray(query_desc, dtype=np.float32),
+                   np.ascontiguousarray(pano_desc, dtype=np.float32), 1.0, None, 0.0,
+                   flags=cv2.GEMM_2_T)  # Nq x Np
     rows = np.arange(len(sim))
     best = np.argmax(sim, axis=1)
     s1 = sim[rows, best]

@@ -90,9 +90,11 @@ class Candidate:
 @dataclass(frozen=True)
 class RankOptions:
     """Which stages run (see the module docstring). The field defaults are this module's own
-    (heading verification on, spatial re-scoring off); the SERVICE's defaults are the measured
-    best and come from `Settings` (spatial re-scoring on, rendered heading verification off:
-    `app.services.model.rank_options_from_settings`, docs/eval-sanity.md)."""
+    (heading verification on, spatial re-scoring off, geometric verification on: it acts only
+    where the query and candidates have local features); the SERVICE's defaults are the
+    measured best and come from `Settings` (spatial re-scoring on, rendered heading
+    verification off: `app.services.model.rank_options_from_settings`, docs/eval-sanity.md;
+    geometric verification and its gate: the issue-10 measurements)."""
 
     spatial_rescoring: bool = False
     heading_verify: bool = True
