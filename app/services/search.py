@@ -4,10 +4,11 @@ Flow: check the photo's shape from its header (`check_query_shape`) -> decode (p
 header-checked) -> choose the FOV (request > EXIF > default) -> check its size at the
 panoramas' scale (`check_query_shape`) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
-(restricted to the GPS prior when given) -> the vision core's ranking (`app.vision.localize`:
-best window per panorama, optional spatial re-scoring / rendered re-ranking, heading
-refinement) -> group panoramas closer than ``position_merge_m`` into one position, scored
-by its best panorama.
+(restricted to the GPS prior when given; meanwhile the model thread extracts the query's local
+features for geometric verification) -> the vision core's ranking (`app.vision.localize`:
+best window per panorama, optional spatial re-scoring, geometric verification, rendered
+re-ranking, heading refinement) -> group panoramas closer than ``position_merge_m`` into one
+position, scored by its best panorama.
 
 The photo arrives as bytes and is never written anywhere: a query needs no disk.
 
@@ -163,10 +164,13 @@ def locate(
     check_query_shape(settings, decoded.width, decoded.height, fov, model.pano_width_px,
                       model.backbone.output_stride)
     t = lap("decode", t)
-    query = model.describe_query(decoded.rgb, fov, fov_source)
+    query = model.describe_query(decoded.rgb, fov, fov_source, with_local=False)
     # The ranking compares the query with windows in the index's space (whitened or not).
     query = replace(query, search_descriptor=index.to_search_space(query.descriptor[None])[0])
     t = lap("cnn", t)
+    # The query's local features are extracted while the index is searched (another core).
+    local_job = (model.submit_query_local(decoded.rgb, fov)
+                 if model.rank_options.geometric_verification else None)
 
     allowed = ids_within(session, prior) if prior is not None else None
     positions: list[_Position] = []
@@ -185,13 +189,23 @@ def locate(
             ]
             candidates = [c for c in candidates if c is not None]
             t = lap("load", t)
-            ranked = model.rank(query, candidates)
+            if local_job is not None and query.local is None:
+                local, timings["verify"] = local_job.result()
+                query = replace(query, local=local)
+                t = time.perf_counter()  # its own time (overlapping the search) is "verify"
+            stage_ms: dict[str, float] = {}
+            ranked = model.rank(query, candidates, timings_ms=stage_ms)
             t = lap("rank", t)
+            if "verify" in stage_ms:  # reported under "verify"; "rank" is the other stages
+                timings["rank"] -= stage_ms["verify"]
+                timings["verify"] = timings.get("verify", 0.0) + stage_ms["verify"]
             positions = group_positions(ranked, rows, settings.position_merge_m)
             # Enough positions, or nothing more to fetch: done.
             if len(positions) >= top_n or len(hits) < n_candidates:
                 break
             n_candidates *= 4
+    if local_job is not None:
+        local_job.cancel()  # not needed after all (nothing to rank) and not started yet
     timings.setdefault("search", 0.0)
     results = [_result(p, prior, fov) for p in positions[:top_n]]
     timings["total"] = (time.perf_counter() - started) * 1000.0
@@ -235,6 +249,7 @@ def _candidate(
         pano_heading_deg=row.heading_deg,
         # Rendering stages skip a candidate whose original image is gone.
         load_image=(lambda: cache.get(image_path, pano_width_px)) if has_image else None,
+        local_features=stored.local_features,
     )
 
 
