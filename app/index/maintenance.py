@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 from sqlalchemy import Engine, select
 
-from app.core.config import Settings
 from app import jobs
+from app.core.config import Settings
 from app.core.db import get_engine, run_migrations, session_scope
-from app.index import PanoramaIndex
 from app.exceptions import PanolocError
+from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.storage import DescriptorStore, ImageStore
 from app.vision.local_features import PanoramaLocalFeatures
@@ -28,19 +28,21 @@ logger = logging.getLogger(__name__)
 def requeue_stale(engine: Engine, descriptors: DescriptorStore, fingerprint_hash: str) -> int:
     """Queue again every ready panorama whose descriptors were made by another model (not
     ``fingerprint_hash``) or whose descriptor file is missing; returns how many. Until a
-    worker has re-extracted them they are not searchable."""
-    requeued = 0
+    worker has re-extracted them they are not searchable. One guarded requeue
+    (`app.jobs.requeue_where`): a row that stopped being ready meanwhile is left alone."""
     with session_scope(engine) as session:
-        rows = session.scalars(
-            select(Panorama).where(Panorama.status == PanoramaStatus.READY.value)
+        rows = session.execute(
+            select(Panorama.id, Panorama.model_fingerprint)
+            .where(Panorama.status == PanoramaStatus.READY.value)
         ).all()
-        for row in rows:
-            if row.model_fingerprint != fingerprint_hash or not descriptors.exists(row.id):
-                row.status = PanoramaStatus.QUEUED.value
-                row.attempts = 0
-                row.error = None
-                requeued += 1
-    return requeued
+        stale = [pid for pid, fp in rows if fp != fingerprint_hash or not descriptors.exists(pid)]
+        # In chunks: a model change makes every panorama stale, and SQLite binds at most
+        # 32766 parameters per statement.
+        return sum(
+            jobs.requeue_where(session, Panorama.id.in_(stale[i:i + 500]),
+                               Panorama.status == PanoramaStatus.READY.value)
+            for i in range(0, len(stale), 500)
+        )
 
 
 def requeue_failed(engine: Engine) -> int:
