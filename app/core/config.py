@@ -79,6 +79,26 @@ class Settings(BaseSettings):
         "SQfp16", description="FAISS factory string: SQfp16 (exhaustive), Flat, IVF1024,PQ32, ..."
     )
     index_nprobe: int = Field(16, ge=1, description="IVF lists visited per search.")
+    # compact = coarse-to-fine (app/index/compact_index.py, docs/index-scale.md): ~1.2 KB of
+    # RAM per panorama instead of 92 KB, windows memory-mapped from <data_dir>/index/.
+    index_mode: Literal["exact", "compact"] = Field(
+        "exact", description="exact: every window in RAM; compact: exact below "
+        "index_compact_min_panoramas, then a coarse index + exact re-scoring from disk."
+    )
+    index_compact_min_panoramas: int = Field(
+        20_000, ge=1, description="compact mode trains its coarse index at this many panoramas."
+    )
+    index_compact_factory: str = Field(
+        "IVF{nlist},PQ32", description="FAISS factory of the coarse index ({nlist}: lists)."
+    )
+    index_compact_nlist: int = Field(0, ge=0, description="Coarse IVF lists; 0 = ~sqrt(vectors), <= 1024.")
+    index_compact_nprobe: int = Field(16, ge=1, description="Coarse IVF lists visited per search.")
+    index_compact_window_step: int = Field(
+        3, ge=1, description="Every n-th window (per FOV, in yaw order) goes into the coarse index."
+    )
+    index_compact_candidates: int = Field(
+        200, ge=1, description="Panoramas re-scored exactly after the coarse search."
+    )
     default_query_fov_deg: float = Field(
         90.0, gt=0, lt=180, description="Query FOV when neither the request nor EXIF gives one."
     )

@@ -1,0 +1,227 @@
+"""The compact (coarse-to-fine) index: the same top panorama as exact search, exact scores,
+GPS prior, known FOV, remove, incremental adds after training, the conversion from exact at
+the threshold, snapshot round trip and rebuild on mismatch; its float16 window store."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.index import PanoramaIndex
+from app.index.compact_index import CompactConfig, CompactIndex, auto_nlist, coarse_rows
+from app.index.window_store import WindowStore
+from app.storage import DescriptorStore
+from tests.index.support import DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, brute_force, make_ready
+
+#: Few candidates, so the coarse stage decides what the fine stage sees (with 200 every
+#: panorama of these small databases would be a candidate).
+COMPACT = {
+    "index_mode": "compact", "index_compact_min_panoramas": 20,
+    "index_compact_factory": "IVF{nlist},PQ8x4", "index_compact_window_step": 1,
+    "index_compact_candidates": 4,
+}
+
+
+def compact_settings(db_settings, **overrides):
+    return db_settings.model_copy(update={**COMPACT, **overrides})
+
+
+def window_queries(settings, ids, n: int, seed: int = 5, noise: float = 0.05, with_fov=False):
+    """``(source panorama, query[, FOV of its window])``: a stored window of a random
+    panorama, slightly perturbed."""
+    rng = np.random.default_rng(seed)
+    store = DescriptorStore(settings)
+    out = []
+    for _ in range(n):
+        pid = int(rng.choice(ids))
+        windows = store.load(pid).windows
+        w = rng.integers(len(windows.descriptors))
+        q = windows.descriptors[w] + noise * rng.normal(size=DIM).astype(np.float32)
+        q /= np.linalg.norm(q)
+        out.append((pid, q, float(windows.fov_deg[w])) if with_fov else (pid, q))
+    return out
+
+
+def assert_exact_scores(settings, got, q, fov_deg=None):
+    """Every returned score is the panorama's exact best window score (float16 storage)."""
+    for pid, score in got:
+        expected = brute_force(settings, [pid], q, 1, fov_deg)[0][1]
+        assert abs(score - expected) < SCORE_ATOL
+    assert [s for _, s in got] == sorted((s for _, s in got), reverse=True)
+
+
+@pytest.fixture
+def compact_db(db_settings, db_engine):
+    """24 ready panoramas of 12 windows at three FOVs, and a compact index over them."""
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(24)]
+    settings = compact_settings(db_settings)
+    index = PanoramaIndex(settings, FP)
+    index.rebuild(db_engine)
+    return settings, ids, index
+
+
+def test_compact_finds_the_exact_top_panorama_with_exact_scores(compact_db, db_engine):
+    settings, ids, index = compact_db
+    assert index.is_compact and index.n_panoramas == 24 and len(index) == 24 * N_WINDOWS
+    exact = PanoramaIndex(settings.model_copy(update={"index_mode": "exact"}), FP)
+    exact.rebuild(db_engine)
+    assert not exact.is_compact
+    for source, q in window_queries(settings, ids, 20):
+        got = index.search(q, 3)
+        assert got[0][0] == exact.search(q, 1)[0][0] == source
+        assert_exact_scores(settings, got, q)
+
+
+def test_compact_honours_allowed_ids_and_the_query_fov(compact_db):
+    settings, ids, index = compact_db
+    for source, q, window_fov in window_queries(settings, ids, 10, seed=7, with_fov=True):
+        small = {ids[0], ids[5], source}  # a small prior: scored exactly, no coarse stage
+        expected = brute_force(settings, sorted(small), q, 3)
+        got = index.search(q, 3, allowed_ids=small | {99999})
+        assert [p for p, _ in got] == [p for p, _ in expected]
+        # The query's FOV known (a bit off its window's): only that FOV's windows are scored.
+        got = index.search(q, 2, fov_deg=window_fov + 7.0)
+        assert got[0][0] == source == brute_force(settings, ids, q, 1, window_fov)[0][0]
+        assert_exact_scores(settings, got, q, window_fov)
+        for fov in FOVS:  # another FOV: still that FOV's exact scores
+            assert_exact_scores(settings, index.search(q, 2, fov_deg=fov), q, fov)
+    assert index.search(q, 3, allowed_ids=set()) == []
+
+
+def test_a_large_prior_goes_through_the_coarse_stage_with_a_selector(tmp_path):
+    rng = np.random.default_rng(0)
+    fov = np.repeat(np.asarray(FOVS), 4)
+    x = rng.normal(size=(60, 12, DIM)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=2, keepdims=True)
+    config = CompactConfig(factory="IVF{nlist},PQ8x4", window_step=1, candidates=3,
+                           exact_max_panoramas=0)
+    index = CompactIndex.build(((p, x[p], fov) for p in range(60)), 60, config, tmp_path)
+    even = set(range(0, 60, 2))
+    for p in range(0, 60, 5):
+        q = x[p, p % 12]  # a stored window: an even panorama is found, an odd one never
+        got = index.search(q[None], 3, allowed_ids=even)
+        assert len(got) == 3 and {pid for pid, _ in got} <= even
+        assert (got[0][0] == p) == (p % 2 == 0)
+
+
+def test_remove_forgets_at_once_and_adds_after_training_are_found(compact_db, db_engine):
+    settings, ids, index = compact_db
+    source, q = window_queries(settings, ids, 1, seed=11)[0]
+    assert index.search(q, 1)[0][0] == source
+    assert index.remove(source) and not index.remove(source)
+    assert source not in {p for p, _ in index.search(q, 30)}
+    assert len(index) == 23 * N_WINDOWS
+    new = [make_ready(settings, db_engine, seed, fovs=FOVS) for seed in range(100, 104)]
+    assert index.sync(db_engine) is True  # added to the trained index: no retraining
+    assert index.is_compact and set(new) <= index.panorama_ids and source not in index.panorama_ids
+    for pid, q in window_queries(settings, new, 8, seed=12):
+        got = index.search(q, 2)
+        assert got[0][0] == pid
+        assert_exact_scores(settings, got, q)
+
+
+def test_exact_index_converts_to_compact_when_it_reaches_the_threshold(db_settings, db_engine):
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(18)]
+    settings = compact_settings(db_settings)
+    index = PanoramaIndex(settings, FP)
+    index.rebuild(db_engine)
+    assert not index.is_compact  # 18 < 20: exact
+    exact_answers = [index.search(q, 3) for _, q in window_queries(settings, ids, 6)]
+    ids += [make_ready(settings, db_engine, seed, fovs=FOVS) for seed in range(18, 22)]
+    assert index.sync(db_engine) is True
+    assert index.is_compact and index.n_panoramas == 22 and len(index) == 22 * N_WINDOWS
+    for (source, q), before in zip(window_queries(settings, ids[:18], 6), exact_answers):
+        got = index.search(q, 3)
+        assert got[0][0] == before[0][0] == source
+        assert_exact_scores(settings, got, q)
+    # The windows read back from the exact index are the ones the descriptor files hold.
+    store = DescriptorStore(settings)
+    x, fov = index.windows_index.store.windows(ids[3])
+    np.testing.assert_allclose(np.asarray(x, np.float32), store.load(ids[3]).windows.descriptors,
+                               atol=1e-3)
+
+
+def test_compact_snapshot_round_trip_and_rebuild_on_mismatch(compact_db, db_engine):
+    settings, ids, index = compact_db
+    index.remove(ids[0])
+    index.snapshot()
+    index_dir = settings.index_dir
+    manifest = json.loads((index_dir / "manifest.json").read_text())
+    assert manifest["mode"] == "compact" and len(manifest["coarse"]) == len(FOVS)
+    # The snapshot lists 23 panoramas, the DB has 24 ready: stale, rebuilt (then snapshotted).
+    fresh = PanoramaIndex(settings, FP)
+    assert fresh.load_or_rebuild(db_engine) == "rebuilt" and fresh.n_panoramas == 24
+
+    loaded = PanoramaIndex(settings, FP)
+    assert loaded.load_or_rebuild(db_engine) == "loaded"
+    assert loaded.is_compact and loaded.n_panoramas == 24 and len(loaded) == len(fresh)
+    for _, q in window_queries(settings, ids, 8, seed=3):
+        for fov in (None, 90.0):
+            assert loaded.search(q, 3, fov_deg=fov) == fresh.search(q, 3, fov_deg=fov)
+    # A loaded index is live: remove and add work on the restored coarse indices and store.
+    assert loaded.remove(ids[1]) and ids[1] not in loaded.panorama_ids
+    new = make_ready(settings, db_engine, 200, fovs=FOVS)
+    loaded.sync(db_engine)
+    (pid, q), = window_queries(settings, [new], 1)
+    assert loaded.search(q, 1)[0][0] == new
+
+    # Mismatch: other compact settings, exact mode, a corrupt coarse file, a missing segment.
+    assert PanoramaIndex(compact_settings(settings, index_compact_window_step=2), FP) \
+        .load_or_rebuild(db_engine) == "rebuilt"
+    assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "rebuilt"  # step 2's
+    assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "loaded"
+    exact = PanoramaIndex(settings.model_copy(update={"index_mode": "exact"}), FP)
+    assert exact.load_or_rebuild(db_engine) == "rebuilt" and not exact.is_compact
+    # An exact snapshot: a compact-mode start loads it and converts it (25 >= 20 panoramas).
+    converted = PanoramaIndex(settings, FP)
+    assert converted.load_or_rebuild(db_engine) == "loaded" and converted.is_compact
+    converted.snapshot()
+    manifest = json.loads((index_dir / "manifest.json").read_text())
+    path = index_dir / manifest["coarse"][0]["file"]
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+    manifest = json.loads((index_dir / "manifest.json").read_text())
+    (index_dir / f"{manifest['store']['segments'][0]['name']}.f16").unlink()
+    assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+
+
+def test_window_store_flush_compact_and_restore(tmp_path):
+    rng = np.random.default_rng(1)
+    store = WindowStore(tmp_path, DIM, max_pending_bytes=1 << 30)
+    fov = np.repeat(np.asarray(FOVS), 4).astype(np.float32)
+    x = {p: rng.normal(size=(12, DIM)).astype(np.float32) for p in range(10)}
+    for p in range(6):
+        store.add(p, x[p], fov)
+    store.flush()
+    for p in range(6, 10):
+        store.add(p, x[p], fov)  # pending, in RAM
+    q = rng.normal(size=DIM).astype(np.float32)
+    expected = np.array([(x[p] @ q).max() for p in range(10)])
+    np.testing.assert_allclose(store.best_scores(list(range(10)), q), expected, atol=1e-2)
+    only_90 = np.array([(x[p][4:8] @ q).max() for p in range(10)])
+    np.testing.assert_allclose(store.best_scores(list(range(10)), q, 90.0), only_90, atol=1e-2)
+    assert np.isneginf(store.best_scores([0], q, 75.0)).all()  # no window of that FOV
+    for p in range(4):
+        store.remove(p)  # 4 of the first segment's 6 panoramas dead
+    store.flush()
+    assert len(store.segments) == 2 and store.compact() == 1 and len(store.segments) == 2
+    assert store.live_rows == store.total_rows == 6 * 12
+    restored = WindowStore.restore(tmp_path, store.describe(), store.location_arrays())
+    np.testing.assert_array_equal(restored.best_scores(list(range(4, 10)), q),
+                                  store.best_scores(list(range(4, 10)), q))
+    with pytest.raises(ValueError):
+        bad = store.describe()
+        bad["segments"][0]["rows"] += 1
+        WindowStore.restore(tmp_path, bad, store.location_arrays())
+
+
+def test_coarse_rows_take_every_step_th_window_per_fov_and_nlist_grows_with_size():
+    fov = np.repeat(np.asarray(FOVS), 6)
+    rows = coarse_rows(fov, 3)
+    assert {k: v.tolist() for k, v in rows.items()} == {60.0: [0, 3], 90.0: [6, 9], 120.0: [12, 15]}
+    assert auto_nlist(100) == 16 and auto_nlist(1_600_000) == 1024 and auto_nlist(10**9) == 1024
+    assert auto_nlist(160_000) == 512
