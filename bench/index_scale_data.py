@@ -11,7 +11,9 @@ FOV 60-100 deg, photometric change, JPEG) and described twice: at their FOV (kno
 source "request") and at the default 90 deg (unknown FOV, source "default").
 
 Synthetic panoramas (`SyntheticPanoramas`): panorama ``i`` >= n_real is real panorama
-``base(i)`` turned by a random yaw (its windows circularly shifted by ``shift(i)`` columns
+``base(i)`` — one of the 44 cc0-panoramas that are not copies of a cc0-series member, so a
+cross-capture query never meets a copy of the member it was rendered from (left out of the
+database by its protocol) — turned by a random yaw (its windows circularly shifted by ``shift(i)`` columns
 within each FOV, its band rolled by as many columns: exactly what turning the camera does to
 the sliding windows), plus Gaussian noise of ``sigma`` times the per-dimension spread of the
 real windows, then L2-renormalised. The noise comes from a fixed pool of ``n_noise`` noise
@@ -37,6 +39,8 @@ SHARED = REPO / ".." / "shared" / "data"
 CACHE = Path("/work/notes/cache/i12")
 sys.path.insert(0, str(REPO))
 
+#: Version of the synthetic recipe (in the names of cached ground truths).
+RECIPE = "r2"
 #: cc0-panoramas that are copies of cc0-series members (/work/notes/i10-twins.md): left out
 #: of the cross-capture answers (the cross-capture protocol's suggested fix).
 TWINS = ("ph_kiara_1_dawn.jpg", "ph_kloppenheim_05.jpg", "ph_moonless_golf.jpg",
@@ -134,6 +138,8 @@ class SyntheticPanoramas:
         n_win, dim = real.windows.shape[1:]
         self.n_windows, self.dim = n_win, dim
         rng = np.random.default_rng(seed)
+        bases = np.array([i for i, (name, series) in enumerate(zip(real.names, real.series))
+                          if series is None and name not in TWINS])
         spread = real.windows.reshape(-1, dim).std(axis=0)  # per dimension
         self.noise = (rng.standard_normal((n_noise, n_win, dim), dtype=np.float32)
                       * (sigma * spread).astype(np.float32))
@@ -142,8 +148,8 @@ class SyntheticPanoramas:
         n_cols = min(len(b) for b in self.blocks)
         n_syn = max(0, n - self.n_real)
         # A distinct (base, shift, noise) triple for every synthetic panorama.
-        combos = rng.choice(self.n_real * n_cols * n_noise, size=n_syn, replace=False)
-        self.base = np.concatenate([np.arange(self.n_real), combos // (n_cols * n_noise)])
+        combos = rng.choice(len(bases) * n_cols * n_noise, size=n_syn, replace=False)
+        self.base = np.concatenate([np.arange(self.n_real), bases[combos // (n_cols * n_noise)]])
         self.shift = np.concatenate([np.zeros(self.n_real, int), (combos // n_noise) % n_cols])
         self.noise_of = np.concatenate([np.zeros(self.n_real, int), combos % n_noise])
         # The column permutation of each shift, per FOV block.

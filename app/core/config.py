@@ -94,7 +94,7 @@ class Settings(BaseSettings):
     index_compact_nlist: int = Field(0, ge=0, description="Coarse IVF lists; 0 = ~sqrt(vectors), <= 1024.")
     index_compact_nprobe: int = Field(16, ge=1, description="Coarse IVF lists visited per search.")
     index_compact_window_step: int = Field(
-        3, ge=1, description="Every n-th window (per FOV, in yaw order) goes into the coarse index."
+        6, ge=1, description="Every n-th window (per FOV, in yaw order) goes into the coarse index."
     )
     index_compact_candidates: int = Field(
         200, ge=1, description="Panoramas re-scored exactly after the coarse search."

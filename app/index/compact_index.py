@@ -54,7 +54,7 @@ class CompactConfig:
     factory: str = DEFAULT_FACTORY
     nlist: int = 0  # 0: `auto_nlist`
     nprobe: int = 16
-    window_step: int = 3
+    window_step: int = 6
     candidates: int = 200
     #: An ``allowed_ids`` set of at most this many panoramas is scored exactly, no coarse stage.
     exact_max_panoramas: int = 500
@@ -82,8 +82,13 @@ def coarse_rows(fov_deg: np.ndarray, step: int) -> dict[float, np.ndarray]:
 def new_template(factory: str, dim: int, train: np.ndarray) -> faiss.Index:
     """An empty inner-product coarse index of ``factory`` trained on ``train``."""
     index = faiss.index_factory(dim, factory, faiss.METRIC_INNER_PRODUCT)
-    if faiss.try_extract_index_ivf(index) is None:
+    ivf = faiss.try_extract_index_ivf(index)
+    if ivf is None:
         index = faiss.IndexIDMap(index)  # labels are panorama ids
+    elif isinstance(faiss.downcast_index(ivf), faiss.IndexIVFPQ):
+        # Polysemous training (FAISS's default) only serves Hamming-filtered search, unused
+        # here, and took 95% of the training time (173 of 180 s at 1000 panoramas).
+        faiss.downcast_index(ivf).do_polysemous_training = False
     if not index.is_trained:
         index.train(np.ascontiguousarray(train, dtype=np.float32))
     return index
@@ -314,8 +319,20 @@ class CompactIndex:
 
     # --- sizes ---------------------------------------------------------------------------
     def coarse_bytes(self) -> int:
-        """RAM of the coarse indices (their serialised size: codes, ids, quantizer)."""
-        return sum(int(faiss.serialize_index(i).nbytes) for i in self.sub_indices.values())
+        """RAM of the coarse indices: codes and ids of every vector, the IVF centroids and
+        the PQ codebooks (what FAISS allocates for them, without serialising a copy)."""
+        total = 0
+        for index in self.sub_indices.values():
+            ivf = faiss.try_extract_index_ivf(index)
+            if ivf is None:
+                total += int(faiss.serialize_index(index).nbytes)
+                continue
+            total += int(ivf.ntotal) * (int(ivf.code_size) + 8)  # codes + int64 ids
+            total += int(ivf.quantizer.ntotal) * int(ivf.d) * 4
+            pq = getattr(faiss.downcast_index(ivf), "pq", None)
+            if pq is not None:
+                total += int(pq.M) * int(pq.ksub) * int(pq.dsub) * 4
+        return total
 
 
 def iter_window_index(windows_index) -> Iterator[tuple[int, np.ndarray, np.ndarray]] | None:

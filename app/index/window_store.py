@@ -235,12 +235,18 @@ class WindowStore:
                     continue
                 # FOV blocks are contiguous: a slice reads only those rows from disk.
                 x = x[keep[0]:keep[-1] + 1] if keep[-1] - keep[0] + 1 == len(keep) else x[keep]
-            parts.append(x)
-            owners.append(np.full(len(x), i))
+            if len(x):
+                parts.append(x)
+                owners.append(i)
         best = np.full(len(pids), -np.inf, dtype=np.float32)
-        if parts:
-            scores = np.concatenate(parts).astype(np.float32) @ q
-            np.maximum.at(best, np.concatenate(owners), scores)
+        if not parts:
+            return best
+        # One float32 block, each part converted straight into it (one copy, not two).
+        starts = np.cumsum([0] + [len(x) for x in parts[:-1]])
+        block = np.empty((int(starts[-1]) + len(parts[-1]), self.dim), dtype=np.float32)
+        for start, x in zip(starts.tolist(), parts):
+            block[start:start + len(x)] = x
+        best[owners] = np.maximum.reduceat(block @ q, starts)
         return best
 
     # --- snapshot ------------------------------------------------------------------------

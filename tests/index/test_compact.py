@@ -225,3 +225,17 @@ def test_coarse_rows_take_every_step_th_window_per_fov_and_nlist_grows_with_size
     assert {k: v.tolist() for k, v in rows.items()} == {60.0: [0, 3], 90.0: [6, 9], 120.0: [12, 15]}
     assert auto_nlist(100) == 16 and auto_nlist(1_600_000) == 1024 and auto_nlist(10**9) == 1024
     assert auto_nlist(160_000) == 512
+
+
+def test_compact_with_whitening_scores_as_the_exact_whitened_index(db_settings, db_engine):
+    ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(24)]
+    settings = compact_settings(db_settings, whitening=True, whitening_dim=8)
+    index = PanoramaIndex(settings, FP)
+    index.rebuild(db_engine)
+    exact = PanoramaIndex(settings.model_copy(update={"index_mode": "exact"}), FP)
+    exact.rebuild(db_engine)
+    assert index.is_compact and index.whitening is not None and index.dim == 8
+    for source, q in window_queries(settings, ids, 10, seed=21, noise=0.02):
+        got, expected = index.search(q, 2), exact.search(q, 2)
+        assert got[0][0] == expected[0][0]
+        assert abs(got[0][1] - expected[0][1]) < SCORE_ATOL

@@ -1,0 +1,594 @@
+"""Index at scale (a benchmark script, not a test): the compact coarse-to-fine index
+(`app.index.compact_index`) against exact search, on REAL descriptors mixed with perturbed
+copies of them (bench/index_scale_data.py says exactly how both are made).
+
+For each database size it prints and writes (JSON):
+
+- RAM of the searchable index in bytes per panorama (coarse FAISS codes + ids + centroids, and
+  the Python tables), the disk of the float16 window store, build time;
+- search p50/p95 (ms) of the compact index, split into coarse and fine (exact re-scoring from
+  the memory-mapped windows), warm and with the store's pages evicted from the page cache
+  (``posix_fadvise(DONTNEED)`` on our own files), for queries of known and of unknown FOV;
+- recall against exact search (the exact search's top-1 panorama is the compact top-1: R@1;
+  is in the compact top 10: R@10; the exact top 15 — what the service re-ranks — all there);
+- R@1 of the service's whole ranking (`app.vision.localize.rank_candidates` with the
+  service's default stages: spatial re-scoring) fed by exact and by compact search, on the
+  sanity queries (rendered from cc0-panoramas: correct = their panorama) and the cross-capture
+  ones (rendered from cc0-series members: correct = another member of the series; the member
+  itself and its cc0-panoramas twins left out, /work/notes/i10-twins.md);
+- where it fits in RAM (``--exact-index-max``), today's exact index (SQfp16 over every
+  window) side by side: RAM, build time, p50/p95;
+- the restart: time to write the compact snapshot and to load it back (verified).
+
+The exact ground truth is streamed (every window of every panorama against every query, in
+chunks), so it is computed at any size without holding the database in memory; it is cached
+in /work/notes/cache/i12/. At sizes where the 92 KB/panorama window store does not fit on this
+disk (``--virtual-store-above``) the fine stage regenerates the candidates' windows from the
+synthetic recipe instead of reading them (same scores; its time is then not a disk time and is
+reported from the largest size with a real store instead).
+
+    nice -n 19 python bench/index_scale.py --sizes 10000,100000 [--out bench/results/index_scale.json]
+    nice -n 19 python bench/index_scale.py --sizes 1000000 --gt-queries 134
+    python bench/index_scale.py --band-dims 320,128,64,32     # disk: a lower-dimensional band
+
+Run with ``nice -n 19`` on a shared machine; memory stays bounded by one chunk of windows,
+the training sample, the coarse index and (``--exact-index-max``) the exact index.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+import faiss  # noqa: E402
+
+from index_scale_data import CACHE, RECIPE, TWINS, RealData, SyntheticPanoramas, extract  # noqa: E402
+
+#: What the service asks the index for: max(top_n * 3, rerank_k) with top_n = 5.
+SERVICE_TOP_N = 15
+
+
+def _md(headers: list[str], rows: list[list]) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join(["---"] + ["---:"] * (len(headers) - 1)) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _pct(a) -> tuple[float, float]:
+    a = np.asarray(a, dtype=np.float64) * 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 95))
+
+
+# --- queries and exact ground truth --------------------------------------------------------
+
+def query_sets(real: RealData, fovs: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, list]]:
+    """kind -> (descriptors (nq, dim), FOV key searched per query (nan = all), QueryFeatures)."""
+    known = np.stack([q.known.descriptor for q in real.queries]).astype(np.float32)
+    q_fov = np.array([q.fov_deg for q in real.queries])
+    near = fovs[np.abs(fovs[None] - q_fov[:, None]).argmin(1)].astype(np.float64)
+    unknown = np.stack([q.unknown.descriptor for q in real.queries]).astype(np.float32)
+    return {
+        "known": (known, near, [q.known for q in real.queries]),
+        "unknown": (unknown, np.full(len(real.queries), np.nan), [q.unknown for q in real.queries]),
+    }
+
+
+def exact_topk(syn: SyntheticPanoramas, Q: np.ndarray, near: np.ndarray, k: int = 40,
+               chunk: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """Exact best-window score per panorama (windows of FOV ``near[q]`` only when not nan),
+    streamed over the database: ``(ids (nq, k), scores (nq, k))`` best first."""
+    nq = len(Q)
+    best_s = np.full((nq, 0), -np.inf, np.float32)
+    best_i = np.zeros((nq, 0), np.int64)
+    groups: dict[float | None, list[int]] = {}
+    for qi, f in enumerate(near):
+        groups.setdefault(None if np.isnan(f) else float(f), []).append(qi)
+    for ids, x in syn.chunks(chunk):
+        x = x.astype(np.float16).astype(np.float32)  # as the indices store them (float16)
+        s = (x.reshape(-1, x.shape[2]) @ Q.T).reshape(len(ids), x.shape[1], nq)
+        per = np.empty((nq, len(ids)), np.float32)
+        for f, qis in groups.items():
+            w = slice(None) if f is None else (syn.fov_deg == f)
+            per[qis] = s[:, w][:, :, qis].max(1).T
+        cat_s = np.concatenate([best_s, per], 1)
+        cat_i = np.concatenate([best_i, np.broadcast_to(ids, (nq, len(ids)))], 1)
+        top = np.argsort(-cat_s, 1, kind="stable")[:, :k]
+        best_s = np.take_along_axis(cat_s, top, 1)
+        best_i = np.take_along_axis(cat_i, top, 1)
+    return best_i, best_s
+
+
+def ground_truth(syn, sigma, kind, Q, near, sel) -> tuple[np.ndarray, np.ndarray]:
+    path = CACHE / f"gt_{RECIPE}_n{syn.n}_s{sigma:g}_{kind}_q{len(sel)}_{hash(tuple(sel)) & 0xffffffff:x}.npz"
+    if path.is_file():
+        d = np.load(path)
+        return d["ids"], d["scores"]
+    t0 = time.perf_counter()
+    ids, scores = exact_topk(syn, Q[sel], near[sel])
+    np.savez(path, ids=ids, scores=scores)
+    print(f"    exact ground truth ({kind}, {len(sel)} queries, n={syn.n}): "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return ids, scores
+
+
+# --- the compact index -----------------------------------------------------------------------
+
+class SyntheticStore:
+    """The `WindowStore` interface the compact index reads, regenerating windows from the
+    synthetic recipe (for sizes whose window store does not fit on the disk)."""
+
+    def __init__(self, syn: SyntheticPanoramas):
+        self.syn = syn
+        self.dim = syn.dim
+        self.locations = range(syn.n)  # what `from_store` iterates (sorted ids)
+        self.segments: list = []
+
+    def windows(self, pid: int):
+        return self.syn.windows(np.array([pid]))[0], self.syn.fov_deg
+
+    def best_scores(self, pids, q, fov_key=None, decimals=2):
+        x = self.syn.windows(np.asarray(pids))
+        if fov_key is not None:
+            x = x[:, np.round(self.syn.fov_deg, decimals) == fov_key]
+        return (x @ np.asarray(q, np.float32).reshape(-1)).max(1)
+
+
+def build_compact(syn: SyntheticPanoramas, config, directory: Path, virtual: bool):
+    from app.index.compact_index import CompactIndex, auto_nlist, coarse_rows
+
+    t0 = time.perf_counter()
+    if not virtual:
+        def items():
+            for ids, x in syn.chunks(1000):
+                for pid, xi in zip(ids.tolist(), x):
+                    yield pid, xi, syn.fov_deg
+        index = CompactIndex.build(items(), syn.n, config, directory)
+        return index, time.perf_counter() - t0
+    # Virtual store: the same two phases, training sample drawn the same way.
+    from app.index.compact_index import _TRAIN_PER_LIST
+
+    groups = coarse_rows(syn.fov_deg, config.window_step)
+    per_pano = sum(len(r) for r in groups.values())
+    nlist = config.nlist or auto_nlist(syn.n * per_pano // len(groups))
+    rng = np.random.default_rng(0)
+    n_pick = min(syn.n, int(np.ceil(_TRAIN_PER_LIST * nlist / per_pano)))
+    pick = np.sort(rng.choice(syn.n, size=n_pick, replace=False))
+    rows = np.concatenate(list(groups.values()))
+    train = np.concatenate([syn.windows(pick[i:i + 1000])[:, rows].reshape(-1, syn.dim)
+                            for i in range(0, len(pick), 1000)])
+    store = SyntheticStore(syn)
+    index = CompactIndex.from_store(store, train, nlist, config)
+    return index, time.perf_counter() - t0
+
+
+def python_table_bytes(index) -> int:
+    """Estimate of the Python tables of a compact index (``windows`` and the store's
+    ``locations`` dicts: entries, keys, tuples)."""
+    n = len(index.windows)
+    per_entry = 2 * 100 + 3 * 28  # two dict slots+keys+ints, one 3-tuple of ints
+    return int(sys.getsizeof(index.windows) + n * per_entry)
+
+
+def evict(index) -> None:
+    """Drop the window store's pages from the page cache (our own files only)."""
+    for seg in getattr(index.store, "segments", []):
+        for suffix in (".f16", ".fov"):
+            path = index.store.directory / f"{seg.name}{suffix}"
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            finally:
+                os.close(fd)
+
+
+def time_search(index, Q, near, top_n: int, cold: bool) -> tuple[list, list, list, list]:
+    """Per query: the compact answer, total wall seconds, coarse wall seconds, total CPU
+    seconds of the searching thread (FAISS on this one thread: what the query costs on an
+    otherwise idle core, whatever the other processes of this shared machine do)."""
+    answers, total, coarse, cpu = [], [], [], []
+    keys_all = index.fovs_deg
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    for q, f in zip(Q, near):
+        if cold:
+            evict(index)
+        fov = None if np.isnan(f) else float(f)
+        c0, t0 = time.thread_time(), time.perf_counter()
+        ans = index.search(q[None], top_n, fov_deg=fov)
+        c1, t1 = time.thread_time(), time.perf_counter()
+        keys = keys_all if fov is None else [fov]
+        index._coarse(q[None], keys, max(index.config.candidates, top_n), None)
+        t2 = time.perf_counter()
+        answers.append(ans)
+        total.append(t1 - t0)
+        coarse.append(t2 - t1)
+        cpu.append(c1 - c0)
+    faiss.omp_set_num_threads(threads)
+    return answers, total, coarse, cpu
+
+
+# --- the service's ranking after the search ----------------------------------------------------
+
+class PipelineRanker:
+    """`rank_candidates` (the service's stages from `Settings()`) over synthetic candidates:
+    each one's windows and band are its base panorama's turned by its shift, noise added to
+    the band like the windows (sigma x the per-channel spread)."""
+
+    def __init__(self, real: RealData, syn: SyntheticPanoramas, sigma: float):
+        from app.core.config import Settings
+        from app.services.model import VisionModel
+        from app.storage import DescriptorStore
+
+        self.settings = Settings(data_dir=real.descriptors_dir.parent)
+        self.model = VisionModel.from_settings(self.settings)
+        self.syn = syn
+        store = DescriptorStore(self.settings)
+        self.stored = [store.load(i) for i in range(len(real.names))]
+        bands = np.stack([s.band for s in self.stored])
+        self.band_spread = bands.std(axis=(0, 2, 3)).astype(np.float32)[:, None, None]
+        self.sigma = sigma
+        self.meta = self.stored[0].windows
+
+    def candidate(self, pid: int):
+        from app.vision.localize import Candidate
+        from app.vision.windows import WindowSet
+
+        syn = self.syn
+        base, shift = int(syn.base[pid]), int(syn.shift[pid])
+        stored = self.stored[base]
+        band = np.roll(stored.band, -shift, axis=2)
+        if pid >= syn.n_real:
+            rng = np.random.default_rng(pid)
+            band = band + self.sigma * self.band_spread * rng.standard_normal(band.shape, np.float32)
+        w = self.meta
+        windows = WindowSet(syn.windows(np.array([pid]))[0], w.yaw_deg, w.fov_deg, w.width_cells,
+                            w.start_cell)
+        return Candidate(key=pid, windows=windows, band=band, band_top_cell=stored.band_top_cell,
+                         map_height_cells=stored.map_height_cells, pano_heading_deg=None)
+
+    def top1(self, query, hits: list[int]) -> int | None:
+        from app.vision.localize import rank_candidates
+
+        if not hits:
+            return None
+        ranked = self.model.run(rank_candidates, query, [self.candidate(p) for p in hits],
+                                self.model.rank_options, self.model.backbone, self.model.pooling,
+                                self.model.pano_width_px)
+        return int(ranked[0].key)
+
+
+def correct(real: RealData, source: int, top1: int | None) -> bool:
+    if top1 is None:
+        return False
+    if real.series[source] is None:  # sanity: its own panorama
+        return top1 == source
+    n_real = len(real.names)  # a synthetic panorama is never right
+    return top1 != source and top1 < n_real and real.series[top1] == real.series[source]
+
+
+def leave_out(real: RealData, source: int) -> set[int]:
+    """Panoramas a cross-capture query must not be answered with (its member, the twins)."""
+    if real.series[source] is None:
+        return set()
+    twins = {i for i, n in enumerate(real.names) if n in TWINS}
+    return {source} | twins
+
+
+# --- one size --------------------------------------------------------------------------------
+
+def run_size(real, n, args, pipeline: bool) -> dict:
+    from app.index.compact_index import CompactConfig
+
+    print(f"\n== {n} panoramas (sigma {args.sigma:g}) ==", flush=True)
+    syn = SyntheticPanoramas(real, n, args.sigma)
+    fovs = np.unique(real.fov_deg)
+    sets = query_sets(real, fovs)
+    n_q = len(real.queries)
+    sel = np.arange(n_q) if args.gt_queries >= n_q else np.linspace(0, n_q - 1, args.gt_queries).astype(int)
+    config = CompactConfig(factory=args.factory, nlist=args.nlist, nprobe=args.nprobe,
+                           window_step=args.window_step, candidates=args.candidates)
+    virtual = n > args.virtual_store_above
+    work = Path(tempfile.mkdtemp(prefix="index_scale_", dir=args.tmp))
+    out: dict = {"n": n, "sigma": args.sigma, "config": vars(config) | {"key": config.key},
+                 "virtual_store": virtual, "n_queries": int(len(sel))}
+    try:
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        index, build_s = build_compact(syn, config, work, virtual)
+        coarse = index.coarse_bytes()
+        tables = python_table_bytes(index)
+        out.update(build_s=build_s, nlist=index.nlist, coarse_bytes=coarse, tables_bytes=tables,
+                   ram_bytes_per_pano=(coarse + tables) / n,
+                   coarse_bytes_per_pano=coarse / n,
+                   store_disk_bytes_per_pano=(0 if virtual else sum(
+                       (work / f"{s.name}.f16").stat().st_size + (work / f"{s.name}.fov").stat().st_size
+                       for s in index.store.segments) / n),
+                   peak_rss_growth_mb=(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024)
+        print(f"  compact: built in {build_s:.0f} s, nlist {index.nlist}, RAM "
+              f"{out['ram_bytes_per_pano']:.0f} B/panorama (coarse {coarse / n:.0f})", flush=True)
+        if args.sweep:
+            out["sweep"] = sweep(index, syn, sets, sel, args)
+        ranker = PipelineRanker(real, syn, args.sigma) if pipeline else None
+        for kind, (Q, near, feats) in sets.items():
+            gt_ids, _ = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6,
+                                                        cold=False)
+            res = {"p50_ms": _pct(total)[0], "p95_ms": _pct(total)[1],
+                   "coarse_p50_ms": _pct(coarse_s)[0], "coarse_p95_ms": _pct(coarse_s)[1],
+                   "cpu_p50_ms": _pct(cpu)[0], "cpu_p95_ms": _pct(cpu)[1]}
+            if not virtual:
+                _, cold_t, _, _ = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6, cold=True)
+                res.update(cold_p50_ms=_pct(cold_t)[0], cold_p95_ms=_pct(cold_t)[1])
+            top = [[p for p, _ in a] for a in answers]
+            res["R@1_vs_exact"] = float(np.mean([t[:1] == [g[0]] for t, g in zip(top, gt_ids)]))
+            res["R@10_vs_exact"] = float(np.mean([g[0] in t[:10] for t, g in zip(top, gt_ids)]))
+            res["top15_same"] = float(np.mean([set(t[:SERVICE_TOP_N]) == set(g[:SERVICE_TOP_N].tolist())
+                                                for t, g in zip(top, gt_ids)]))
+            src = np.array([real.queries[i].pano for i in sel])
+            res["exact_top1_is_source"] = float(np.mean(gt_ids[:, 0] == src))
+            if ranker is not None:
+                for name, lists in (("exact", [g.tolist() for g in gt_ids]), ("compact", top)):
+                    hit = {"sanity": [], "cross": []}
+                    for qi, s, hits in zip(sel, src, lists):
+                        drop = leave_out(real, int(s))
+                        hits = [p for p in hits if p not in drop][:SERVICE_TOP_N]
+                        ok = correct(real, int(s), ranker.top1(feats[qi], hits))
+                        hit["cross" if real.series[s] else "sanity"].append(ok)
+                    for bench, oks in hit.items():
+                        res[f"pipeline_R@1_{bench}_{name}"] = float(np.mean(oks)) if oks else None
+            out[kind] = res
+            print(f"  {kind:7s} FOV: p50 {res['p50_ms']:.1f} ms (CPU {res['cpu_p50_ms']:.1f}, coarse "
+                  f"{res['coarse_p50_ms']:.1f}"
+                  + (f", cold {res['cold_p50_ms']:.1f}" if 'cold_p50_ms' in res else "")
+                  + f"), p95 {res['p95_ms']:.1f}; R@1 vs exact {res['R@1_vs_exact']:.3f}, R@10 "
+                  f"{res['R@10_vs_exact']:.3f}, top-15 same {res['top15_same']:.3f}", flush=True)
+        if not virtual:
+            out["restart"] = time_restart(index, work)
+            print(f"  snapshot write {out['restart']['write_s']:.1f} s, load "
+                  f"{out['restart']['load_s']:.1f} s", flush=True)
+        else:
+            out["restart"] = time_coarse_reload(index, work)
+            print(f"  coarse files write {out['restart']['write_s']:.1f} s, verified load "
+                  f"{out['restart']['load_s']:.1f} s (store: memory-mapped, not read)", flush=True)
+        del index
+        if n <= args.exact_index_max:
+            out["exact_index"] = run_exact_index(syn, sets, sel)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return out
+
+
+def sweep(index, syn, sets, sel, args) -> list[dict]:
+    """Recall and latency for every (nprobe, candidates) of ``args.sweep`` (search-time
+    knobs: one build)."""
+    from dataclasses import replace
+
+    base = index.config
+    rows = []
+    for item in args.sweep.split(","):
+        nprobe, cand = (int(v) for v in item.split("x"))
+        index.config = replace(base, nprobe=nprobe, candidates=cand)
+        row = {"nprobe": nprobe, "candidates": cand}
+        for kind, (Q, near, _) in sets.items():
+            gt_ids, _ = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N,
+                                                        cold=False)
+            top = [[p for p, _ in a] for a in answers]
+            row[kind] = {
+                "p50_ms": _pct(total)[0], "p95_ms": _pct(total)[1], "coarse_p50_ms": _pct(coarse_s)[0],
+                "cpu_p50_ms": _pct(cpu)[0], "cpu_p95_ms": _pct(cpu)[1],
+                "R@1_vs_exact": float(np.mean([t[:1] == [g[0]] for t, g in zip(top, gt_ids)])),
+                "R@10_vs_exact": float(np.mean([g[0] in t[:10] for t, g in zip(top, gt_ids)])),
+                "top15_same": float(np.mean([set(t) == set(g[:SERVICE_TOP_N].tolist())
+                                             for t, g in zip(top, gt_ids)])),
+            }
+        rows.append(row)
+        print(f"  sweep nprobe {nprobe:3d} candidates {cand:4d}: " + "; ".join(
+            f"{kind} R@1 {r['R@1_vs_exact']:.3f} top15 {r['top15_same']:.3f} p50 {r['p50_ms']:.1f} ms "
+            f"(CPU {r['cpu_p50_ms']:.1f}, coarse {r['coarse_p50_ms']:.1f})" for kind, r in row.items() if isinstance(r, dict)),
+            flush=True)
+    index.config = base
+    return rows
+
+
+def time_restart(index, work: Path) -> dict:
+    from app.index import snapshot
+
+    key = snapshot.SnapshotKey("bench", "SQfp16", False, "compact", index.config.key)
+    state = snapshot.Snapshot(index, index.dim, None)
+    t0 = time.perf_counter()
+    snapshot.commit_compact(work, snapshot.stage_compact(work, key, state))
+    t1 = time.perf_counter()
+    loaded = snapshot.load(work, key, sorted(index.windows), 16, index.config)
+    t2 = time.perf_counter()
+    assert not isinstance(loaded, str), loaded
+    return {"write_s": t1 - t0, "load_s": t2 - t1,
+            "coarse_file_bytes": sum(p.stat().st_size for p in work.glob("compact-*"))}
+
+
+def time_coarse_reload(index, work: Path) -> dict:
+    """At virtual-store sizes: the coarse files and the locations table as the snapshot
+    writes them, then read back and verified as a start does."""
+    from app.core.files import sha256_file
+
+    t0 = time.perf_counter()
+    paths = []
+    for fov, sub in index.sub_indices.items():
+        path = work / f"compact-bench-fov{fov:.2f}.index"
+        faiss.write_index(sub, str(path))
+        paths.append(path)
+    ids = np.arange(len(index.windows), dtype=np.int64)
+    np.savez(work / "compact-bench-locations.npz", panorama_id=ids, segment=np.zeros_like(ids),
+             start=ids * 144, count=np.full_like(ids, 144))
+    (work / "manifest.json").write_text(json.dumps({"panorama_ids": ids.tolist()}))
+    t1 = time.perf_counter()
+    for path in paths + [work / "compact-bench-locations.npz"]:
+        sha256_file(path)
+    subs = [faiss.read_index(str(p)) for p in paths]
+    with np.load(work / "compact-bench-locations.npz") as d:
+        arrays = {k: d[k] for k in d.files}
+    ids_back = json.loads((work / "manifest.json").read_text())["panorama_ids"]
+    windows = dict(zip(ids_back, arrays["count"].tolist()))
+    locations = {p: (0, s, c) for p, s, c in zip(ids_back, arrays["start"].tolist(), arrays["count"].tolist())}
+    t2 = time.perf_counter()
+    assert sum(s.ntotal for s in subs) == sum(s.ntotal for s in index.sub_indices.values())
+    assert len(windows) == len(locations) == len(ids)
+    return {"write_s": t1 - t0, "load_s": t2 - t1,
+            "coarse_file_bytes": sum(p.stat().st_size for p in paths)}
+
+
+def run_exact_index(syn, sets, sel) -> dict:
+    """Today's index (SQfp16 over every window) at this size: RAM, build, p50/p95."""
+    from app.index.faiss_index import WindowIndex
+
+    t0 = time.perf_counter()
+    index = WindowIndex("SQfp16", 16)
+    for ids, x in syn.chunks(1000):
+        for pid, xi in zip(ids.tolist(), x):
+            index.add(pid, xi, syn.fov_deg)
+    build_s = time.perf_counter() - t0
+    ram = sum(i.ntotal * (i.sa_code_size() + 8) for i in index.sub_indices.values())
+    out = {"build_s": build_s, "ram_bytes_per_pano": ram / syn.n}
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    for kind, (Q, near, _) in sets.items():
+        times, cpu = [], []
+        for q, f in zip(Q[sel], near[sel]):
+            c, t = time.thread_time(), time.perf_counter()
+            index.search(q[None], SERVICE_TOP_N, fov_deg=None if np.isnan(f) else float(f))
+            times.append(time.perf_counter() - t)
+            cpu.append(time.thread_time() - c)
+        out[kind] = {"p50_ms": _pct(times)[0], "p95_ms": _pct(times)[1], "cpu_p50_ms": _pct(cpu)[0],
+                     "cpu_p95_ms": _pct(cpu)[1]}
+    faiss.omp_set_num_threads(threads)
+    print(f"  exact (SQfp16): built in {build_s:.0f} s, RAM {ram / syn.n:.0f} B/panorama, p50 "
+          f"known {out['known']['p50_ms']:.1f} (CPU {out['known']['cpu_p50_ms']:.1f}) / unknown "
+          f"{out['unknown']['p50_ms']:.1f} (CPU {out['unknown']['cpu_p50_ms']:.1f}) ms", flush=True)
+    return out
+
+
+# --- disk: a lower-dimensional band ----------------------------------------------------------------
+
+def band_dims(real: RealData, dims: list[int]) -> list[dict]:
+    """R@1 of the service's ranking on the REAL panoramas (exact search) with the band and the
+    query feature maps projected to ``k`` dimensions (uncentred PCA of the band cells, so
+    cosines are kept as well as k dimensions can), stored float16: disk per panorama vs R@1."""
+    from dataclasses import replace
+
+    syn = SyntheticPanoramas(real, len(real.names), 0.0)
+    ranker = PipelineRanker(real, syn, 0.0)
+    bands = np.stack([s.band for s in ranker.stored])  # P x K x Hb x W
+    cells = bands.transpose(0, 2, 3, 1).reshape(-1, bands.shape[1]).astype(np.float64)
+    _, _, vt = np.linalg.svd(cells / np.linalg.norm(cells, axis=1, keepdims=True), full_matrices=False)
+    fovs = np.unique(real.fov_deg)
+    rows = []
+    for k in dims:
+        proj = vt[:k].astype(np.float32)  # k x K
+        stored = ranker.stored
+        if k < bands.shape[1]:
+            ranker.stored = [replace(s, band=np.einsum("kc,chw->khw", proj, s.band).astype(np.float16)
+                                     .astype(np.float32)) for s in stored]
+        res = {"band_dims": k, "band_bytes": int(k * bands.shape[2] * bands.shape[3] * 2)}
+        for kind, (Q, near, feats) in query_sets(real, fovs).items():
+            gt_ids, _ = exact_topk(syn, Q, near)
+            hit = {"sanity": [], "cross": []}
+            for qi, q in enumerate(real.queries):
+                feat = feats[qi]
+                if k < bands.shape[1]:
+                    feat = replace(feat, fmap=np.einsum("kc,chw->khw", proj, feat.fmap))
+                drop = leave_out(real, q.pano)
+                hits = [p for p in gt_ids[qi].tolist() if p not in drop][:SERVICE_TOP_N]
+                hit["cross" if real.series[q.pano] else "sanity"].append(
+                    correct(real, q.pano, ranker.top1(feat, hits)))
+            for bench, oks in hit.items():
+                res[f"R@1_{bench}_{kind}"] = float(np.mean(oks))
+        ranker.stored = stored
+        rows.append(res)
+        print(f"  band {k} dims ({res['band_bytes'] / 1024:.0f} KB): " + ", ".join(
+            f"{key[4:]} {v:.3f}" for key, v in res.items() if key.startswith("R@1")), flush=True)
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="10000,100000")
+    ap.add_argument("--sigma", type=float, default=1.0, help="noise of the synthetic copies")
+    ap.add_argument("--factory", default="IVF{nlist},PQ32")
+    ap.add_argument("--nlist", type=int, default=0)
+    ap.add_argument("--nprobe", type=int, default=16)
+    ap.add_argument("--window-step", type=int, default=6)
+    ap.add_argument("--candidates", type=int, default=200)
+    ap.add_argument("--gt-queries", type=int, default=10**9, help="queries with exact ground truth")
+    ap.add_argument("--exact-index-max", type=int, default=20000, help="largest size for SQfp16")
+    ap.add_argument("--virtual-store-above", type=int, default=200000)
+    ap.add_argument("--no-pipeline", action="store_true", help="skip the service-ranking R@1")
+    ap.add_argument("--sweep", default="", help="nprobe x candidates pairs, e.g. 8x100,16x200")
+    ap.add_argument("--band-dims", default="", help="e.g. 320,128,64: the band experiment only")
+    ap.add_argument("--threads", type=int, default=2, help="FAISS threads (2 = this machine)")
+    ap.add_argument("--tmp", default=None, help="where the window store is written")
+    ap.add_argument("--out", default=str(REPO / "bench" / "results" / "index_scale.json"))
+    args = ap.parse_args()
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("faiss.loader").setLevel(logging.WARNING)
+    faiss.omp_set_num_threads(args.threads)
+    real = extract()
+    results: dict = {"args": vars(args), "date": time.strftime("%Y-%m-%d %H:%M"),
+                     "n_real": len(real.names), "n_queries": len(real.queries)}
+    if args.band_dims:
+        results["band"] = band_dims(real, [int(v) for v in args.band_dims.split(",")])
+    else:
+        results["sizes"] = [run_size(real, int(n), args, not args.no_pipeline)
+                            for n in args.sizes.split(",")]
+        print_tables(results["sizes"])
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1, default=str))
+    print(f"\nwritten {out}")
+    return 0
+
+
+def print_tables(sizes: list[dict]) -> None:
+    rows = []
+    for r in sizes:
+        for kind in ("known", "unknown"):
+            k = r[kind]
+            ex = r.get("exact_index", {})
+            rows.append([
+                r["n"], kind, f"{r['ram_bytes_per_pano']:.0f}",
+                f"{ex['ram_bytes_per_pano']:.0f}" if ex else "—",
+                f"{r['build_s']:.0f}", f"{k['p50_ms']:.1f} / {k['p95_ms']:.1f}",
+                f"{k.get('cpu_p50_ms', float('nan')):.1f}",
+                f"{k['cold_p50_ms']:.1f}" if "cold_p50_ms" in k else "—",
+                f"{ex[kind]['p50_ms']:.1f} / {ex[kind]['p95_ms']:.1f}" if ex else "—",
+                f"{ex[kind].get('cpu_p50_ms', float('nan')):.1f}" if ex else "—",
+                f"{k['R@1_vs_exact']:.3f}", f"{k['R@10_vs_exact']:.3f}", f"{k['top15_same']:.3f}",
+                _pair(k, "sanity"), _pair(k, "cross"),
+            ])
+    print("\n" + _md(["panoramas", "query FOV", "compact RAM B/pano", "exact RAM B/pano",
+                      "compact build s", "compact p50/p95 ms", "compact CPU p50 ms", "cold p50 ms",
+                      "exact p50/p95 ms", "exact CPU p50 ms",
+                      "R@1 vs exact", "R@10 vs exact", "top-15 same",
+                      "pipeline R@1 sanity exact→compact", "pipeline R@1 cross exact→compact"], rows))
+
+
+def _pair(k: dict, bench: str) -> str:
+    a, b = k.get(f"pipeline_R@1_{bench}_exact"), k.get(f"pipeline_R@1_{bench}_compact")
+    return "—" if a is None else f"{a:.3f} → {b:.3f}"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
