@@ -114,7 +114,8 @@ class QueryResultPublic(BaseModel):
                     "score": 0.812,
                     "heading_deg": 131.2,
                     "fov_deg": 90.0,
-                    "confidence": 0.094,
+                    "confidence": 0.87,
+                    "heading_margin": 0.094,
                     "view_url": "/panoramas/17/view?heading_deg=131.2&fov_deg=90.0",
                     "yaw_deg": 38.7,
                     "member_panorama_ids": [17, 23],
@@ -127,11 +128,22 @@ class QueryResultPublic(BaseModel):
     panorama_id: int = Field(description="The best panorama of this position.")
     lat: float
     lon: float
-    score: float = Field(description="Similarity of the best window (cosine, higher is better).")
+    score: float = Field(
+        description="Match score, one scale in every answer and never rising down the list: "
+        "in [-1, 1] the mean of the best window's and the feature-map correlation's cosines "
+        "(plus a neighbour-fusion gain, capped at 1); in (1, 2) when geometric verification "
+        "was decisive, 1 + inliers / (inliers + 50)."
+    )
     heading_deg: float = Field(description="Compass heading of the match, [0, 360), 0 = north.")
     fov_deg: float = Field(description="Horizontal FOV of the matching window.")
     confidence: float = Field(
-        description="Margin between the best heading's score and the best one >= 30 deg away."
+        description="Calibrated probability, [0, 1], that this position is the right place "
+        "(from the score's margin over the other top-10 scores, the verification and the "
+        "neighbour evidence; calibrated on the cross-capture and sanity benchmarks)."
+    )
+    heading_margin: float = Field(
+        description="How much the best heading's window score beats the best one >= 30 deg "
+        "away (the heading's reliability, not the place's; about 0.01 is typical)."
     )
     view_url: str = Field(description="JPEG of the panorama at this heading, at the photo's FOV.")
     yaw_deg: float = Field(description="Heading relative to the panorama's centre column.")

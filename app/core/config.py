@@ -110,7 +110,7 @@ class Settings(BaseSettings):
     # the best R@1 and heading for ~5 ms; rendered verification cost ~230 ms for no gain there.
     # So these two differ from RankOptions' own defaults on purpose; the others are its.
     spatial_rescoring: bool = Field(
-        True, description="Re-score the top rerank_k by feature-map correlation (and heading)."
+        True, description="Re-score every candidate by feature-map correlation (and heading)."
     )
     heading_verify: bool = Field(False, description="Verify top headings by rendered views.")
     heading_verify_results: int = Field(
@@ -124,6 +124,13 @@ class Settings(BaseSettings):
         description="0 = window score only, 1 = rendered-view score only.",
     )
     position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
+    neighbour_fusion: bool = Field(
+        True, description="Break near-ties by evidence from neighbouring panoramas."
+    )
+    fusion_correlation: float = Field(
+        _RANK.fusion_correlation, ge=0, le=1,
+        description="Share of a neighbour's evidence that repeats a candidate's own (0-1).",
+    )
 
     # --- worker and index freshness -------------------------------------------------------
     worker_lease_s: float = Field(60.0, gt=0, description="A job not renewed this long is re-claimed.")

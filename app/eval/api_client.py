@@ -76,5 +76,8 @@ def evaluate_via_api(api_url: str, ds: Dataset, api_key: str | None, max_n: int,
                         ranked.append(idx)
                         break
             heading = body["results"][0]["heading_deg"] if body["results"] else None
-            outcomes.append(QueryOutcome(ranked, heading, ms))
+            records = [{"panorama": id_to_index[str(r["panorama_id"])], "score": r["score"],
+                        "confidence": r.get("confidence"), "heading_margin": r.get("heading_margin")}
+                       for r in body["results"] if str(r["panorama_id"]) in id_to_index]
+            outcomes.append(QueryOutcome(ranked, heading, ms, records))
     return outcomes, extract_s, f"service at {api_url} ({model})"

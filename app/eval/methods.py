@@ -20,8 +20,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from app.core.geo import median_nearest_neighbour_m
 from app.services.model import VisionModel
-from app.vision.localize import Candidate, RankOptions
+from app.vision import confidence
+from app.vision.localize import (
+    FUSION_RADIUS_MAX_M,
+    Candidate,
+    RankedCandidate,
+    RankOptions,
+    neighbour_radius_m,
+)
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize
 from app.vision.projection import gnomonic_views
@@ -34,7 +42,7 @@ logger = logging.getLogger(__name__)
 #: Row keys, in table order (``--methods``).
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
-    "heading-verify", "spatial-verify", "default", "rerank",
+    "heading-verify", "spatial-verify", "default", "default-no-fusion", "rerank",
 )
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
@@ -61,7 +69,8 @@ class MethodSpec:
 
 def _stages_off(options: RankOptions) -> RankOptions:
     """The model's rank options with every optional stage switched off."""
-    return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0)
+    return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0,
+                   neighbour_fusion=False)
 
 
 def method_specs(model: VisionModel, whitening_default: bool,
@@ -108,6 +117,10 @@ def method_specs(model: VisionModel, whitening_default: bool,
         MethodSpec("default", "default pipeline", "sliding", window_config=wc,
                    whitening=whitening_default, rank_options=model.rank_options,
                    notes="the settings' window config, whitening and rank options"),
+        MethodSpec("default-no-fusion", "default pipeline without neighbour fusion", "sliding",
+                   window_config=wc, whitening=whitening_default,
+                   rank_options=replace(model.rank_options, neighbour_fusion=False),
+                   notes="the default with the fusion stage off (its effect on this set)"),
         MethodSpec("rerank", "default pipeline + re-ranking by rendered views (blend 0.5)",
                    "sliding", window_config=wc, whitening=whitening_default,
                    rank_options=replace(model.rank_options, rerank_blend=0.5),
@@ -187,20 +200,42 @@ class WindowMatrix:
         self.n_panos = len(sets)
 
 
+def result_records(ranked: list[RankedCandidate], n: int = 10) -> list[dict]:
+    """The per-result records of an answer's first ``n`` results (``QueryOutcome.results``),
+    with the confidence model's features: what ``bench/calibrate_confidence.py`` fits on."""
+    verified = [r.stages.get("verified", 0.0) == 1.0 for r in ranked]
+    fusion = [r.stages.get("fusion", 0.0) for r in ranked]
+    feats = confidence.features([r.score for r in ranked], verified, fusion)
+    return [
+        {"panorama": int(r.key), "score": round(r.score, 6), "confidence": round(r.confidence, 6),
+         "heading_margin": round(r.heading_margin, 6), "verified": verified[i],
+         "fusion": round(fusion[i], 6),
+         "features": {k: round(float(v[i]), 6) for k, v in feats.items()}}
+        for i, r in enumerate(ranked[:n])
+    ]
+
+
 class Ranker:
     """One row's ranking: brute-force candidate retrieval over all windows (numpy), then
-    ``app.vision.localize.rank_candidates`` on the best candidates.
+    ``app.vision.localize.rank_candidates`` on the best ``max_n + rerank_k + 10`` panoramas by
+    best-window score, as the service ranks its FAISS hits (``top_n x 3``, at least
+    ``rerank_k``): the later stages may re-order those only.
 
-    Stage a of localize sorts by best-window score and the later stages re-order only the top
-    ``rerank_k``, so ranking the best ``max_n + rerank_k + 10`` panoramas by that same score
-    gives the same top ``max_n`` as ranking them all.
+    With ``pano_latlon`` the candidates carry their positions (the fusion stage), and the
+    fusion radius follows the dataset's spacing as the service's follows its database's.
     """
 
     def __init__(self, model: VisionModel, spec: MethodSpec, sets: list[WindowSet],
                  sliding: SlidingPass | None, images: list[np.ndarray],
-                 pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None):
+                 pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None,
+                 pano_latlon: np.ndarray | None = None):
         self.model = model
         self.spec = spec
+        if pano_latlon is not None and spec.rank_options.neighbour_fusion:
+            spacing = median_nearest_neighbour_m(pano_latlon[:, 0], pano_latlon[:, 1],
+                                                 cap_m=FUSION_RADIUS_MAX_M / 2)
+            self.spec = replace(spec, rank_options=replace(
+                spec.rank_options, fusion_radius_m=neighbour_radius_m(spacing)))
         self.whitening = whitening
         self.sets = [replace(s, descriptors=self.to_search_space(s.descriptors)) for s in sets]
         self.matrix = WindowMatrix(self.sets)
@@ -214,6 +249,8 @@ class Ranker:
                 map_height_cells=0 if feat is None else feat.map_height_cells,
                 pano_heading_deg=pano_headings_deg[i],
                 load_image=(lambda im=images[i]: im),
+                lat=None if pano_latlon is None else float(pano_latlon[i, 0]),
+                lon=None if pano_latlon is None else float(pano_latlon[i, 1]),
             ))
         self._fovs = np.unique(np.concatenate([s.fov_deg for s in self.sets]))
 
@@ -232,6 +269,11 @@ class Ranker:
 
     def rank(self, query: QueryFeatures, max_n: int) -> tuple[list[int], float | None]:
         """-> (panorama indices best first, at most ``max_n``; compass heading of the first)."""
+        ranked = self.rank_results(query, max_n)
+        return [int(r.key) for r in ranked], (ranked[0].heading_deg if ranked else None)
+
+    def rank_results(self, query: QueryFeatures, max_n: int) -> list[RankedCandidate]:
+        """The first ``max_n`` ranked results (keys = panorama indices)."""
         query = replace(query, search_descriptor=self.to_search_space(query.descriptor[None])[0])
         q = np.asarray(query.window_descriptor, dtype=np.float32)
         scores = self.matrix.matrix @ q
@@ -243,5 +285,4 @@ class Ranker:
         n_cand = min(len(best), max_n + self.spec.rank_options.rerank_k + 10)
         top = np.argsort(-best, kind="stable")[:n_cand]
         ranked = self.model.rank(query, [self.candidates[i] for i in top], self.spec.rank_options)
-        keys = [int(r.key) for r in ranked[:max_n]]
-        return keys, (ranked[0].heading_deg if ranked else None)
+        return ranked[:max_n]

@@ -19,6 +19,10 @@ RECALL_NS = (1, 5, 10, 20)
 HEADING_OK_DEG = 10.0
 
 
+#: Per-result records kept in the JSON for this many top results (confidence calibration).
+RESULTS_KEPT = 10
+
+
 @dataclass
 class QueryOutcome:
     """What one method answered for one query."""
@@ -26,6 +30,10 @@ class QueryOutcome:
     ranked_panorama_indices: list[int]  # best first
     heading_deg: float | None  # compass heading of the top-1 answer
     query_ms: float
+    #: Per-result records of the first results, best first: ``{"panorama": index, "score",
+    #: "confidence", "heading_margin"}`` and, ranked here (not through the API), "verified",
+    #: "fusion" and the confidence model's "features" (``bench/calibrate_confidence.py``).
+    results: list[dict] = field(default_factory=list)
 
 
 @dataclass
@@ -69,6 +77,13 @@ def score_method(
             hits = np.flatnonzero(dist_m <= threshold_m)
             if len(hits):
                 first_hit[i] = hits[0] + 1
+        results = [dict(r) for r in out.results[:RESULTS_KEPT]]
+        if results:
+            idx = np.array([r["panorama"] for r in results], dtype=int)
+            dist_m = haversine_m(query_latlon[i, 0], query_latlon[i, 1],
+                                 pano_latlon[idx, 0], pano_latlon[idx, 1])
+            for r, d in zip(results, dist_m):
+                r["correct"] = bool(d <= threshold_m)
         err = None
         if first_hit[i] == 1 and query_heading_deg[i] is not None and out.heading_deg is not None:
             err = float(heading_error_deg(out.heading_deg, query_heading_deg[i]))
@@ -79,6 +94,7 @@ def score_method(
             "heading_deg": out.heading_deg,
             "heading_error_deg": err,
             "query_ms": round(out.query_ms, 3),
+            "results": results,
         })
     curve = [float(np.mean(first_hit <= n)) for n in range(1, max_n + 1)]
     errors_arr = np.asarray(errors)

@@ -180,12 +180,15 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
                 whitenings[wkey] = PCAWhitening.fit(
                     np.concatenate([s.descriptors for s in sets]), settings.whitening_dim)
             whitening = whitenings[wkey]
-        ranker = M.Ranker(model, spec, sets, sliding, images, headings, whitening)
+        ranker = M.Ranker(model, spec, sets, sliding, images, headings, whitening, pano_latlon)
         outcomes = []
         for qf, cnn_ms in zip(qfeats, q_cnn_ms):
             t0 = time.perf_counter()
-            ranked, heading = ranker.rank(qf, MAX_N)
-            outcomes.append(QueryOutcome(ranked, heading, cnn_ms + 1e3 * (time.perf_counter() - t0)))
+            ranked = ranker.rank_results(qf, MAX_N)
+            ms = cnn_ms + 1e3 * (time.perf_counter() - t0)
+            outcomes.append(QueryOutcome([int(r.key) for r in ranked],
+                                         ranked[0].heading_deg if ranked else None, ms,
+                                         M.result_records(ranked)))
             bar.update(1)
         results.append(score_method(spec.name, outcomes, query_latlon, truth_heading, pano_latlon,
                                     extract_s, threshold_m, MAX_N, spec.notes))

@@ -74,6 +74,10 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
         heading_verify_results=settings.heading_verify_results,
         rerank_k=settings.rerank_k,
         rerank_blend=settings.rerank_blend,
+        neighbour_fusion=settings.neighbour_fusion,
+        fusion_correlation=settings.fusion_correlation,
+        # Panoramas the service merges into one position are not evidence for each other.
+        fusion_min_m=settings.position_merge_m,
     )
 
 

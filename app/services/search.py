@@ -3,9 +3,9 @@
 Flow: decode (header-checked) -> choose the FOV (request > EXIF > default) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
 (restricted to the GPS prior when given) -> the vision core's ranking (`app.vision.localize`:
-best window per panorama, optional spatial re-scoring / rendered re-ranking, heading
-refinement) -> group panoramas closer than ``position_merge_m`` into one position, scored
-by its best panorama.
+best window per panorama, optional spatial re-scoring / rendered re-ranking, neighbour
+fusion with a radius from the database's spacing, heading refinement, confidence) -> group
+panoramas closer than ``position_merge_m`` into one position, scored by its best panorama.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
 from app.services.model import VisionModel
+from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image
 from app.vision.localize import Candidate, RankedCandidate
@@ -135,6 +136,9 @@ def locate(
         n_candidates = max(top_n * 3, model.rank_options.rerank_k)
         # The ranking scores only the windows of this FOV (when known): search only those.
         scoring_fov_deg = model.rank_options.scoring_fov_deg(query)
+        options = model.rank_options
+        if options.neighbour_fusion:  # the neighbour radius follows the database's spacing
+            options = replace(options, fusion_radius_m=fusion_radius_m(session))
         for _ in range(MAX_WIDENINGS + 1):
             hits = index.search(query.descriptor, n_candidates, allowed_ids=allowed,
                                 fov_deg=scoring_fov_deg)
@@ -146,7 +150,7 @@ def locate(
             ]
             candidates = [c for c in candidates if c is not None]
             t = lap("load", t)
-            ranked = model.rank(query, candidates)
+            ranked = model.rank(query, candidates, options)
             t = lap("rank", t)
             positions = group_positions(ranked, rows, settings.position_merge_m)
             # Enough positions, or nothing more to fetch: done.
@@ -196,6 +200,8 @@ def _candidate(
         pano_heading_deg=row.heading_deg,
         # Rendering stages skip a candidate whose original image is gone.
         load_image=(lambda: cache.get(image_path, pano_width_px)) if has_image else None,
+        lat=row.lat,
+        lon=row.lon,
     )
 
 
@@ -210,7 +216,8 @@ def _result(position: _Position, prior: GpsPrior | None, query_fov_deg: float) -
         score=round(float(best.score), 6),
         heading_deg=round(heading, 2),
         fov_deg=round(fov, 2),
-        confidence=round(float(best.confidence), 6),
+        confidence=round(float(best.confidence), 4),
+        heading_margin=round(float(best.heading_margin), 6),
         # The view a person compares with the photo: at the photo's own FOV.
         view_url=view_url(row.id, heading, query_fov_deg),
         yaw_deg=round(float(best.yaw_deg), 2),

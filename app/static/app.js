@@ -371,11 +371,16 @@ function renderResults(data) {
         el("dl", {},
           el("dt", { text: "score" }), el("dd", { class: "score", text: fmt(r.score, 3) }),
           el("dt", {
+            text: "confidence (P right place)",
+            title: "Calibrated probability that this position is the right place",
+          }),
+          el("dd", { class: "confidence", text: r.confidence == null ? "—" : `${fmt(100 * r.confidence, 0)} %` }),
+          el("dt", {
             text: "heading margin",
             title: "How much better the best heading scores than the best one at least 30° away " +
-              "(not a probability)",
+              "(the heading's reliability, not a probability)",
           }),
-          el("dd", { class: "heading-margin", text: fmt(r.confidence, 3) }),
+          el("dd", { class: "heading-margin", text: fmt(r.heading_margin, 3) }),
           el("dt", { text: "position" }), el("dd", { class: "latlon", text: `${fmt(r.lat, 6)}, ${fmt(r.lon, 6)}` }),
           el("dt", { text: "heading" }),
           el("dd", { class: "heading" }, compass(r.heading_deg), ` ${fmt(r.heading_deg, 1)}°`),

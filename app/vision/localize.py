@@ -4,20 +4,27 @@ positions with headings out. Neither caller re-implements any of it.
 Stages (each a small function, switched by ``RankOptions``):
 
 a. ``score_windows``: every candidate's score is its best window's cosine with the query
-   (``heading.window_scores`` + ``heading.estimate_heading``: parabola-refined yaw, margin
-   confidence). Candidates are sorted by it. With ``match_query_fov`` and a known query FOV
+   (``heading.window_scores`` + ``heading.estimate_heading``: parabola-refined yaw, heading
+   margin). Candidates are sorted by it. With ``match_query_fov`` and a known query FOV
    (``QueryFeatures.fov_known``; the rule is ``RankOptions.scoring_fov_deg``), only the windows
    of the nearest FOV are scored: the scale is known, and wider windows otherwise win by
    pooling more generic content (measured on 6 real panoramas, Lite0: known-FOV 9/9 right
    scale, median heading error 6.4° against 6/9 and 13.7° with every FOV competing).
    Multi-FOV windows are for queries of unknown FOV.
-b. ``spatial_stage`` (``spatial_rescoring``): for the top ``rerank_k`` candidates with a stored
-   band, score = mean(window score, ``rerank.spatial_rescore`` score); the yaw becomes the
-   spatial one.
+b. ``spatial_stage`` (``spatial_rescoring``): for EVERY candidate with a stored band, score =
+   mean(window score, ``rerank.spatial_rescore`` score, row offsets up to
+   ``spatial_row_offset_cells``); the yaw becomes the spatial one. Every candidate, so that
+   all scores of an answer are on one scale (0.46 ms per candidate, 1 thread).
 c. ``blend_stage`` (``rerank_blend > 0``): for the top ``rerank_k`` candidates with an image,
    render the view at their current yaw and FOV (at the query's pixel size), describe it like
    a query, score = ``(1 - b) * score + b * rendered``.
-d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_results``
+d. ``fusion_stage`` (``neighbour_fusion``): evidence from neighbouring panoramas, as a
+   tie-breaker: a candidate near-tied with the best unverified one gains what its best
+   neighbour (another candidate ``(fusion_min_m, fusion_radius_m]`` away) adds to the
+   evidence for its place, counted as a measurement correlated ``fusion_correlation`` with
+   its own (see ``fusion_stage``).
+e. The final order: every candidate by ``score``, highest first (the score rule below).
+f. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_results``
    results, choose the heading among up to ``verify_candidates`` distinct window headings
    (``heading.candidate_yaws``, at least ``min_sep_deg`` apart) by rendered views, then refine
    it by rendering at ± half the window spacing around the winner, walking by half-strides
@@ -25,8 +32,17 @@ d. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_r
    through the last three rendered scores. The score is not changed by this stage; the
    heading is.
 
-Stages b and c re-order only the top ``rerank_k`` block: the candidates below it keep their
-window order and stay below it (their scores are on the window scale only).
+The score (one scale in every answer, non-increasing down it):
+- unverified: ``0.5 * (window cosine + spatial cosine)`` in [-1, 1] (the window cosine alone
+  with spatial re-scoring off; ``(1 - b) * that + b * rendered cosine`` for the top
+  ``rerank_k`` with blending on), plus its fusion gain, capped at 1;
+- decisively verified by geometry (``app.vision.geometry``'s gate): ``1 + inliers / (inliers
+  + 50)`` in (1, 2): above every unverified one, most inliers first.
+The final sort is over all candidates, so with blending on a candidate below the blended
+block can pass a blended one whose rendered view scored low.
+
+Every result also gets ``confidence``, the calibrated probability that it is the right place
+(``app.vision.confidence``), and keeps its ``heading_margin``.
 
 The window stage compares ``query.window_descriptor`` with the candidates' windows: the
 caller hands both in the same space (raw, or both whitened by the index's transform). Rendered
@@ -42,7 +58,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.vision import heading, rerank
+from app.core.geo import haversine_m
+from app.vision import confidence, heading, rerank
 from app.vision.heading import HeadingEstimate
 from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
@@ -58,8 +75,9 @@ logger = logging.getLogger(__name__)
 @dataclass
 class Candidate:
     """One panorama to rank. ``band`` etc. are needed by the spatial stage only, ``load_image``
-    (returning the panorama's ``H x W x 3`` RGB at any resolution) by the rendering stages;
-    stages skip candidates that lack them."""
+    (returning the panorama's ``H x W x 3`` RGB at any resolution) by the rendering stages,
+    ``lat``/``lon`` (WGS84 degrees) by the fusion stage; stages skip candidates that lack
+    them."""
 
     key: Any
     windows: WindowSet
@@ -68,6 +86,8 @@ class Candidate:
     map_height_cells: int = 0
     pano_heading_deg: float | None = None
     load_image: Callable[[], np.ndarray] | None = None
+    lat: float | None = None
+    lon: float | None = None
 
 
 @dataclass(frozen=True)
@@ -81,6 +101,9 @@ class RankOptions:
     heading_verify: bool = True
     heading_verify_results: int = 1
     rerank_k: int = 10
+    #: Spatial re-scoring also lays the query map this many cells above and below the
+    #: horizon-centred rows (pitched photos; a lite0 cell is 7.5°).
+    spatial_row_offset_cells: int = 2
     #: 0 = window score only; 0.5 = mean with the rendered-view score; 1 = rendered only.
     rerank_blend: float = 0.0
     #: Distinct headings compared by the heading verification.
@@ -94,6 +117,16 @@ class RankOptions:
     refine_max_steps: int = 3
     #: Then one more parabola at a quarter stride (3 renders).
     refine_fine: bool = True
+    #: Evidence from neighbouring panoramas (``fusion_stage``).
+    neighbour_fusion: bool = False
+    #: Candidates this close (metres) are neighbours: the caller's database spacing rule,
+    #: ``neighbour_radius_m``; this default is that rule's maximum.
+    fusion_radius_m: float = 40.0
+    #: Candidates this close are one position (the service merges them): not evidence.
+    fusion_min_m: float = 3.0
+    #: rho: how much of a neighbour's evidence repeats the candidate's own (0 = independent
+    #: captures, 1 = copies; measured 0.91-0.98 on cc0-series, see ``fusion_stage``).
+    fusion_correlation: float = 0.9
 
     def scoring_fov_deg(self, query: QueryFeatures) -> float | None:
         """The FOV whose windows alone are scored for ``query`` (the search may look at those
@@ -104,6 +137,13 @@ class RankOptions:
     def __post_init__(self) -> None:
         if not 0.0 <= self.rerank_blend <= 1.0:
             raise ValueError(f"rerank_blend must be in [0, 1], got {self.rerank_blend}")
+        if self.spatial_row_offset_cells < 0 or self.fusion_radius_m < 0:
+            raise ValueError(
+                "spatial_row_offset_cells and fusion_radius_m must be >= 0, got "
+                f"{self.spatial_row_offset_cells}, {self.fusion_radius_m}"
+            )
+        if not 0.0 <= self.fusion_correlation <= 1.0:
+            raise ValueError(f"fusion_correlation must be in [0, 1], got {self.fusion_correlation}")
         if self.rerank_k < 1 or self.heading_verify_results < 0 or self.verify_candidates < 1:
             raise ValueError(
                 f"rerank_k >= 1, heading_verify_results >= 0 and verify_candidates >= 1 needed, got "
@@ -113,9 +153,12 @@ class RankOptions:
 
 @dataclass
 class RankedCandidate:
-    """One ranked panorama: ``score`` after every stage that ran, ``window_score`` of stage a,
-    the view's panorama-relative ``yaw_deg`` and ``fov_deg``, its compass ``heading_deg``,
-    ``confidence`` (a score margin, see ``heading_verify_stage``) and the per-stage scores."""
+    """One ranked panorama: ``score`` after every stage that ran (the module docstring's
+    scale), ``window_score`` of stage a, the view's panorama-relative ``yaw_deg`` and
+    ``fov_deg``, its compass ``heading_deg``, ``confidence`` (calibrated probability that it
+    is the right place, ``app.vision.confidence``), ``heading_margin`` (the best heading's
+    score margin over other headings, see ``heading_verify_stage``) and the per-stage
+    scores."""
 
     key: Any
     score: float
@@ -124,6 +167,7 @@ class RankedCandidate:
     fov_deg: float
     confidence: float
     heading_deg: float
+    heading_margin: float = 0.0
     stages: dict[str, float] = field(default_factory=dict)
 
 
@@ -137,8 +181,11 @@ class _Work:
     score: float
     yaw_deg: float
     fov_deg: float
-    confidence: float
+    heading_margin: float
     stages: dict[str, float]
+    #: The score on the CNN scale (window, spatial, rendered): not changed by verification or
+    #: fusion; fusion compares these.
+    cnn_score: float = 0.0
     _image: np.ndarray | None = None
 
     def image(self) -> np.ndarray | None:
@@ -185,7 +232,7 @@ def score_windows(
     min_sep_deg: float = heading.DEFAULT_MIN_SEP_DEG,
     fov_deg: float | None = None,
 ) -> list[_Work]:
-    """Stage a: best-window score, yaw and confidence of every candidate, best first.
+    """Stage a: best-window score, yaw and heading margin of every candidate, best first.
 
     With ``fov_deg`` only each candidate's windows of the FOV nearest to it are scored.
     """
@@ -206,8 +253,9 @@ def score_windows(
                 score=est.score,
                 yaw_deg=est.yaw_deg,
                 fov_deg=est.fov_deg,
-                confidence=est.confidence,
+                heading_margin=est.confidence,
                 stages={"window": est.score},
+                cnn_score=est.score,
             )
         )
     work.sort(key=lambda w: -w.score)
@@ -220,17 +268,20 @@ def _resort_top(work: list[_Work], k: int) -> list[_Work]:
 
 
 def spatial_stage(work: list[_Work], query: QueryFeatures, options: RankOptions) -> list[_Work]:
-    """Stage b: mean of window and spatial-correlation scores for the top ``rerank_k``."""
-    for w in work[: options.rerank_k]:
+    """Stage b: score = mean of window and spatial-correlation scores, for EVERY candidate
+    (so that all scores of an answer are on one scale), then all are re-sorted."""
+    for w in work:
         c = w.candidate
         if c.band is None:
             continue
-        spatial, yaw = rerank.spatial_rescore(query.fmap, c.band, c.band_top_cell, c.map_height_cells)
-        w.stages["spatial"] = float(spatial)
-        w.stages["spatial_yaw_deg"] = float(yaw)
-        w.score = 0.5 * (w.score + float(spatial))
-        w.yaw_deg = float(yaw)
-    return _resort_top(work, options.rerank_k)
+        match = rerank.spatial_rescore(query.fmap, c.band, c.band_top_cell, c.map_height_cells,
+                                       options.spatial_row_offset_cells)
+        w.stages["spatial"] = match.score
+        w.stages["spatial_yaw_deg"] = match.yaw_deg
+        w.stages["spatial_row_offset_cells"] = float(match.row_offset_cells)
+        w.score = w.cnn_score = 0.5 * (w.score + match.score)
+        w.yaw_deg = match.yaw_deg
+    return sorted(work, key=lambda w: -w.score)
 
 
 def blend_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) -> list[_Work]:
@@ -240,7 +291,9 @@ def blend_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) ->
     rendered = renderer.scores([(w.image(), w.yaw_deg, w.fov_deg) for w in chosen])
     for w, r in zip(chosen, rendered):
         w.stages["rendered"] = float(r)
-        w.score = (1.0 - b) * w.score + b * float(r)
+        w.cnn_score = (1.0 - b) * w.cnn_score + b * float(r)
+        if not _verified(w):
+            w.score = w.cnn_score
     return _resort_top(work, options.rerank_k)
 
 
@@ -313,7 +366,7 @@ def verify_heading(w: _Work, renderer: _Renderer, options: RankOptions) -> None:
     """Choose ``w``'s heading among its distinct candidates by rendered views, then refine it
     by rendering at ± half the window spacing (parabola through the three scores).
 
-    The confidence becomes the margin of the winner's rendered score over the best other
+    The heading margin becomes the margin of the winner's rendered score over the best other
     candidate heading's (0 when there was only one candidate).
     """
     image = w.image()
@@ -333,14 +386,115 @@ def verify_heading(w: _Work, renderer: _Renderer, options: RankOptions) -> None:
         yaw, _ = refine_by_rendering(image, winner, s0, half, w.fov_deg, renderer, options)
     w.stages["refine_offset_deg"] = float(heading.wrap_deg(yaw - winner))
     w.yaw_deg = yaw
-    w.confidence = w.stages["verify_margin"]
+    w.heading_margin = w.stages["verify_margin"]
 
 
 def heading_verify_stage(work: list[_Work], renderer: _Renderer, options: RankOptions) -> list[_Work]:
-    """Stage d: verify and refine the heading of the top ``heading_verify_results``."""
+    """Stage f: verify and refine the heading of the top ``heading_verify_results``."""
     for w in work[: options.heading_verify_results]:
         verify_heading(w, renderer, options)
     return work
+
+
+def _verified(w: _Work) -> bool:
+    """Decisively verified by geometry (its score is then on the verified scale, > 1)."""
+    return w.stages.get("verified", 0.0) == 1.0
+
+
+#: Fusion compares with the query's top this many candidates (by CNN score): their median is
+#: the background score, their spread the score noise. Confidence uses the same number.
+FUSION_TOP_K = 10
+#: The neighbour radius: twice the database's median nearest-neighbour spacing (the next
+#: capture on either side of a place), within these bounds (metres; the range over which the
+#: issue's held-out street measurement found the gain).
+FUSION_RADIUS_MIN_M = 15.0
+FUSION_RADIUS_MAX_M = 40.0
+
+
+def neighbour_radius_m(median_spacing_m: float | None) -> float:
+    """Fusion radius for a database whose panoramas lie a median ``median_spacing_m`` from
+    their nearest other panorama (None: fewer than two; then the maximum)."""
+    if median_spacing_m is None or not np.isfinite(median_spacing_m):
+        return FUSION_RADIUS_MAX_M
+    return float(np.clip(2.0 * median_spacing_m, FUSION_RADIUS_MIN_M, FUSION_RADIUS_MAX_M))
+
+
+def fusion_stage(work: list[_Work], options: RankOptions) -> list[_Work]:
+    """Stage d: evidence from neighbouring panoramas, as a tie-breaker.
+
+    A place seen by two captures that both match is likelier than one match alone; but a
+    database also holds clusters of similar panoramas (rooms of one studio, one street's
+    facades) whose members all match a wrong query together (the naive ``score + lambda x
+    best neighbour's score`` lowered the twin-free cross-capture R@1 at 640 px from 62.0 to
+    48.1 with lambda = 0.1 and to 39.8 with lambda = 1). The rule:
+
+    - each candidate's evidence is its CNN score above the query's background, ``e = s - m``,
+      ``m`` the median of the top ``FUSION_TOP_K`` CNN scores (nearly all wrong places);
+    - two captures of one place are two measurements whose scores are correlated ``rho``
+      (``fusion_correlation``). For Gaussian scores with equal variances the log-likelihood
+      ratio of the place is then ``(e_i + e_j) / (1 + rho)`` in units of one capture's:
+      ``rho = 0`` (independent captures) adds the neighbour's evidence in full (lambda = 1),
+      ``rho = 1`` (copies) adds nothing. The gain is the part above the candidate's own
+      evidence: ``max(0, e_j - rho e_i) / (1 + rho)`` (fusion never lowers a score), for the
+      BEST neighbour ``j`` only (ten captures of a spot are not ten times the evidence);
+    - rho is MEASURED, not tuned: the correlation over queries of the residuals ``e`` of
+      candidate pairs 3-40 m apart, on the cross-capture benchmark (top 40 of each query):
+      0.97-0.98 for pairs of wrong panoramas, 0.91-0.94 for pairs of right ones, at 640 and
+      250 px; the default is 0.9. With rho = 0 (lambda = 1) this benchmark lost one query
+      at each size (a studio cluster passing a lone right studio), with rho >= 0.25 none;
+    - only candidates within ``sigma`` (``1.4826 MAD`` of the same top scores, this query's
+      score noise) of the best unverified CNN score gain: fusion re-orders inside a tie only
+      and never lifts a candidate that the CNN clearly ranked lower;
+    - neighbours are other candidates ``fusion_min_m < d <= fusion_radius_m`` away: none
+      within the service's position merge radius (those are merged into one position, the
+      same viewpoint twice), the radius from the database's spacing (``neighbour_radius_m``);
+    - decisively verified candidates are not fused (their score is on the verified scale);
+      a verified neighbour gives evidence with its CNN score; a fused score is capped at 1.
+
+    Candidates without ``lat``/``lon`` neither gain nor give evidence. Writes
+    ``stages["fusion"]`` (the gain, 0 for a tied candidate without neighbours).
+    """
+    lat = np.array([np.nan if w.candidate.lat is None else w.candidate.lat for w in work], dtype=float)
+    lon = np.array([np.nan if w.candidate.lon is None else w.candidate.lon for w in work], dtype=float)
+    gains = fusion_gains(np.array([w.cnn_score for w in work]), np.array([_verified(w) for w in work]),
+                         lat, lon, options)
+    for w, gain in zip(work, gains):
+        if np.isfinite(gain):
+            w.stages["fusion"] = float(gain)
+            w.score = min(1.0, w.score + float(gain))
+    return work
+
+
+def fusion_gains(
+    cnn_scores: np.ndarray, verified: np.ndarray, lat: np.ndarray, lon: np.ndarray, options: RankOptions
+) -> np.ndarray:
+    """The fusion stage's rule on arrays (one entry per candidate; ``lat``/``lon`` NaN where
+    unknown): the gain of each tied candidate (0 when it has no neighbour), NaN for the
+    others (not tied, verified or without a position)."""
+    cnn = np.asarray(cnn_scores, dtype=float)
+    verified = np.asarray(verified, dtype=bool)
+    gains = np.full(len(cnn), np.nan)
+    if len(cnn) < 2 or verified.all():
+        return gains
+    top = np.sort(cnn)[::-1][:FUSION_TOP_K]
+    background = float(np.median(top))
+    sigma = 1.4826 * float(np.median(np.abs(top - background)))
+    located = np.isfinite(lat) & np.isfinite(lon)
+    tied = located & ~verified & (cnn.max(initial=-np.inf, where=~verified) - cnn <= sigma)
+    evidence = np.flatnonzero(located & (cnn > background))
+    for i in np.flatnonzero(tied):
+        d_m = haversine_m(lat[i], lon[i], lat[evidence], lon[evidence])
+        near = (d_m > options.fusion_min_m) & (d_m <= options.fusion_radius_m) & (evidence != i)
+        e_own = cnn[i] - background
+        e_best = float(cnn[evidence[near]].max()) - background if near.any() else 0.0
+        rho = options.fusion_correlation
+        gains[i] = max(0.0, e_best - rho * e_own) / (1.0 + rho) if near.any() else 0.0
+    return gains
+
+
+def final_order(work: list[_Work]) -> list[_Work]:
+    """Stage e: every candidate by score, highest first (stable: ties keep their order)."""
+    return sorted(work, key=lambda w: -w.score)
 
 
 # --- the pipeline ------------------------------------------------------------------------------
@@ -367,8 +521,15 @@ def rank_candidates(
         work = spatial_stage(work, query, options)
     if options.rerank_blend > 0:
         work = blend_stage(work, renderer, options)
+    if options.neighbour_fusion:
+        work = fusion_stage(work, options)
+    work = final_order(work)
     if options.heading_verify and options.heading_verify_results > 0:
         work = heading_verify_stage(work, renderer, options)
+    p_right = confidence.confidences(
+        [w.score for w in work], [_verified(w) for w in work],
+        [w.stages.get("fusion", 0.0) for w in work],
+    )
     return [
         RankedCandidate(
             key=w.candidate.key,
@@ -376,9 +537,10 @@ def rank_candidates(
             window_score=float(w.estimate.score),
             yaw_deg=float(w.yaw_deg),
             fov_deg=float(w.fov_deg),
-            confidence=float(w.confidence),
+            confidence=float(p),
             heading_deg=heading.compass_heading(w.candidate.pano_heading_deg, w.yaw_deg),
+            heading_margin=float(w.heading_margin),
             stages=dict(w.stages),
         )
-        for w in work
+        for w, p in zip(work, p_right)
     ]

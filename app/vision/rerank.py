@@ -1,16 +1,23 @@
 """Spatial re-scoring: the query's feature map against a panorama's stored band, cell by cell.
 
 A pooled descriptor forgets where things are inside the window. Here the query map
-(``K x h x w``) is laid on the band (``K x Hb x W'``) at every circular column offset ``o``,
-its rows on the band rows it would cover (centred on the horizon as the windows are, see
-:func:`app.vision.windows.horizon_rows`), and scored by the mean over query cells of the cosine
-between the query cell and the band cell under it:
+(``K x h x w``) is laid on the band (``K x Hb x W'``) at every circular column offset ``o``
+and every row offset ``d`` in ``[-D, D]`` (``d = 0``: its rows on the band rows it would
+cover centred on the horizon, as the windows are, see :func:`app.vision.windows.horizon_rows`;
+``d > 0``: ``d`` rows lower, i.e. the camera pitched down), and scored by the mean over the
+query cells that fall on the band of the cosine between the query cell and the band cell
+under it:
 
-    score[o] = mean_{r, c} cos(Q[:, r, c], B[:, r', (o + c) mod W'])
+    score[d, o] = mean_{r, c} cos(Q[:, r, c], B[:, r' + d, (o + c) mod W'])
 
-Cells are L2-normalised over channels, a ``(w, W')`` table of summed cosines comes from one
-tensor product, and each offset's score sums one wrapped diagonal of that table.
-Offset ``o`` looks at yaw ``(o + w / 2) / W' * 360 - 180`` (the centre of the query span).
+Row offsets catch photos taken with the camera pitched a little (a cell of the lite0 map is
+7.5° of the panorama). For each query row ONE matrix product gives its cells' cosines with
+every cell of the ``2D + 1`` band rows its offsets reach (``w x ((2D + 1) W')``; the band is
+not normalised, its cell norms divide the product), and each slice of it is added to that
+row offset's ``(w, W')`` table of summed cosines; a table's wrapped diagonals are the column
+offsets' scores. (With ``D = 2`` this costs about what the centred rows alone did when the
+band was normalised first: 0.23-0.38 ms per panorama for a 6-9 row query map, 1 thread.) Offset ``o`` looks at yaw ``(o + w / 2) / W' * 360 - 180`` (the centre of the query
+span).
 
 The rendered-view verification of the same stage lives in ``app/vision/verify.py``.
 """
@@ -18,14 +25,25 @@ The rendered-view verification of the same stage lives in ``app/vision/verify.py
 from __future__ import annotations
 
 import logging
+from typing import NamedTuple
 
 import numpy as np
 
 from app.vision.heading import parabola_vertex, wrap_deg
-from app.vision.pooling import l2_normalize
-from app.vision.windows import horizon_rows
 
 logger = logging.getLogger(__name__)
+
+#: Cells of (near) zero norm count as cosine 0 (as ``pooling.l2_normalize`` does).
+_NORM_EPS = 1e-12
+
+
+class SpatialMatch(NamedTuple):
+    """The best placement of the query map on a band: its mean cell cosine, the yaw of the
+    centre of the query span (refined below a cell) and the row offset (cells, + = lower)."""
+
+    score: float
+    yaw_deg: float
+    row_offset_cells: int
 
 
 def _check_maps(query_fmap: np.ndarray, band: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -43,27 +61,79 @@ def _check_maps(query_fmap: np.ndarray, band: np.ndarray) -> tuple[np.ndarray, n
     return query_fmap, band
 
 
-def spatial_scores(
-    query_fmap: np.ndarray, band: np.ndarray, band_top_cell: int, map_height_cells: int
+def _cell_norms(x: np.ndarray) -> np.ndarray:
+    """L2 norms of the columns of a ``K x n`` matrix, floored at ``_NORM_EPS``."""
+    return np.maximum(np.sqrt(np.einsum("kn,kn->n", x, x)), _NORM_EPS)
+
+
+def spatial_score_table(
+    query_fmap: np.ndarray,
+    band: np.ndarray,
+    band_top_cell: int,
+    map_height_cells: int,
+    max_row_offset_cells: int = 0,
 ) -> np.ndarray:
-    """Mean cell cosine of the query map laid on the band at every column offset, ``(W',)``.
+    """Mean cell cosine of the query map laid on the band at every row offset ``d`` in
+    ``[-D, D]`` (``D = max_row_offset_cells``) and column offset: ``(2D + 1, W')``, row ``i``
+    for ``d = i - D``.
 
     ``band`` holds full-map rows ``[band_top_cell, band_top_cell + Hb)`` of a map
     ``map_height_cells`` tall; query rows falling outside the band are left out (the mean is
-    over the query cells that overlap it). Score ``o`` lays query column ``c`` on band column
-    ``(o + c) mod W'``.
+    over the query cells that overlap it). An offset where no query row overlaps the band
+    scores ``-inf``; ``ValueError`` when that happens at ``d = 0``. Score ``[i, o]`` lays
+    query column ``c`` on band column ``(o + c) mod W'``.
     """
     query_fmap, band = _check_maps(query_fmap, band)
-    _, h, w = query_fmap.shape
+    if max_row_offset_cells < 0:
+        raise ValueError(f"max_row_offset_cells must be >= 0, got {max_row_offset_cells}")
+    k, h, w = query_fmap.shape
     _, band_h, map_w = band.shape
-    row0, row1, skipped = horizon_rows(h, band_top_cell, band_h, map_height_cells)
-    n_rows = row1 - row0
-    q = l2_normalize(query_fmap[:, skipped : skipped + n_rows].astype(np.float32), axis=0)  # K x n x w
-    b = l2_normalize(band[:, row0:row1].astype(np.float32), axis=0)  # K x n x W'
-    table = np.tensordot(q, b, axes=([0, 1], [0, 1]))  # w x W': summed cosines over rows
+    top = (map_height_cells - h) // 2  # full-map row of the query's top row at d = 0
+    if min(top + h, band_top_cell + band_h) <= max(top, band_top_cell):
+        raise ValueError(
+            f"query rows [{top}, {top + h}) of a {map_height_cells}-row map miss the "
+            f"band rows [{band_top_cell}, {band_top_cell + band_h})"
+        )
+    d_max = int(max_row_offset_cells)
+    n_offsets = 2 * d_max + 1
+    q = query_fmap.astype(np.float32, copy=False)
+    q = (q.reshape(k, h * w) / _cell_norms(q.reshape(k, h * w))).reshape(k, h, w)
+    band = band.astype(np.float32, copy=False)
+    band_norms = _cell_norms(band.reshape(k, -1)).reshape(band_h, map_w)
+    tables = np.zeros((n_offsets, w, map_w), dtype=np.float32)  # summed cosines over rows
+    n_rows = np.zeros(n_offsets, dtype=np.int64)
+    for r in range(h):
+        # Band rows under query row r at offsets -D..D, clipped to the band.
+        centre = top + r - band_top_cell
+        first, stop = max(0, centre - d_max), min(band_h, centre + d_max + 1)
+        if stop <= first:
+            continue
+        # One product per query row serves every row offset: its cells against the band
+        # rows those offsets reach (a strided view of the band, not a copy).
+        cos = (q[:, r].T @ band[:, first:stop].reshape(k, -1)).reshape(w, stop - first, map_w)
+        cos /= band_norms[first:stop]
+        i0 = first - (centre - d_max)  # offset index of band row `first`
+        tables[i0 : i0 + stop - first] += cos.transpose(1, 0, 2)
+        n_rows[i0 : i0 + stop - first] += 1
     cols = np.arange(w)[:, None]
-    diagonals = table[cols, (np.arange(map_w)[None, :] + cols) % map_w]  # w x W'
-    return (diagonals.sum(axis=0, dtype=np.float64) / (n_rows * w)).astype(np.float32)
+    diagonals = tables[:, cols, (np.arange(map_w)[None, :] + cols) % map_w].sum(axis=1, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scores = np.where(n_rows[:, None] > 0, diagonals / (np.maximum(n_rows, 1)[:, None] * w), -np.inf)
+    return scores.astype(np.float32)
+
+
+def spatial_scores(
+    query_fmap: np.ndarray,
+    band: np.ndarray,
+    band_top_cell: int,
+    map_height_cells: int,
+    row_offset_cells: int = 0,
+) -> np.ndarray:
+    """Mean cell cosine at every column offset for one row offset, ``(W',)``: one row of
+    :func:`spatial_score_table` (see there)."""
+    d = abs(int(row_offset_cells))
+    table = spatial_score_table(query_fmap, band, band_top_cell, map_height_cells, d)
+    return table[d + int(row_offset_cells)]
 
 
 def offset_yaw_deg(offset_cells: float, query_width_cells: int, map_width_cells: int) -> float:
@@ -72,16 +142,28 @@ def offset_yaw_deg(offset_cells: float, query_width_cells: int, map_width_cells:
 
 
 def spatial_rescore(
-    query_fmap: np.ndarray, band: np.ndarray, band_top_cell: int, map_height_cells: int
-) -> tuple[float, float]:
-    """``(best_score, yaw_deg)``: the best offset's score and its yaw, refined by a parabola
-    through it and its two circular neighbours (by at most half a cell)."""
-    scores = spatial_scores(query_fmap, band, band_top_cell, map_height_cells).astype(np.float64)
+    query_fmap: np.ndarray,
+    band: np.ndarray,
+    band_top_cell: int,
+    map_height_cells: int,
+    max_row_offset_cells: int = 0,
+) -> SpatialMatch:
+    """The best placement over row offsets ``[-D, D]`` and every column offset: its score,
+    its yaw refined by a parabola through it and its two circular column neighbours (by at
+    most half a cell), and its row offset (the one nearest 0 on a tie)."""
+    table = spatial_score_table(
+        query_fmap, band, band_top_cell, map_height_cells, max_row_offset_cells
+    ).astype(np.float64)
+    d_max = int(max_row_offset_cells)
+    # Nearest-to-zero row offset first on ties: order rows 0, -1, +1, -2, +2, ...
+    order = sorted(range(2 * d_max + 1), key=lambda i: (abs(i - d_max), i))
+    flat = table[order]
+    r, best = np.unravel_index(int(np.argmax(flat)), flat.shape)
+    scores = flat[r]
     map_w, w = len(scores), np.asarray(query_fmap).shape[2]
-    best = int(np.argmax(scores))
     offset = float(best)
     if map_w >= 3:
         vertex = parabola_vertex(1.0, scores[(best - 1) % map_w], scores[best], 1.0, scores[(best + 1) % map_w])
         if vertex is not None:
             offset += float(np.clip(vertex, -0.5, 0.5))
-    return float(scores[best]), offset_yaw_deg(offset, w, map_w)
+    return SpatialMatch(float(scores[best]), offset_yaw_deg(offset, w, map_w), order[r] - d_max)

@@ -70,7 +70,8 @@ def test_view_of_one_panorama_finds_it_first_with_its_heading(client, three_pano
     assert len(results) == 3  # three distinct positions
     best = results[0]
     assert set(best) >= {"panorama_id", "lat", "lon", "score", "heading_deg", "fov_deg",
-                         "confidence", "view_url", "member_panorama_ids"}
+                         "confidence", "heading_margin", "view_url", "member_panorama_ids"}
+    assert all(0.0 <= res["confidence"] <= 1.0 for res in results)
     # Compass heading = the panorama's heading (40 deg here) + the view's yaw.
     assert best["heading_deg"] == pytest.approx((pano_heading + best["yaw_deg"]) % 360, abs=0.02)
     # (Heading ACCURACY is not asserted with the random tiny-test backbone: see the real-data
@@ -187,6 +188,47 @@ def test_panoramas_closer_than_merge_distance_are_one_position(client, process_q
     assert sorted(results[0]["member_panorama_ids"]) == sorted([a, b])
     assert results[0]["member_panorama_ids"][0] == results[0]["panorama_id"]
     assert results[1]["member_panorama_ids"] == [c]
+
+
+def _every_ranking_stage_on() -> dict:
+    """Every ranking stage's switch that is a setting, on (rendered blending at 0.5)."""
+    from dataclasses import fields
+
+    from app.core.config import Settings
+    from app.vision.localize import RankOptions
+
+    switches = {f.name: True for f in fields(RankOptions)
+                if f.type in ("bool", bool) and f.name in Settings.model_fields}
+    return {**switches, "rerank_blend": 0.5, "heading_verify_results": 2}
+
+
+def test_score_never_rises_down_the_answer_with_every_stage_on(make_client):
+    on = _every_ranking_stage_on()
+    assert {"spatial_rescoring", "heading_verify", "neighbour_fusion"} <= set(on)
+    client = make_client(pano_height_px=QUERY_PANO_H, rerank_k=3, **on)
+    from app.main import refresh_index
+    from tests.support import run_worker_until_idle
+
+    base = synthetic_panorama(300, QUERY_PANO_H)
+    images = [base, np.clip(base.astype(int) + 10, 0, 255).astype(np.uint8),
+              np.clip(base.astype(int) - 10, 0, 255).astype(np.uint8)]
+    images += [synthetic_panorama(301 + i, QUERY_PANO_H) for i in range(3)]
+    # Three captures of one place 10 m apart (neighbours, not merged), three far apart.
+    lons = [8.0, 8.00013, 8.00026, 8.01, 8.02, 8.03]
+    for rgb, lon in zip(images, lons):
+        assert upload(client, rgb, lat=47.0, lon=lon).status_code == 202
+    state = client.app.state
+    run_worker_until_idle(state.settings, worker_id="w", engine=state.engine, model=state.model)
+    refresh_index(client.app)
+    for rgb, yaw, pitch in ((base, 30.0, 0.0), (images[4], -80.0, 8.0), (images[5], 160.0, -8.0)):
+        r = query(client, render_perspective(rgb, yaw, pitch, 90.0, 192, 144), fov_deg=90, top_n=6)
+        assert r.status_code == 200, r.text
+        results = r.json()["results"]
+        assert len(results) == 6
+        scores = [res["score"] for res in results]
+        assert scores == sorted(scores, reverse=True), scores
+        assert all(-1.0 <= s <= 2.0 for s in scores)
+        assert all(0.0 <= res["confidence"] <= 1.0 and "heading_margin" in res for res in results)
 
 
 def test_top_n_limits_positions(client, three_panoramas):

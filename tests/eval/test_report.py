@@ -43,3 +43,15 @@ def test_outputs(tmp_path):
     assert data["methods"][0]["recall_at"]["1"] == 1.0
     png = plot_recall(tmp_path / "r.png", [r], "t")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_per_result_records_get_their_correctness(tmp_path):
+    records = [{"panorama": 1, "score": 0.8, "confidence": 0.7}, {"panorama": 2, "score": 0.6,
+                                                                   "confidence": 0.1}]
+    r = score_method("m", [QueryOutcome([1, 2], 0.0, 5.0, records)], QUERIES[:1], [None], PANOS,
+                     0.1, threshold_m=25.0, max_n=5)
+    stored = r.per_query[0]["results"]
+    assert [x["correct"] for x in stored] == [True, False]  # 10 m and 90 m from the query
+    assert records[0].get("correct") is None  # the outcome's own records are left as they were
+    data = json.loads(write_json(tmp_path / "r.json", [r], {}).read_text())
+    assert data["methods"][0]["per_query"][0]["results"][1] == {**records[1], "correct": False}

@@ -52,6 +52,7 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path):
         "multi-FOV + heading verification & refinement by rendered views",
         "multi-FOV + spatial re-scoring + heading verification",
         "default pipeline",
+        "default pipeline without neighbour fusion",
         "default pipeline + re-ranking by rendered views (blend 0.5)",
     ]
     for r in summary.results:

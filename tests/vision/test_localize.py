@@ -65,7 +65,7 @@ def test_heading_verification_refines_the_heading(db):
     half_stride_deg = 360.0 / 16 / 2
     assert abs(top.stages["refine_offset_deg"]) <= 4.5 * half_stride_deg
     assert top.heading_deg == pytest.approx((10.0 + top.yaw_deg) % 360.0)
-    assert top.confidence == top.stages["verify_margin"]
+    assert top.heading_margin == top.stages["verify_margin"]
 
 
 def test_only_the_top_results_are_verified(db):
@@ -78,18 +78,22 @@ def test_only_the_top_results_are_verified(db):
     assert all("verify" not in r.stages for r in ranked)
 
 
-def test_spatial_and_blend_stages_rescore_the_top_k_only(db):
+def test_spatial_stage_rescores_every_candidate_blend_the_top_k(db):
     backbone, pooling, _, cands = db
     q = _query(db, 2, 150.0)
     opts = RankOptions(spatial_rescoring=True, heading_verify=False, rerank_k=2)
     ranked = rank_candidates(q, cands, opts, backbone, pooling, WIDTH)
-    assert ["spatial" in r.stages for r in ranked] == [True, True, False]
-    for r in ranked[:2]:
+    # Every candidate, not only the top rerank_k: all scores on one scale.
+    assert all("spatial" in r.stages for r in ranked)
+    for r in ranked:
         assert r.score == pytest.approx(0.5 * (r.window_score + r.stages["spatial"]), abs=1e-6)
         assert r.yaw_deg == r.stages["spatial_yaw_deg"]
-    opts = RankOptions(rerank_blend=1.0, heading_verify=False, rerank_k=3)
+        assert abs(r.stages["spatial_row_offset_cells"]) <= opts.spatial_row_offset_cells
+    assert [r.score for r in ranked] == sorted((r.score for r in ranked), reverse=True)
+    opts = RankOptions(rerank_blend=1.0, heading_verify=False, rerank_k=2)
     ranked = rank_candidates(q, cands, opts, backbone, pooling, WIDTH)
-    assert all(r.score == pytest.approx(r.stages["rendered"]) for r in ranked)
+    assert sorted("rendered" in r.stages for r in ranked) == [False, True, True]
+    assert all(r.score == pytest.approx(r.stages["rendered"]) for r in ranked if "rendered" in r.stages)
     assert [r.score for r in ranked] == sorted((r.score for r in ranked), reverse=True)
 
 

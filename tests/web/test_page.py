@@ -352,9 +352,11 @@ def test_locate_shows_the_right_panorama_first(live, browser, query_path):
     fov_text = results[0].find_element(By.CSS_SELECTOR, ".fov").text
     assert fov_text.startswith(f"your photo {QUERY_FOV_DEG:.0f}° · window ")
     assert f"FOV {QUERY_FOV_DEG:.0f}° (as given)" in browser.find_element(By.ID, "status").text
-    # The window-score margin is labelled for what it is, not as a confidence.
+    # The probability and the window-score margin, each labelled for what it is.
     labels = [dt.text for dt in results[0].find_elements(By.CSS_SELECTOR, "dt")]
-    assert "heading margin" in labels and "confidence" not in labels
+    assert "confidence (P right place)" in labels and "heading margin" in labels
+    percent = results[0].find_element(By.CSS_SELECTOR, ".confidence").text
+    assert percent.endswith(" %") and 0 <= float(percent.removesuffix(" %")) <= 100
     float(results[0].find_element(By.CSS_SELECTOR, ".heading-margin").text)
     # Every stage's time, the total last.
     timings = browser.find_element(By.ID, "timings").text

@@ -1,0 +1,194 @@
+"""Refit the confidence model (``app.vision.confidence``) from evaluation outputs and print
+its reliability table.
+
+    python bench/calibrate_confidence.py RESULTS.json [RESULTS.json ...] [--method NAME]
+        [--top-k 10] [--folds 5] [--write]
+
+Each file is a ``results.json`` of ``panoloc eval run`` (``app.eval.report.write_json``): per
+query, the first results with the confidence model's features (``features``, see
+``app.vision.confidence``) and whether each is within the dataset's correct radius
+(``correct``). The fit is a logistic
+regression (Newton, a small L2 penalty on the slopes) over every stored result of every
+query (the top ``--top-k``): ``confidence`` is the probability of EACH result, not only the
+first; the tables score what the service reports, its running minimum down each answer. The table compares predicted with observed rates in bins of the prediction, for the
+top-1 results (one per query) and for all results, both in-sample and out-of-fold
+(``--folds`` contiguous blocks of queries per file: the evaluation's queries come in runs
+from one panorama, so a block holds whole panoramas' queries). ``--write`` puts the new
+coefficients into ``app/vision/confidence.py``.
+
+Calibrated for issue 10 on the cross-capture benchmark (twin-free, 640 and 250 px) and the
+same-capture sanity sets (640 and 250 px); see that module's docstring.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.vision.confidence import FEATURES, ConfidenceModel, probability  # noqa: E402
+
+MODULE = ROOT / "app" / "vision" / "confidence.py"
+
+
+def load_rows(paths: list[Path], method: str | None, top_k: int) -> dict[str, np.ndarray]:
+    """Rows (one per stored result) with the features, the label and where they come from."""
+    out: dict[str, list] = {k: [] for k in (*FEATURES, "correct", "rank", "query", "file")}
+    for f, path in enumerate(paths):
+        payload = json.loads(path.read_text())
+        methods = payload["methods"]
+        if method is not None:
+            methods = [m for m in methods if m["name"] == method]
+        elif len(methods) > 1:
+            methods = [m for m in methods if m["name"] == "default pipeline"] or methods[:1]
+        if not methods:
+            raise SystemExit(f"{path}: no method named {method!r}")
+        for q, entry in enumerate(methods[0]["per_query"]):
+            results = entry.get("results") or []
+            if results and set(FEATURES) - set(results[0].get("features", {})):
+                raise SystemExit(f"{path}: results without this model's features (made through "
+                                 "the API, or by an older version?)")
+            for rank, r in enumerate(results[:top_k]):
+                for k in FEATURES:
+                    out[k].append(float(r["features"][k]))
+                out["correct"].append(float(r["correct"]))
+                out["rank"].append(rank)
+                out["query"].append(q)
+                out["file"].append(f)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def design(rows: dict[str, np.ndarray]) -> np.ndarray:
+    return np.column_stack([np.ones(len(rows["correct"]))] + [rows[k] for k in FEATURES])
+
+
+def fit(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 100) -> np.ndarray:
+    """Logistic regression by Newton's method; the intercept is not penalised."""
+    w = np.zeros(X.shape[1])
+    penalty = l2 * np.eye(X.shape[1])
+    penalty[0, 0] = 0.0
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(X @ w, -50, 50)))
+        grad = X.T @ (p - y) + penalty @ w
+        hess = (X * (p * (1 - p))[:, None]).T @ X + penalty + 1e-9 * np.eye(X.shape[1])
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-10:
+            break
+    return w
+
+
+def to_model(w: np.ndarray) -> ConfidenceModel:
+    return ConfidenceModel(*(round(float(v), 3) for v in w))
+
+
+def predict(model: ConfidenceModel, rows: dict[str, np.ndarray]) -> np.ndarray:
+    """The service's confidences: the logistic, then its running minimum down each answer
+    (``app.vision.confidence.confidences``; rows of one answer are consecutive, best first)."""
+    p = probability(rows, model)
+    answer = rows["file"] * 1_000_000 + rows["query"]
+    starts = np.flatnonzero(np.r_[True, answer[1:] != answer[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(p)]):
+        p[a:b] = np.minimum.accumulate(p[a:b])
+    return p
+
+
+def out_of_fold(rows: dict[str, np.ndarray], folds: int) -> np.ndarray:
+    """Each row predicted by a model fitted without its fold (contiguous query blocks)."""
+    fold = np.zeros(len(rows["query"]), dtype=int)
+    for f in np.unique(rows["file"]):
+        m = rows["file"] == f
+        n_q = rows["query"][m].max() + 1
+        fold[m] = np.minimum(rows["query"][m] * folds // n_q, folds - 1)
+    X, y, p = design(rows), rows["correct"], np.zeros(len(fold))
+    for k in range(folds):
+        test = fold == k
+        model = to_model(fit(X[~test], y[~test]))
+        p[test] = predict(model, {key: v[test] for key, v in rows.items()})
+    return p
+
+
+def reliability(p: np.ndarray, y: np.ndarray, edges: np.ndarray, min_n: int = 20) -> tuple[list[str], float]:
+    lines, worst = [], 0.0
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (p >= a) & ((p < b) if b < 1 else (p <= b))
+        if not m.any():
+            continue
+        gap = abs(p[m].mean() - y[m].mean()) * 100
+        if m.sum() >= min_n:
+            worst = max(worst, gap)
+        flag = "" if m.sum() >= min_n else f"  (n < {min_n})"
+        lines.append(f"    [{a:.1f}, {b:.1f}{']' if b >= 1 else ')'}  n={m.sum():5d}  predicted "
+                     f"{p[m].mean() * 100:5.1f}  observed {y[m].mean() * 100:5.1f}  gap {gap:4.1f}{flag}")
+    return lines, worst
+
+
+def report(title: str, p: np.ndarray, rows: dict[str, np.ndarray]) -> float:
+    y = rows["correct"]
+    worst_all = 0.0
+    for subset, mask in (("top-1 results (one per query)", rows["rank"] == 0),
+                         ("all stored results", np.ones(len(y), bool))):
+        for label, edges in (("10 bins", np.linspace(0, 1, 11)), ("5 bins", np.linspace(0, 1, 6))):
+            lines, worst = reliability(p[mask], y[mask], edges)
+            brier = float(np.mean((p[mask] - y[mask]) ** 2))
+            print(f"  {title}, {subset}, {label}: worst gap (bins n >= 20) {worst:.1f} points, "
+                  f"Brier {brier:.4f}")
+            print("\n".join(lines))
+            if label == "10 bins":
+                worst_all = max(worst_all, worst)
+    return worst_all
+
+
+def write_module(model: ConfidenceModel) -> None:
+    text = MODULE.read_text()
+    args = ", ".join(f"{k}={getattr(model, k)}" for k in ("intercept", *FEATURES))
+    line = f"DEFAULT_MODEL = ConfidenceModel(\n    {args},\n)"
+    new, n = re.subn(r"^DEFAULT_MODEL = ConfidenceModel\(.*?\)$", lambda _: line, text,
+                     flags=re.M | re.S)
+    if n != 1:
+        raise SystemExit(f"DEFAULT_MODEL line not found in {MODULE}")
+    MODULE.write_text(new)
+    print(f"wrote {line} into {MODULE.relative_to(ROOT)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("results", nargs="+", type=Path)
+    ap.add_argument("--method", default=None, help="method (row) name; default: 'default pipeline'")
+    ap.add_argument("--top-k", type=int, default=10, help="results per query used (<= stored)")
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--write", action="store_true", help="write the coefficients into the module")
+    args = ap.parse_args(argv)
+
+    rows = load_rows(args.results, args.method, args.top_k)
+    y = rows["correct"]
+    n_queries = int((rows["rank"] == 0).sum())
+    print(f"{len(y)} results of {n_queries} queries from {len(args.results)} files; "
+          f"{y.mean() * 100:.1f}% right (top-1: {y[rows['rank'] == 0].mean() * 100:.1f}%); "
+          f"verified {int(rows['verified'].sum())}, with a fusion gain {int((rows['fusion'] > 0).sum())}")
+    model = to_model(fit(design(rows), y))
+    print(f"fit: {model}")
+    worst_in = report("in-sample", predict(model, rows), rows)
+    worst_cv = report(f"{args.folds}-fold out-of-fold", out_of_fold(rows, args.folds), rows)
+    top1 = rows["rank"] == 0
+    p = predict(model, rows)
+    for f, path in enumerate(args.results):
+        m = top1 & (rows["file"] == f)
+        print(f"  {path.name}: top-1 mean predicted {p[m].mean() * 100:.1f} vs observed "
+              f"{y[m].mean() * 100:.1f} (R@1), {m.sum()} queries")
+    print(f"worst gap over bins with >= 20 (10 bins): in-sample {worst_in:.1f}, out-of-fold "
+          f"{worst_cv:.1f} points")
+    if args.write:
+        write_module(model)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
