@@ -80,11 +80,14 @@ def features(
     s = np.asarray(scores, dtype=np.float64)
     n = len(s)
     margin, lead = np.zeros(n), np.zeros(n)
-    for i in range(n):
-        others = np.delete(s[:top_k], i) if i < top_k else s[: top_k - 1]
-        if len(others):
-            margin[i] = s[i] - float(np.median(others))
-            lead[i] = s[i] - float(np.delete(s, i).max())
+    m = min(n, top_k)
+    if m >= 2:
+        # Row i: the best top_k - 1 results but i (for i < m: the top m without i).
+        others = np.array([[j for j in range(m) if j != i][: m - 1] for i in range(m)])
+        others = np.vstack([others, np.tile(np.arange(m - 1), (n - m, 1))])
+        margin = s - np.median(s[others], axis=1)
+        best, second = np.argmax(s), np.sort(s)[-2]
+        lead = s - np.where(np.arange(n) == best, second, s[best])
     top1 = (np.arange(n) == 0).astype(np.float64)
     return {
         "top1": top1,

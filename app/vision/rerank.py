@@ -96,21 +96,24 @@ def spatial_score_table(
         )
     d_max = int(max_row_offset_cells)
     n_offsets = 2 * d_max + 1
-    q = query_fmap.astype(np.float32, copy=False)
-    q = (q.reshape(k, h * w) / _cell_norms(q.reshape(k, h * w))).reshape(k, h, w)
-    band = band.astype(np.float32, copy=False)
-    band_norms = _cell_norms(band.reshape(k, -1)).reshape(band_h, map_w)
+    q = query_fmap.astype(np.float32, copy=False).reshape(k, h * w)
+    q = np.ascontiguousarray((q / _cell_norms(q)).T).reshape(h, w, k)  # h x w x K, unit cells
+    # Only the band rows some offset reaches: [lo, hi) (band coordinates).
+    lo = max(0, top - band_top_cell - d_max)
+    hi = min(band_h, top - band_top_cell + h + d_max)
+    band = band[:, lo:hi].astype(np.float32, copy=False)  # K x (hi - lo) x W', a view
+    band_norms = _cell_norms(band.reshape(k, -1)).reshape(hi - lo, map_w)
     tables = np.zeros((n_offsets, w, map_w), dtype=np.float32)  # summed cosines over rows
     n_rows = np.zeros(n_offsets, dtype=np.int64)
     for r in range(h):
         # Band rows under query row r at offsets -D..D, clipped to the band.
-        centre = top + r - band_top_cell
-        first, stop = max(0, centre - d_max), min(band_h, centre + d_max + 1)
+        centre = top + r - band_top_cell - lo
+        first, stop = max(0, centre - d_max), min(hi - lo, centre + d_max + 1)
         if stop <= first:
             continue
         # One product per query row serves every row offset: its cells against the band
         # rows those offsets reach (a strided view of the band, not a copy).
-        cos = (q[:, r].T @ band[:, first:stop].reshape(k, -1)).reshape(w, stop - first, map_w)
+        cos = (q[r] @ band[:, first:stop].reshape(k, -1)).reshape(w, stop - first, map_w)
         cos /= band_norms[first:stop]
         i0 = first - (centre - d_max)  # offset index of band row `first`
         tables[i0 : i0 + stop - first] += cos.transpose(1, 0, 2)
