@@ -22,9 +22,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from app.core.geo import median_nearest_neighbour_m
 from app.services.model import VisionModel
 from app.vision.local_features import PanoramaLocalFeatures
 from app.vision.localize import Candidate, RankOptions
+from app.vision import confidence
+from app.vision.localize import (
+    FUSION_RADIUS_MAX_M,
+    Candidate,
+    RankedCandidate,
+    RankOptions,
+    neighbour_radius_m,
+)
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize
 from app.vision.projection import gnomonic_views
@@ -37,7 +46,8 @@ logger = logging.getLogger(__name__)
 #: Row keys, in table order (``--methods``).
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
-    "heading-verify", "spatial-verify", "geometric", "default", "default-no-geometric", "rerank",
+    "heading-verify", "spatial-verify", "geometric", "default", "default-no-geometric",
+    "default-no-fusion", "rerank",
 )
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
@@ -65,7 +75,7 @@ class MethodSpec:
 def _stages_off(options: RankOptions) -> RankOptions:
     """The model's rank options with every optional stage switched off."""
     return replace(options, spatial_rescoring=False, heading_verify=False, rerank_blend=0.0,
-                   geometric_verification=False)
+                   geometric_verification=False, neighbour_fusion=False)
 
 
 def method_specs(model: VisionModel, whitening_default: bool,
@@ -122,6 +132,10 @@ def method_specs(model: VisionModel, whitening_default: bool,
                    rank_options=replace(model.rank_options, geometric_verification=False),
                    notes="the default with geometric verification off: its heading is the "
                    "ranking's, not the fitted one"),
+        MethodSpec("default-no-fusion", "default pipeline without neighbour fusion", "sliding",
+                   window_config=wc, whitening=whitening_default,
+                   rank_options=replace(model.rank_options, neighbour_fusion=False),
+                   notes="the default with the fusion stage off (its effect on this set)"),
         MethodSpec("rerank", "default pipeline + re-ranking by rendered views (blend 0.5)",
                    "sliding", window_config=wc, whitening=whitening_default,
                    rank_options=replace(model.rank_options, rerank_blend=0.5),
@@ -209,21 +223,46 @@ class WindowMatrix:
         self.n_panos = len(sets)
 
 
+def result_records(ranked: list[RankedCandidate], n: int = 10) -> list[dict]:
+    """The per-result records of an answer's first ``n`` results (``QueryOutcome.results``),
+    with the confidence model's features: what ``bench/calibrate_confidence.py`` fits on."""
+    verified = [r.stages.get("verified", 0.0) == 1.0 for r in ranked]
+    fusion = [r.stages.get("fusion", 0.0) for r in ranked]
+    feats = confidence.features([r.score for r in ranked], verified, fusion)
+    return [
+        {"panorama": int(r.key), "score": round(r.score, 6), "confidence": round(r.confidence, 6),
+         "heading_margin": round(r.heading_margin, 6), "verified": verified[i],
+         "fusion": round(fusion[i], 6),
+         "features": {k: round(float(v[i]), 6) for k, v in feats.items()}}
+        for i, r in enumerate(ranked[:n])
+    ]
+
+
 class Ranker:
     """One row's ranking: brute-force candidate retrieval over all windows (numpy), then
-    ``app.vision.localize.rank_candidates`` on the best candidates.
+    ``app.vision.localize.rank_candidates`` on the best ``max_n + rerank_k + 10`` panoramas by
+    best-window score, as the service ranks its FAISS hits (``top_n x 3``, at least
+    ``rerank_k``): the later stages may re-order those only.
 
     Stage a of localize sorts by best-window score and the later stages re-order only the top
     ``rerank_k`` (``verify_k``), so ranking the best ``max_n + max(rerank_k, verify_k) + 10``
     panoramas by that same score gives the same top ``max_n`` as ranking them all.
+
+    With ``pano_latlon`` the candidates carry their positions (the fusion stage), and the
+    fusion radius follows the dataset's spacing as the service's follows its database's.
     """
 
     def __init__(self, model: VisionModel, spec: MethodSpec, sets: list[WindowSet],
                  sliding: SlidingPass | None, images: list[np.ndarray],
                  pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None,
-                 local: LocalPass | None = None):
+                 local: LocalPass | None = None, pano_latlon: np.ndarray | None = None):
         self.model = model
         self.spec = spec
+        if pano_latlon is not None and spec.rank_options.neighbour_fusion:
+            spacing = median_nearest_neighbour_m(pano_latlon[:, 0], pano_latlon[:, 1],
+                                                 cap_m=FUSION_RADIUS_MAX_M / 2)
+            self.spec = replace(spec, rank_options=replace(
+                spec.rank_options, fusion_radius_m=neighbour_radius_m(spacing)))
         self.whitening = whitening
         self.sets = [replace(s, descriptors=self.to_search_space(s.descriptors)) for s in sets]
         self.matrix = WindowMatrix(self.sets)
@@ -238,6 +277,8 @@ class Ranker:
                 pano_heading_deg=pano_headings_deg[i],
                 load_image=(lambda im=images[i]: im),
                 local_features=None if local is None else local.features[i],
+                lat=None if pano_latlon is None else float(pano_latlon[i, 0]),
+                lon=None if pano_latlon is None else float(pano_latlon[i, 1]),
             ))
         self._fovs = np.unique(np.concatenate([s.fov_deg for s in self.sets]))
 
@@ -259,6 +300,12 @@ class Ranker:
         """-> (panorama indices best first, at most ``max_n``; compass heading of the first).
 
         ``exclude``: panoramas left out of the database for this query (never candidates)."""
+        ranked = self.rank_results(query, max_n, exclude)
+        return [int(r.key) for r in ranked], (ranked[0].heading_deg if ranked else None)
+
+    def rank_results(self, query: QueryFeatures, max_n: int,
+                     exclude: frozenset[int] = frozenset()) -> list[RankedCandidate]:
+        """The first ``max_n`` ranked results (keys = panorama indices), ``exclude`` left out."""
         query = replace(query, search_descriptor=self.to_search_space(query.descriptor[None])[0])
         q = np.asarray(query.window_descriptor, dtype=np.float32)
         scores = self.matrix.matrix @ q
@@ -273,5 +320,4 @@ class Ranker:
             order = order[~np.isin(order, list(exclude))]
         top = order[:max_n + max(opts.rerank_k, opts.verify_k) + 10]
         ranked = self.model.rank(query, [self.candidates[i] for i in top], self.spec.rank_options)
-        keys = [int(r.key) for r in ranked[:max_n]]
-        return keys, (ranked[0].heading_deg if ranked else None)
+        return ranked[:max_n]

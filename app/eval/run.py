@@ -236,7 +236,8 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
                             settings.whitening_dim)
                     whitening = whitenings[wkey]
                 rankers[key] = M.Ranker(model, spec, sets, sliding, images, headings, whitening,
-                                        local if verifies else None)
+                                        local=local if verifies else None,
+                                        pano_latlon=pano_latlon)
             return rankers[key]
 
         outcomes = []
@@ -245,9 +246,11 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
                 qf, local_ms = replace(qf, local=None), 0.0
             ranker = ranker_for(exclude)
             t0 = time.perf_counter()
-            ranked, heading = ranker.rank(qf, MAX_N, exclude)
+            ranked = ranker.rank_results(qf, MAX_N, exclude)
             query_ms = cnn_ms + local_ms + 1e3 * (time.perf_counter() - t0)
-            outcomes.append(QueryOutcome(ranked, heading, query_ms))
+            outcomes.append(QueryOutcome([int(r.key) for r in ranked],
+                                         ranked[0].heading_deg if ranked else None, query_ms,
+                                         M.result_records(ranked)))
             bar.update(1)
         results.append(score_method(spec.name, outcomes, query_latlon, truth_heading, pano_latlon,
                                     extract_s, threshold_m, MAX_N, spec.notes, groups=groups))

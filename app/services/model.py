@@ -94,6 +94,10 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
         verify_k=settings.verify_k,
         verify_config=VerifyConfig(min_inliers=settings.verify_min_inliers,
                                    z_min=settings.verify_z_min),
+        neighbour_fusion=settings.neighbour_fusion,
+        fusion_correlation=settings.fusion_correlation,
+        # Panoramas the service merges into one position are not evidence for each other.
+        fusion_min_m=settings.position_merge_m,
     )
 
 

@@ -65,6 +65,7 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path, monkeypatch):
         "multi-FOV + geometric verification",
         "default pipeline",
         "default pipeline without geometric verification",
+        "default pipeline without neighbour fusion",
         "default pipeline + re-ranking by rendered views (blend 0.5)",
     ]
     for r in summary.results:

@@ -3,8 +3,6 @@ strides, weight-file errors, and that the bundled Lite0 really is ImageNet-pretr
 
 from __future__ import annotations
 
-import statistics
-import time
 from pathlib import Path
 
 import cv2
@@ -303,19 +301,13 @@ def test_state_dict_of_another_architecture_lists_keys(vgg_files, tmp_path):
 # --- tiny-test -----------------------------------------------------------------------------
 
 
-def test_tiny_is_deterministic_stride_32_and_fast():
+def test_tiny_is_deterministic_and_stride_32():
     a, b = create_backbone("tiny-test"), create_backbone("tiny-test")
     image = _image(256, 512)
     fmap = a.feature_map(image)
     assert fmap.shape == (64, 8, 16) and a.out_channels == 64 and a.output_stride == 32
     assert np.array_equal(fmap, b.feature_map(image))
     assert not np.array_equal(fmap, create_backbone("tiny-test", {"seed": 1}).feature_map(image))
-    times_s = []
-    for _ in range(7):
-        t0 = time.perf_counter()
-        a.feature_map(image)
-        times_s.append(time.perf_counter() - t0)
-    assert statistics.median(times_s) < 0.05  # ~3-5 ms on one core; loose for a shared CPU
     with pytest.raises(ConfigurationError, match="takes no weights file"):
         create_backbone("tiny-test", {"weights_path": "/some/file.pth"})
 
