@@ -114,7 +114,9 @@ def test_a_patched_position_and_heading_are_what_queries_see(client, process_que
     assert near(47.0) == [a] and near(47.01) == [b]
     positions = _query(client, view, top_n=5)
     assert sorted(len(p["member_panorama_ids"]) for p in positions) == [1, 1]
-    heading_before = next(p for p in positions if p["panorama_id"] == a)["heading_deg"]
+    # The heading of a alone (the prior leaves one candidate), as after the change below: the
+    # ranking's yaw may depend on which other candidates it saw (the geometric gate needs them).
+    heading_before = _query(client, view, lat=47.0, lon=8.0, radius_m=0.5)[0]["heading_deg"]
 
     # Panorama a was really taken 1 m from b, facing east.
     r = client.patch(f"/panoramas/{a}", json={"lat": 47.010009, "heading_deg": 90})
