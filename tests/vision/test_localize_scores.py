@@ -9,13 +9,12 @@ import pytest
 
 from app.core.geo import EARTH_RADIUS_M
 from app.vision.backbones import create_backbone
+from app.vision.fusion import fusion_gains, neighbour_radius_m
 from app.vision.localize import (
     Candidate,
     RankOptions,
     final_order,
-    fusion_gains,
     fusion_stage,
-    neighbour_radius_m,
     rank_candidates,
     score_windows,
 )
