@@ -101,10 +101,14 @@ def test_descriptors_round_trip(settings):
     rel = store.save(7, features, fingerprint)
     assert rel == "descriptors/7.npz" and store.exists(7)
     loaded = store.load(7)
-    np.testing.assert_array_equal(loaded.windows.descriptors, features.windows.descriptors)
+    # int8 windows, 4-bit band on disk (tests/storage/test_descriptor_format.py: how close)
+    np.testing.assert_allclose(loaded.windows.descriptors, features.windows.descriptors, atol=3e-3)
     np.testing.assert_allclose(loaded.windows.yaw_deg, features.windows.yaw_deg, atol=1e-4)
     np.testing.assert_array_equal(loaded.windows.start_cell, features.windows.start_cell)
-    np.testing.assert_allclose(loaded.band, features.band, atol=2e-3)  # float16 on disk
+    assert loaded.band.shape == features.band.shape
+    cos = np.sum(loaded.band * features.band, 0) / np.linalg.norm(loaded.band, axis=0) \
+        / np.linalg.norm(features.band, axis=0)
+    assert cos.min() > 0.97  # 16 channels here; 0.98 at the model's 320
     assert loaded.band.dtype == np.float32
     assert loaded.meta == {"band_top_cell": 1, "map_height_cells": 4, "map_width_cells": 8,
                            "width_px": 256, "height_px": 128}
@@ -159,7 +163,8 @@ def test_descriptor_cache_serves_from_memory_until_forgotten(settings):
     assert cache.load(1) is first  # the cache does not look at the file again...
     cache.forget(1)
     reread = cache.load(1)  # ...until told it changed
-    np.testing.assert_array_equal(reread.windows.descriptors, fake_features(seed=3).windows.descriptors)
+    np.testing.assert_allclose(reread.windows.descriptors, fake_features(seed=3).windows.descriptors,
+                               atol=3e-3)  # int8 on disk
     cache.load(2)  # max_items=1: panorama 1 is evicted
     assert cache.load(1) is not reread
     cache.clear()

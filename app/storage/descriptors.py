@@ -4,6 +4,20 @@ it, and optionally the panorama's local features (for geometric verification) wi
 `LocalFeatureConfig` that made them. A `DescriptorCache` keeps the recently read ones in
 memory for the ranking.
 
+Two layouts, told apart by ``format_version``; `DescriptorStore.load` reads both, `save`
+writes the current one (2). Bytes of a panorama of the default model (144 windows of 320
+dimensions, a 320 x 16 x 48 band), measured on the shared panoramas in docs/index-scale.md:
+
+- format 1: windows float32 (184 KB), band float16 (492 KB); about 740 KB with the local
+  features;
+- format 2: windows int8 with a float32 scale per window (46 KB), band 4 bits a value with a
+  float32 scale per cell (126 KB), both by `app.storage.quantize` (which says why they lose
+  nothing that the ranking sees); the fingerprint as UTF-8 bytes (a str array takes 4 bytes
+  per character).
+
+A format-1 file stays as it is until its panorama is extracted again (``panoloc reindex
+--re-extract`` of another model, or a new upload); `add_local_features` keeps its format.
+
 Every write goes to ``<data_dir>/tmp`` first and is moved into place with ``os.replace``
 (`app.core.files.atomic_write`), so a reader never sees a half-written file, and an
 ``OSError`` (disk full, read-only directory) becomes a `StorageError` that says what failed,
@@ -28,6 +42,7 @@ import numpy as np
 from app.core.config import Settings
 from app.core.files import atomic_write, is_transient_os_error
 from app.exceptions import StorageError
+from app.storage.quantize import dequantize_band, dequantize_windows, quantize_band, quantize_windows
 from app.vision.local_features import ARRAY_KEYS as LOCAL_ARRAY_KEYS
 from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures
 from app.vision.windows import WindowSet
@@ -37,8 +52,10 @@ if TYPE_CHECKING:  # importing it at run time would pull in torch (via the backb
 
 logger = logging.getLogger(__name__)
 
-#: Bumped when the descriptor file layout changes; older files are then re-extracted.
-DESCRIPTOR_FORMAT_VERSION = 1
+#: The layout `DescriptorStore.save` writes (see the module docstring); `load` reads every
+#: layout up to it. A file without the entry is format 1.
+DESCRIPTOR_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 #: Key of the JSON `LocalFeatureConfig` stored next to the local feature arrays.
 LOCAL_CONFIG_KEY = "local_config"
 
@@ -67,7 +84,8 @@ class StoredDescriptors:
     """One panorama's descriptors as read back from its ``.npz`` file."""
 
     windows: WindowSet
-    #: ``K x Hb x W'`` float32 (stored as float16) feature band around the equator.
+    #: ``K x Hb x W'`` float32 feature band around the equator (stored as 4-bit codes, or
+    #: float16 in a format-1 file).
     band: np.ndarray
     band_top_cell: int
     map_height_cells: int
@@ -104,9 +122,10 @@ class StoredDescriptors:
 
 
 class DescriptorStore:
-    """``<data_dir>/descriptors/<panorama_id>.npz``: windows (float32), band (float16 on disk,
-    float32 when read), the model fingerprint and, optionally, local features
-    (``local_lonlat_deg`` float16, ``local_sift`` uint8, ``local_config`` JSON).
+    """``<data_dir>/descriptors/<panorama_id>.npz``: the windows (int8 codes + a scale per
+    window), the band (4-bit codes + a scale per cell), both float32 when read, the model
+    fingerprint and, optionally, local features (``local_lonlat_deg`` float16, ``local_sift``
+    uint8, ``local_config`` JSON). Format-1 files (float32 windows, float16 band) read too.
 
     The local features are NOT part of the model fingerprint: files without them (or made
     with another ``local_config``) stay searchable; only their verification is skipped until
@@ -132,20 +151,26 @@ class DescriptorStore:
         """Write the descriptors (and the local features, made with ``self.local_config``, when
         given) atomically; returns the path relative to ``data_dir``."""
         windows = features.windows
+        window_codes, window_scale = quantize_windows(windows.descriptors)
+        band = np.asarray(features.band)
+        band_codes, band_scale = quantize_band(band)
         arrays = {
             "format_version": np.int32(DESCRIPTOR_FORMAT_VERSION),
-            "descriptors": np.asarray(windows.descriptors, dtype=np.float32),
+            "window_codes": window_codes,
+            "window_scale": window_scale,
             "yaw_deg": np.asarray(windows.yaw_deg, dtype=np.float32),
             "fov_deg": np.asarray(windows.fov_deg, dtype=np.float32),
             "width_cells": np.asarray(windows.width_cells, dtype=np.int32),
             "start_cell": np.asarray(windows.start_cell, dtype=np.int32),
-            "band": np.asarray(features.band, dtype=np.float16),
+            "band_codes": band_codes,
+            "band_scale": band_scale,
+            "band_channels": np.int32(band.shape[0]),
             "band_top_cell": np.int32(features.band_top_cell),
             "map_height_cells": np.int32(features.map_height_cells),
             "map_width_cells": np.int32(features.map_width_cells),
             "width_px": np.int32(features.width_px),
             "height_px": np.int32(features.height_px),
-            "fingerprint": np.array(json.dumps(fingerprint, sort_keys=True, default=str)),
+            "fingerprint": np.array(json.dumps(fingerprint, sort_keys=True, default=str).encode()),
         }
         if local_features is not None:
             arrays.update(self._local_arrays(local_features))
@@ -199,8 +224,20 @@ class DescriptorStore:
         path = self.path(panorama_id)
         try:
             with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"]) if "format_version" in data.files else 1
+                if version not in READABLE_FORMAT_VERSIONS:
+                    raise StorageError(
+                        f"descriptor file {path} has format {version}; this panoloc reads formats "
+                        f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))} (was it written by a newer one?)")
+                if version == 1:
+                    descriptors = data["descriptors"].astype(np.float32)
+                    band = data["band"].astype(np.float32)
+                else:
+                    descriptors = dequantize_windows(data["window_codes"], data["window_scale"])
+                    band = dequantize_band(data["band_codes"], data["band_scale"],
+                                           int(data["band_channels"]))
                 windows = WindowSet(
-                    descriptors=data["descriptors"].astype(np.float32),
+                    descriptors=descriptors,
                     yaw_deg=data["yaw_deg"].astype(np.float32),
                     fov_deg=data["fov_deg"].astype(np.float32),
                     width_cells=data["width_cells"].astype(np.int64),
@@ -208,13 +245,14 @@ class DescriptorStore:
                 )
                 return StoredDescriptors(
                     windows=windows,
-                    band=data["band"].astype(np.float32),
+                    band=band,
                     band_top_cell=int(data["band_top_cell"]),
                     map_height_cells=int(data["map_height_cells"]),
                     map_width_cells=int(data["map_width_cells"]),
                     width_px=int(data["width_px"]),
                     height_px=int(data["height_px"]),
-                    fingerprint=json.loads(str(data["fingerprint"])),
+                    # Format 1 stored the JSON as a str array, format 2 as bytes.
+                    fingerprint=json.loads(data["fingerprint"].item()),
                     local_features=(PanoramaLocalFeatures.from_arrays(data)
                                     if self._local_current(data) else None),
                 )

@@ -72,8 +72,11 @@ def test_a_batch_runs_the_cnn_once_and_stores_what_one_at_a_time_stores(
                               model, db_settings.max_panorama_pixels, with_local=True)
         single = model.extract_panoramas([rgb])[0]
         stored = store.load(pid)
-        np.testing.assert_allclose(stored.windows.descriptors, single.windows.descriptors, atol=1e-5)
-        np.testing.assert_allclose(stored.band, single.band, rtol=1e-3, atol=1e-3)  # float16 on disk
+        # int8 windows, 4-bit band on disk (tests/storage/test_descriptor_format.py)
+        np.testing.assert_allclose(stored.windows.descriptors, single.windows.descriptors, atol=3e-3)
+        cos = np.sum(stored.band * single.band, 0) / np.linalg.norm(stored.band, axis=0) \
+            / np.linalg.norm(single.band, axis=0)
+        assert cos.min() > 0.97
         np.testing.assert_array_equal(stored.local_features.descriptors,
                                       model.extract_panorama_local(rgb).descriptors)
 

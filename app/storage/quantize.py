@@ -1,0 +1,88 @@
+"""The quantisers of the descriptor file (format 2, `app.storage.descriptors`): arrays in,
+codes and scales out, and back. Pure numpy.
+
+- Window descriptors: int8 per window (row), symmetric, scale ``max |x| / 127`` rounded UP to
+  4 significant bits (at most 1/8 coarser). An L2-normalised 320-dimensional window keeps a
+  cosine above 0.9999 with its original; its inner products with a unit query (the index, the
+  window scores) move by about 4e-4 RMS. The rounded scale makes every decoded value (a 7-bit
+  code times a 4-bit mantissa) exact in float16, so the float16 index (SQfp16, the compact
+  store) holds exactly what the file holds: rounding the codes' common scale to float16 would
+  otherwise shift all of a window's values by the same relative error, which adds up in an
+  inner product instead of averaging out.
+- Feature band: 4 bits per value, ONE scale per cell (the ``K`` channels of a band cell share
+  it), symmetric levels ``-7..7`` with the scale set by the cell's RMS: values beyond
+  ``BAND_CLIP_RMS`` RMS are clipped (for 15 levels that costs less than the wider steps a
+  max-based scale takes; measured on the cross-capture panoramas, mean cell cosine 0.9931 vs
+  0.9910). The spatial re-scoring compares cells by cosine, which a per-cell scale leaves as it
+  is; the quantisation error is what remains, and it left R@1/5/10 unchanged on the
+  cross-capture benchmarks (docs/index-scale.md, "Disk per panorama").
+
+Two codes per byte: the low nibble holds the even channel, the high nibble the odd one, each as
+``code + 8`` (1..15; 0 is never written).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Largest code of the 4-bit band (levels -7..7).
+BAND_LEVELS = 7
+#: The band's cell scale is this many times the cell's RMS over its channels, over BAND_LEVELS.
+BAND_CLIP_RMS = 2.5
+#: Largest code of the int8 windows (levels -127..127).
+WINDOW_LEVELS = 127
+
+
+def _check_finite(x: np.ndarray, what: str) -> None:
+    if not np.isfinite(x).all():
+        raise ValueError(f"{what} holds {int((~np.isfinite(x)).sum())} non-finite values; "
+                         "cannot quantise it")
+
+
+def quantize_windows(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``N x D`` float -> (``N x D`` int8 codes, ``N`` float32 scales): ``x ~ code * scale``."""
+    x = np.asarray(descriptors, dtype=np.float32)
+    if x.ndim != 2:
+        raise ValueError(f"expected N x D window descriptors, got shape {x.shape}")
+    _check_finite(x, "the window descriptors")
+    mantissa, exponent = np.frexp(np.abs(x).max(axis=1, initial=0.0) / WINDOW_LEVELS)
+    scale = np.ldexp(np.ceil(mantissa * 16) / 16, exponent).astype(np.float32)  # 4 bits, up
+    safe = np.where(scale > 0, scale, 1.0)[:, None]
+    codes = np.clip(np.rint(x / safe), -WINDOW_LEVELS, WINDOW_LEVELS).astype(np.int8)
+    return codes, scale
+
+
+def dequantize_windows(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Inverse of `quantize_windows`: ``N x D`` float32."""
+    return codes.astype(np.float32) * np.asarray(scale, dtype=np.float32)[:, None]
+
+
+def quantize_band(band: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``K x Hb x W'`` float band -> (``Hb x W' x ceil(K / 2)`` uint8, two 4-bit codes a byte;
+    ``Hb x W'`` float32 cell scales): ``band[:, r, c] ~ (code - 8) * scale[r, c]``."""
+    band = np.asarray(band, dtype=np.float32)
+    if band.ndim != 3 or min(band.shape) < 1:
+        raise ValueError(f"expected a K x Hb x W' band, got shape {band.shape}")
+    _check_finite(band, "the band")
+    cells = np.moveaxis(band, 0, -1)  # K x Hb x W' -> Hb x W' x K
+    rms = np.sqrt(np.mean(np.square(cells, dtype=np.float64), axis=-1))
+    scale = (BAND_CLIP_RMS * rms / BAND_LEVELS).astype(np.float32)  # Hb x W'
+    safe = np.where(scale > 0, scale, 1.0)[..., None]
+    codes = (np.clip(np.rint(cells / safe), -BAND_LEVELS, BAND_LEVELS) + 8).astype(np.uint8)
+    if codes.shape[-1] % 2:  # an odd K: a zero code (value 0) completes the last byte
+        codes = np.concatenate([codes, np.full((*codes.shape[:-1], 1), 8, np.uint8)], axis=-1)
+    packed = codes[..., 0::2] | (codes[..., 1::2] << 4)
+    return np.ascontiguousarray(packed), scale
+
+
+def dequantize_band(packed: np.ndarray, scale: np.ndarray, n_channels: int) -> np.ndarray:
+    """Inverse of `quantize_band`: ``n_channels x Hb x W'`` float32."""
+    packed = np.asarray(packed, dtype=np.uint8)
+    if packed.ndim != 3 or packed.shape[:2] != np.shape(scale) or packed.shape[2] != (n_channels + 1) // 2:
+        raise ValueError(f"packed band {packed.shape} does not fit scales {np.shape(scale)} "
+                         f"and {n_channels} channels")
+    codes = np.empty((*packed.shape[:2], 2 * packed.shape[2]), dtype=np.int8)
+    codes[..., 0::2] = packed & 0x0F
+    codes[..., 1::2] = packed >> 4
+    cells = (codes[..., :n_channels] - 8).astype(np.float32) * np.asarray(scale, np.float32)[..., None]
+    return np.ascontiguousarray(np.moveaxis(cells, -1, 0))  # Hb x W' x K -> K x Hb x W'
