@@ -10,10 +10,10 @@ dimensions, a 320 x 16 x 48 band), measured on the shared panoramas in docs/inde
 
 - format 1: windows float32 (184 KB), band float16 (492 KB); about 740 KB with the local
   features;
-- format 2: windows int8 with a float32 scale per window (46 KB), band 4 bits a value with a
-  float32 scale per cell (126 KB), both by `app.storage.quantize` (which says why they lose
-  nothing that the ranking sees); the fingerprint as UTF-8 bytes (a str array takes 4 bytes
-  per character).
+- format 2: windows int8 with a float32 scale per window (47 KB), band 4 bits a value with a
+  float32 scale per cell (126 KB), both by `app.storage.quantize` (which says what they
+  cost: nothing the cross-capture and sanity benchmarks could measure); the fingerprint as
+  UTF-8 bytes (a str array takes 4 bytes per character); about 236 KB with the local features.
 
 A format-1 file stays as it is until its panorama is extracted again (``panoloc reindex
 --re-extract`` of another model, or a new upload); `add_local_features` keeps its format.

@@ -17,8 +17,8 @@ codes and scales out, and back. Pure numpy.
   is; the quantisation error is what remains, and it left R@1/5/10 unchanged on the
   cross-capture benchmarks (docs/index-scale.md, "Disk per panorama").
 
-Two codes per byte: the low nibble holds the even channel, the high nibble the odd one, each as
-``code + 8`` (1..15; 0 is never written).
+Two codes per byte: the low nibble holds channel ``2i``, the high nibble channel ``2i + 1``,
+each as ``code + 8`` (1..15; 0 is never written).
 """
 
 from __future__ import annotations
@@ -58,31 +58,31 @@ def dequantize_windows(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 
 def quantize_band(band: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``K x Hb x W'`` float band -> (``Hb x W' x ceil(K / 2)`` uint8, two 4-bit codes a byte;
-    ``Hb x W'`` float32 cell scales): ``band[:, r, c] ~ (code - 8) * scale[r, c]``."""
+    """``K x Hb x W'`` float band -> (``ceil(K / 2) x Hb x W'`` uint8, two 4-bit codes a byte;
+    ``Hb x W'`` float32 cell scales): ``band[k, r, c] ~ (code - 8) * scale[r, c]``. Channel-major
+    like the band, so decoding needs no transpose."""
     band = np.asarray(band, dtype=np.float32)
     if band.ndim != 3 or min(band.shape) < 1:
         raise ValueError(f"expected a K x Hb x W' band, got shape {band.shape}")
     _check_finite(band, "the band")
-    cells = np.moveaxis(band, 0, -1)  # K x Hb x W' -> Hb x W' x K
-    rms = np.sqrt(np.mean(np.square(cells, dtype=np.float64), axis=-1))
-    scale = (BAND_CLIP_RMS * rms / BAND_LEVELS).astype(np.float32)  # Hb x W'
-    safe = np.where(scale > 0, scale, 1.0)[..., None]
-    codes = (np.clip(np.rint(cells / safe), -BAND_LEVELS, BAND_LEVELS) + 8).astype(np.uint8)
-    if codes.shape[-1] % 2:  # an odd K: a zero code (value 0) completes the last byte
-        codes = np.concatenate([codes, np.full((*codes.shape[:-1], 1), 8, np.uint8)], axis=-1)
-    packed = codes[..., 0::2] | (codes[..., 1::2] << 4)
-    return np.ascontiguousarray(packed), scale
+    rms = np.sqrt(np.mean(np.square(band, dtype=np.float64), axis=0))  # Hb x W'
+    scale = (BAND_CLIP_RMS * rms / BAND_LEVELS).astype(np.float32)
+    safe = np.where(scale > 0, scale, 1.0)
+    codes = (np.clip(np.rint(band / safe), -BAND_LEVELS, BAND_LEVELS) + 8).astype(np.uint8)
+    if len(codes) % 2:  # an odd K: a zero code (value 0) completes the last byte
+        codes = np.concatenate([codes, np.full((1, *codes.shape[1:]), 8, np.uint8)])
+    return np.ascontiguousarray(codes[0::2] | (codes[1::2] << 4)), scale
 
 
 def dequantize_band(packed: np.ndarray, scale: np.ndarray, n_channels: int) -> np.ndarray:
     """Inverse of `quantize_band`: ``n_channels x Hb x W'`` float32."""
     packed = np.asarray(packed, dtype=np.uint8)
-    if packed.ndim != 3 or packed.shape[:2] != np.shape(scale) or packed.shape[2] != (n_channels + 1) // 2:
+    if packed.ndim != 3 or packed.shape[1:] != np.shape(scale) or len(packed) != (n_channels + 1) // 2:
         raise ValueError(f"packed band {packed.shape} does not fit scales {np.shape(scale)} "
                          f"and {n_channels} channels")
-    codes = np.empty((*packed.shape[:2], 2 * packed.shape[2]), dtype=np.int8)
-    codes[..., 0::2] = packed & 0x0F
-    codes[..., 1::2] = packed >> 4
-    cells = (codes[..., :n_channels] - 8).astype(np.float32) * np.asarray(scale, np.float32)[..., None]
-    return np.ascontiguousarray(np.moveaxis(cells, -1, 0))  # Hb x W' x K -> K x Hb x W'
+    band = np.empty((2 * len(packed), *packed.shape[1:]), dtype=np.float32)
+    band[0::2] = packed & 0x0F
+    band[1::2] = packed >> 4
+    band -= 8
+    band *= np.asarray(scale, np.float32)
+    return band[:n_channels] if n_channels < len(band) else band

@@ -34,7 +34,7 @@ def test_band_round_trip_keeps_cell_cosines():
     rng = np.random.default_rng(1)
     band = rng.normal(size=(320, 16, 48)).astype(np.float32) * rng.uniform(0.5, 5, (1, 16, 48))
     packed, scale = quantize_band(band)
-    assert packed.dtype == np.uint8 and packed.shape == (16, 48, 160)  # two codes a byte
+    assert packed.dtype == np.uint8 and packed.shape == (160, 16, 48)  # two codes a byte
     assert scale.shape == (16, 48) and scale.dtype == np.float32
     back = dequantize_band(packed, scale, 320)
     assert back.shape == band.shape and back.dtype == np.float32
@@ -47,7 +47,7 @@ def test_band_with_an_odd_channel_count_and_a_zero_cell():
     band = rng.normal(size=(5, 2, 3)).astype(np.float32)
     band[:, 1, 2] = 0.0
     packed, scale = quantize_band(band)
-    assert packed.shape == (2, 3, 3) and scale[1, 2] == 0.0
+    assert packed.shape == (3, 2, 3) and scale[1, 2] == 0.0
     back = dequantize_band(packed, scale, 5)
     assert back.shape == (5, 2, 3)
     np.testing.assert_array_equal(back[:, 1, 2], 0.0)
