@@ -172,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     reindex = sub.add_parser("reindex", help="rebuild the FAISS index from stored descriptors")
     reindex.add_argument("--re-extract", action="store_true",
                          help="first re-run the CNN on panoramas described by another model, "
-                         "and add missing or stale local features (geometric verification)")
+                         "add missing or stale local features (geometric verification) and "
+                         "re-encode descriptor files of an older format (smaller, no CNN run)")
     reindex.set_defaults(func=cmd_reindex)
 
     _add_eval(sub)

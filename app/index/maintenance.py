@@ -1,8 +1,9 @@
 """Index maintenance: ``panoloc reindex`` rebuilds the FAISS snapshot from the stored
 descriptors (the descriptors are the source of truth; the index is derived from them), and
 with ``--re-extract`` first brings stale descriptors up to date: another model's are
-re-extracted (queued again), and missing or stale local features are added in place
-(`backfill_local_features`: the panorama stays searchable meanwhile)."""
+re-extracted (queued again), missing or stale local features are added in place
+(`backfill_local_features`: the panorama stays searchable meanwhile), and descriptor files of
+an older format are re-encoded in the current one (`upgrade_descriptor_formats`, no CNN run)."""
 
 from __future__ import annotations
 
@@ -92,6 +93,28 @@ def backfill_local_features(
     return added, failed
 
 
+def upgrade_descriptor_formats(settings: Settings, engine: Engine,
+                               fingerprint_hash: str) -> tuple[int, int]:
+    """Re-encode in the current format the descriptor file of every ready panorama of the
+    model ``fingerprint_hash`` that is in an older one (`DescriptorStore.upgrade_format`;
+    format 1 -> 2 takes a file from ~740 KB to ~236 KB). Returns ``(upgraded, failed)``;
+    failures are logged, not fatal: such a file stays as it was, still readable."""
+    store = DescriptorStore(settings)
+    with session_scope(engine) as session:
+        ids = session.scalars(select(Panorama.id).where(
+            Panorama.status == PanoramaStatus.READY.value,
+            Panorama.model_fingerprint == fingerprint_hash,
+        )).all()
+    upgraded = failed = 0
+    for pid in ids:
+        try:
+            upgraded += store.upgrade_format(pid)
+        except PanolocError as exc:
+            logger.warning("panorama %d: descriptor file not upgraded: %s", pid, exc.message)
+            failed += 1
+    return upgraded, failed
+
+
 def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = None,
             re_extract: bool = False,
             process_queue: Callable[[], int] | None = None,
@@ -103,11 +126,13 @@ def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = N
     With ``re_extract`` first re-queue the stale and the failed panoramas (`requeue_stale`,
     `requeue_failed`) and run ``process_queue`` (a worker's ``run_until_empty``: returns how
     many it processed), so the new index holds them; then, with ``extract_local`` (given while
-    geometric verification is on), `backfill_local_features`.
+    geometric verification is on), `backfill_local_features`; then
+    `upgrade_descriptor_formats`.
     """
     engine = engine or get_engine(settings)
     run_migrations(settings, engine)
     requeued = requeued_failed = processed = local_added = local_failed = 0
+    upgraded = upgrade_failed = 0
     if re_extract:
         requeued = requeue_stale(engine, DescriptorStore(settings), fingerprint_hash)
         requeued_failed = requeue_failed(engine)
@@ -116,6 +141,7 @@ def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = N
         if extract_local is not None:
             local_added, local_failed = backfill_local_features(
                 settings, engine, fingerprint_hash, extract_local)
+        upgraded, upgrade_failed = upgrade_descriptor_formats(settings, engine, fingerprint_hash)
     index = PanoramaIndex(settings, fingerprint_hash)
     index.rebuild(engine)
     index.snapshot()
@@ -125,6 +151,8 @@ def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = N
         "processed": processed,
         "local_features_added": local_added,
         "local_features_failed": local_failed,
+        "descriptors_upgraded": upgraded,
+        "descriptors_upgrade_failed": upgrade_failed,
         "panoramas": index.n_panoramas,
         "vectors": len(index),
     }

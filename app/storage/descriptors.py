@@ -15,8 +15,10 @@ dimensions, a 320 x 16 x 48 band), measured on the shared panoramas in docs/inde
   cost: nothing the cross-capture and sanity benchmarks could measure); the fingerprint as
   UTF-8 bytes (a str array takes 4 bytes per character); about 236 KB with the local features.
 
-A format-1 file stays as it is until its panorama is extracted again (``panoloc reindex
---re-extract`` of another model, or a new upload); `add_local_features` keeps its format.
+A format-1 file stays as it is until `upgrade_format` re-encodes it (``panoloc reindex
+--re-extract`` does, for every ready panorama of the current model: no CNN run, the decoded
+float32 windows and float16 band quantised as a fresh extraction would be) or its panorama is
+extracted again; `add_local_features` keeps a file's format.
 
 Every write goes to ``<data_dir>/tmp`` first and is moved into place with ``os.replace``
 (`app.core.files.atomic_write`), so a reader never sees a half-written file, and an
@@ -150,6 +152,15 @@ class DescriptorStore:
              local_features: PanoramaLocalFeatures | None = None) -> str:
         """Write the descriptors (and the local features, made with ``self.local_config``, when
         given) atomically; returns the path relative to ``data_dir``."""
+        arrays = self._descriptor_arrays(features, fingerprint)
+        if local_features is not None:
+            arrays.update(self._local_arrays(local_features))
+        return self._write(panorama_id, arrays)
+
+    @staticmethod
+    def _descriptor_arrays(features: PanoramaFeatures, fingerprint: dict[str, Any]
+                           ) -> dict[str, np.ndarray]:
+        """The arrays of the current format, all but the local features."""
         windows = features.windows
         window_codes, window_scale = quantize_windows(windows.descriptors)
         band = np.asarray(features.band)
@@ -172,9 +183,7 @@ class DescriptorStore:
             "height_px": np.int32(features.height_px),
             "fingerprint": np.array(json.dumps(fingerprint, sort_keys=True, default=str).encode()),
         }
-        if local_features is not None:
-            arrays.update(self._local_arrays(local_features))
-        return self._write(panorama_id, arrays)
+        return arrays
 
     def _local_arrays(self, local_features: PanoramaLocalFeatures) -> dict[str, np.ndarray]:
         # The config as bytes (dtype S): a str array takes 4 bytes per character.
@@ -201,6 +210,28 @@ class DescriptorStore:
             raise StorageError(f"descriptor file {path} is unreadable or corrupt: {exc}") from exc
         arrays.update(self._local_arrays(local_features))
         self._write(panorama_id, arrays)
+
+    def upgrade_format(self, panorama_id: int) -> bool:
+        """Rewrite a file of an older format in the current one (atomic, like `save`): its
+        descriptors decoded and quantised again, its fingerprint and local features (arrays and
+        config) as they were. False when it is in the current format already. `StorageError`
+        when the file is missing or unreadable."""
+        path = self.path(panorama_id)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"]) if "format_version" in data.files else 1
+                if version == DESCRIPTOR_FORMAT_VERSION:
+                    return False
+                local = {k: data[k] for k in (*LOCAL_ARRAY_KEYS, LOCAL_CONFIG_KEY) if k in data.files}
+        except FileNotFoundError as exc:
+            raise StorageError(f"descriptor file {path} is missing") from exc
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            raise StorageError(f"descriptor file {path} is unreadable or corrupt: {exc}") from exc
+        stored = self.load(panorama_id)  # StorageError for a format it cannot read
+        arrays = self._descriptor_arrays(stored.to_features(), stored.fingerprint)
+        arrays.update(local)
+        self._write(panorama_id, arrays)
+        return True
 
     def has_current_local_features(self, panorama_id: int) -> bool:
         """True when the file holds local features made with ``self.local_config`` (reads

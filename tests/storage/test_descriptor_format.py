@@ -119,6 +119,25 @@ def test_a_format_1_file_reads_as_before(store):
     assert len(after.local_features) == 30
 
 
+def test_upgrade_format_re_encodes_a_format_1_file_keeping_its_local_features(store):
+    feats, loc = features(seed=3), local(n=50)
+    write_format_1(store, 8, feats, FINGERPRINT)
+    store.add_local_features(8, loc)
+    old_size = store.path(8).stat().st_size
+    assert store.upgrade_format(8) is True
+    with np.load(store.path(8)) as data:
+        assert int(data["format_version"]) == 2 and "band" not in data.files
+    assert store.path(8).stat().st_size < old_size / 3
+    up = store.load(8)
+    assert up.fingerprint == FINGERPRINT and store.has_current_local_features(8)
+    np.testing.assert_array_equal(up.local_features.descriptors, loc.descriptors)
+    np.testing.assert_allclose(up.windows.descriptors, feats.windows.descriptors, atol=2e-3)
+    assert cell_cosines(feats.band, up.band).min() > 0.98
+    assert store.upgrade_format(8) is False  # current already: left alone
+    with pytest.raises(StorageError, match="missing"):
+        store.upgrade_format(77)
+
+
 def test_a_file_of_an_unknown_format_is_a_storage_error(store):
     store.save(4, features(), FINGERPRINT)
     with np.load(store.path(4)) as data:

@@ -235,6 +235,32 @@ def test_reindex_re_extract_adds_missing_local_features_in_place(
     assert again["local_features_added"] == 0  # nothing stale left
 
 
+def test_reindex_re_extract_upgrades_format_1_descriptor_files(
+    db_settings, db_engine, queue_panorama, model
+):
+    ids = [queue_panorama(seed) for seed in (41, 42)]
+    Worker(db_settings, engine=db_engine, model=model).run_until_empty()
+    store = DescriptorStore(db_settings)
+    stored = store.load(ids[0])
+    with np.load(store.path(ids[0])) as data:  # rewrite it as format 1 wrote it
+        arrays = {k: data[k] for k in data.files
+                  if k not in ("window_codes", "window_scale", "band_codes", "band_scale",
+                               "band_channels")}
+    arrays.update(format_version=np.int32(1), descriptors=stored.windows.descriptors,
+                  band=stored.band.astype(np.float16),
+                  fingerprint=np.array(json.dumps(stored.fingerprint, sort_keys=True)))
+    np.savez(store.path(ids[0]), **arrays)
+    assert reindex(db_settings, model.fingerprint_hash, engine=db_engine)["panoramas"] == 2
+    summary = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True)
+    assert summary["descriptors_upgraded"] == 1 and summary["descriptors_upgrade_failed"] == 0
+    assert summary["requeued"] == 0 and summary["panoramas"] == 2
+    with np.load(store.path(ids[0])) as data:
+        assert int(data["format_version"]) == 2
+    assert store.load(ids[0]).local_features is not None
+    again = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True)
+    assert again["descriptors_upgraded"] == 0
+
+
 def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, db_engine, queue_panorama, model):
     pid = queue_panorama(7)
     env = {
