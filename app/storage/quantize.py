@@ -6,9 +6,9 @@ codes and scales out, and back. Pure numpy.
   cosine above 0.9999 with its original; its inner products with a unit query (the index, the
   window scores) move by about 4e-4 RMS. The rounded scale makes every decoded value (a 7-bit
   code times a 4-bit mantissa) exact in float16, so the float16 index (SQfp16, the compact
-  store) holds exactly what the file holds: rounding the codes' common scale to float16 would
-  otherwise shift all of a window's values by the same relative error, which adds up in an
-  inner product instead of averaging out.
+  store) holds exactly what the file holds. (With a float32 scale the index's float16 rounding
+  of ``code * scale`` errs alike for codes that share a mantissa, so the errors add up in an
+  inner product: its scores strayed 2.4e-4 from the file's, above the 2e-4 tests/index allow.)
 - Feature band: 4 bits per value, ONE scale per cell (the ``K`` channels of a band cell share
   it), symmetric levels ``-7..7`` with the scale set by the cell's RMS: values beyond
   ``BAND_CLIP_RMS`` RMS are clipped (for 15 levels that costs less than the wider steps a
