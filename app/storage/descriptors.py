@@ -4,6 +4,22 @@ it, and optionally the panorama's local features (for geometric verification) wi
 `LocalFeatureConfig` that made them. A `DescriptorCache` keeps the recently read ones in
 memory for the ranking.
 
+Two layouts, told apart by ``format_version``; `DescriptorStore.load` reads both, `save`
+writes the current one (2). Bytes of a panorama of the default model (144 windows of 320
+dimensions, a 320 x 16 x 48 band), measured on the shared panoramas in docs/index-scale.md:
+
+- format 1: windows float32 (184 KB), band float16 (492 KB); about 740 KB with the local
+  features;
+- format 2: windows int8 with a float32 scale per window (47 KB), band 4 bits a value with a
+  float32 scale per cell (126 KB), both by `app.storage.quantize` (which says what they
+  cost: nothing the cross-capture and sanity benchmarks could measure); the fingerprint as
+  UTF-8 bytes (a str array takes 4 bytes per character); about 236 KB with the local features.
+
+A format-1 file stays as it is until `upgrade_format` re-encodes it (``panoloc reindex
+--re-extract`` does, for every ready panorama of the current model: no CNN run, the decoded
+float32 windows and float16 band quantised as a fresh extraction would be) or its panorama is
+extracted again; `add_local_features` keeps a file's format.
+
 Every write goes to ``<data_dir>/tmp`` first and is moved into place with ``os.replace``
 (`app.core.files.atomic_write`), so a reader never sees a half-written file, and an
 ``OSError`` (disk full, read-only directory) becomes a `StorageError` that says what failed,
@@ -28,6 +44,7 @@ import numpy as np
 from app.core.config import Settings
 from app.core.files import atomic_write, is_transient_os_error
 from app.exceptions import StorageError
+from app.storage.quantize import dequantize_band, dequantize_windows, quantize_band, quantize_windows
 from app.vision.local_features import ARRAY_KEYS as LOCAL_ARRAY_KEYS
 from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures
 from app.vision.windows import WindowSet
@@ -37,8 +54,10 @@ if TYPE_CHECKING:  # importing it at run time would pull in torch (via the backb
 
 logger = logging.getLogger(__name__)
 
-#: Bumped when the descriptor file layout changes; older files are then re-extracted.
-DESCRIPTOR_FORMAT_VERSION = 1
+#: The layout `DescriptorStore.save` writes (see the module docstring); `load` reads every
+#: layout up to it. A file without the entry is format 1.
+DESCRIPTOR_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 #: Key of the JSON `LocalFeatureConfig` stored next to the local feature arrays.
 LOCAL_CONFIG_KEY = "local_config"
 
@@ -67,7 +86,8 @@ class StoredDescriptors:
     """One panorama's descriptors as read back from its ``.npz`` file."""
 
     windows: WindowSet
-    #: ``K x Hb x W'`` float32 (stored as float16) feature band around the equator.
+    #: ``K x Hb x W'`` float32 feature band around the equator (stored as 4-bit codes, or
+    #: float16 in a format-1 file).
     band: np.ndarray
     band_top_cell: int
     map_height_cells: int
@@ -104,9 +124,10 @@ class StoredDescriptors:
 
 
 class DescriptorStore:
-    """``<data_dir>/descriptors/<panorama_id>.npz``: windows (float32), band (float16 on disk,
-    float32 when read), the model fingerprint and, optionally, local features
-    (``local_lonlat_deg`` float16, ``local_sift`` uint8, ``local_config`` JSON).
+    """``<data_dir>/descriptors/<panorama_id>.npz``: the windows (int8 codes + a scale per
+    window), the band (4-bit codes + a scale per cell), both float32 when read, the model
+    fingerprint and, optionally, local features (``local_lonlat_deg`` float16, ``local_sift``
+    uint8, ``local_config`` JSON). Format-1 files (float32 windows, float16 band) read too.
 
     The local features are NOT part of the model fingerprint: files without them (or made
     with another ``local_config``) stay searchable; only their verification is skipped until
@@ -131,25 +152,38 @@ class DescriptorStore:
              local_features: PanoramaLocalFeatures | None = None) -> str:
         """Write the descriptors (and the local features, made with ``self.local_config``, when
         given) atomically; returns the path relative to ``data_dir``."""
+        arrays = self._descriptor_arrays(features, fingerprint)
+        if local_features is not None:
+            arrays.update(self._local_arrays(local_features))
+        return self._write(panorama_id, arrays)
+
+    @staticmethod
+    def _descriptor_arrays(features: PanoramaFeatures, fingerprint: dict[str, Any]
+                           ) -> dict[str, np.ndarray]:
+        """The arrays of the current format, all but the local features."""
         windows = features.windows
+        window_codes, window_scale = quantize_windows(windows.descriptors)
+        band = np.asarray(features.band)
+        band_codes, band_scale = quantize_band(band)
         arrays = {
             "format_version": np.int32(DESCRIPTOR_FORMAT_VERSION),
-            "descriptors": np.asarray(windows.descriptors, dtype=np.float32),
+            "window_codes": window_codes,
+            "window_scale": window_scale,
             "yaw_deg": np.asarray(windows.yaw_deg, dtype=np.float32),
             "fov_deg": np.asarray(windows.fov_deg, dtype=np.float32),
             "width_cells": np.asarray(windows.width_cells, dtype=np.int32),
             "start_cell": np.asarray(windows.start_cell, dtype=np.int32),
-            "band": np.asarray(features.band, dtype=np.float16),
+            "band_codes": band_codes,
+            "band_scale": band_scale,
+            "band_channels": np.int32(band.shape[0]),
             "band_top_cell": np.int32(features.band_top_cell),
             "map_height_cells": np.int32(features.map_height_cells),
             "map_width_cells": np.int32(features.map_width_cells),
             "width_px": np.int32(features.width_px),
             "height_px": np.int32(features.height_px),
-            "fingerprint": np.array(json.dumps(fingerprint, sort_keys=True, default=str)),
+            "fingerprint": np.array(json.dumps(fingerprint, sort_keys=True, default=str).encode()),
         }
-        if local_features is not None:
-            arrays.update(self._local_arrays(local_features))
-        return self._write(panorama_id, arrays)
+        return arrays
 
     def _local_arrays(self, local_features: PanoramaLocalFeatures) -> dict[str, np.ndarray]:
         # The config as bytes (dtype S): a str array takes 4 bytes per character.
@@ -177,6 +211,28 @@ class DescriptorStore:
         arrays.update(self._local_arrays(local_features))
         self._write(panorama_id, arrays)
 
+    def upgrade_format(self, panorama_id: int) -> bool:
+        """Rewrite a file of an older format in the current one (atomic, like `save`): its
+        descriptors decoded and quantised again, its fingerprint and local features (arrays and
+        config) as they were. False when it is in the current format already. `StorageError`
+        when the file is missing or unreadable."""
+        path = self.path(panorama_id)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"]) if "format_version" in data.files else 1
+                if version == DESCRIPTOR_FORMAT_VERSION:
+                    return False
+                local = {k: data[k] for k in (*LOCAL_ARRAY_KEYS, LOCAL_CONFIG_KEY) if k in data.files}
+        except FileNotFoundError as exc:
+            raise StorageError(f"descriptor file {path} is missing") from exc
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            raise StorageError(f"descriptor file {path} is unreadable or corrupt: {exc}") from exc
+        stored = self.load(panorama_id)  # StorageError for a format it cannot read
+        arrays = self._descriptor_arrays(stored.to_features(), stored.fingerprint)
+        arrays.update(local)
+        self._write(panorama_id, arrays)
+        return True
+
     def has_current_local_features(self, panorama_id: int) -> bool:
         """True when the file holds local features made with ``self.local_config`` (reads
         only the config entry); False when they are absent or stale, or the file unreadable."""
@@ -199,8 +255,20 @@ class DescriptorStore:
         path = self.path(panorama_id)
         try:
             with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"]) if "format_version" in data.files else 1
+                if version not in READABLE_FORMAT_VERSIONS:
+                    raise StorageError(
+                        f"descriptor file {path} has format {version}; this panoloc reads formats "
+                        f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))} (was it written by a newer one?)")
+                if version == 1:
+                    descriptors = data["descriptors"].astype(np.float32)
+                    band = data["band"].astype(np.float32)
+                else:
+                    descriptors = dequantize_windows(data["window_codes"], data["window_scale"])
+                    band = dequantize_band(data["band_codes"], data["band_scale"],
+                                           int(data["band_channels"]))
                 windows = WindowSet(
-                    descriptors=data["descriptors"].astype(np.float32),
+                    descriptors=descriptors,
                     yaw_deg=data["yaw_deg"].astype(np.float32),
                     fov_deg=data["fov_deg"].astype(np.float32),
                     width_cells=data["width_cells"].astype(np.int64),
@@ -208,13 +276,14 @@ class DescriptorStore:
                 )
                 return StoredDescriptors(
                     windows=windows,
-                    band=data["band"].astype(np.float32),
+                    band=band,
                     band_top_cell=int(data["band_top_cell"]),
                     map_height_cells=int(data["map_height_cells"]),
                     map_width_cells=int(data["map_width_cells"]),
                     width_px=int(data["width_px"]),
                     height_px=int(data["height_px"]),
-                    fingerprint=json.loads(str(data["fingerprint"])),
+                    # Format 1 stored the JSON as a str array, format 2 as bytes.
+                    fingerprint=json.loads(data["fingerprint"].item()),
                     local_features=(PanoramaLocalFeatures.from_arrays(data)
                                     if self._local_current(data) else None),
                 )
