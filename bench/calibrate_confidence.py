@@ -2,7 +2,7 @@
 its reliability table.
 
     python bench/calibrate_confidence.py RESULTS.json [RESULTS.json ...] [--method NAME]
-        [--top-k 10] [--folds 5] [--write]
+        [--top-k 10] [--folds 5] [--write] [--heldout RESULTS.json ...]
 
 Each file is a ``results.json`` of ``panoloc eval run`` (``app.eval.report.write_json``): per
 query, the first results with the confidence model's features (``features``, see
@@ -15,10 +15,14 @@ top-1 results (one per query) and for all results: first with the module's curre
 coefficients (do they still hold on these files?), then with the refit, in-sample and out-of-fold
 (``--folds`` contiguous blocks of queries per file: the evaluation's queries come in runs
 from one panorama, so a block holds whole panoramas' queries). ``--write`` puts the new
-coefficients into ``app/vision/confidence.py``.
+coefficients into ``app/vision/confidence.py``; ``--heldout FILES`` prints the refit's tables on
+files it was not fitted on.
 
-Calibrated for issue 10 on the cross-capture benchmark (twin-free, 640 and 250 px) and the
-same-capture sanity sets (640 and 250 px); see that module's docstring.
+``bench/calibrate.sh`` builds the datasets, evaluates them and runs this on all of them.
+
+Calibrated for issue 10 on the cross-capture benchmark (twin-free) and the same-capture sanity
+set, at 640 and 250 px, each as the benchmark and as a larger calibration set of other queries
+(``bench/calibrate.sh``); see that module's docstring.
 """
 
 from __future__ import annotations
@@ -171,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--top-k", type=int, default=10, help="results per query used (<= stored)")
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--write", action="store_true", help="write the coefficients into the module")
+    ap.add_argument("--heldout", nargs="+", type=Path, default=[],
+                    help="results.json files NOT fitted on: the refit's table on them too")
     args = ap.parse_args(argv)
 
     rows = load_rows(args.results, args.method, args.top_k)
@@ -193,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{y[m].mean() * 100:.1f} (R@1), {m.sum()} queries")
     print(f"worst gap over bins with >= 20 (10 bins): current coefficients {worst_now:.1f}, refit "
           f"in-sample {worst_in:.1f}, out-of-fold {worst_cv:.1f} points")
+    if args.heldout:
+        held = load_rows(args.heldout, args.method, args.top_k)
+        print(f"held out: {int((held['rank'] == 0).sum())} queries from {len(args.heldout)} files")
+        worst_held = report("refit on the files above, held-out files", predict(model, held), held)
+        print(f"worst gap over bins with >= 20 (10 bins), held-out files: {worst_held:.1f} points")
     if args.write:
         write_module(model)
     return 0

@@ -17,13 +17,15 @@ A logistic over features every result of an answer has, whatever stages ran (``f
     P(right) = 1 / (1 + exp(-(intercept + sum_k coefficient_k * feature_k)))
 
 The coefficients below were fitted by ``bench/calibrate_confidence.py`` (which prints the
-reliability table) on the per-result features of the evaluation (``results.json`` of
-``panoloc eval run``: the cross-capture benchmark without the distractors that copy series
-members, 640 and 250 px, and the same-capture sanity sets at 640 and 250 px: 412 queries,
-their top 10 results each; runs of 2026-12-15, ranking of commit 704da36). "Right" is the
-dataset's correct radius (the same series for cross-capture, the same panorama for the sanity
-sets). The README (*Is `confidence` calibrated?*) has the reliability table. Refit after a
-change of backbone, scoring or stages.
+reliability table; ``bench/calibrate.sh`` builds the data and runs it) on the per-result
+features of the evaluation (``results.json`` of ``panoloc eval run``, default pipeline) of
+eight datasets: the cross-capture benchmark without the distractors that copy series members
+and the same-capture sanity set, each at 640 and 250 px, each as the benchmark (seed 0: 108
+and 98 queries) and as a larger CALIBRATION set of other queries of the same protocol (seed 1:
+432 and 294 queries) — 1,864 queries, their top 10 results each; ranking of 2026-12-23.
+"Right" is the dataset's correct radius (the same series for cross-capture, the same panorama
+for the sanity sets). The README (*Is `confidence` calibrated?*) has the reliability tables.
+Refit after a change of backbone, scoring or stages.
 
 An answer's confidences never rise down its list (``confidences`` takes the running minimum):
 a result ranked below another is not reported as likelier right than it. (The logistic alone
@@ -69,7 +71,7 @@ assert tuple(f.name for f in fields(ConfidenceModel))[1:] == FEATURES
 
 #: Fitted by ``bench/calibrate_confidence.py`` (see there for the data and the table).
 DEFAULT_MODEL = ConfidenceModel(
-    intercept=-2.642, top1=1.274, margin_top1=25.831, margin_other=29.695, lead=6.311, verified=0.0, fusion=25.792,
+    intercept=-2.538, top1=0.888, margin_top1=27.988, margin_other=29.063, lead=8.251, verified=0.0, fusion=67.123,
 )
 
 

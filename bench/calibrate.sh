@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Refit `confidence` (app/vision/confidence.py) on the cross-capture and sanity benchmarks
+# (issue 10): builds eight datasets from the shared data, runs the default pipeline of
+# `panoloc eval run` on each and fits the logistic on all of their results.
+#
+#   bench/calibrate.sh            # build, evaluate, print the reliability tables
+#   bench/calibrate.sh --write    # ... and write the coefficients into the module
+#
+# The datasets, at both query sizes (640 px wide and 250 px):
+# - the benchmarks of docs/eval-cross-capture.md and docs/eval-sanity.md (seed 0: 108
+#   cross-capture queries, 98 sanity queries per size);
+# - CALIBRATION sets of the same protocols with other queries (seed 1: 24 per series member =
+#   432 cross-capture queries, 6 per panorama = 294 sanity queries per size). On the 412
+#   benchmark queries alone a 10-point bin holds 20-60 queries, too few to tell a
+#   miscalibration from sampling noise; with the calibration sets 2,056 queries.
+# Extra arguments go to bench/calibrate_confidence.py. Environment: PYTHON (default python),
+# OUT (default bench/results), SERIES and DISTRACTORS (the shared data).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+SERIES=${SERIES:-../shared/data/cc0-series}
+DISTRACTORS=${DISTRACTORS:-../shared/data/cc0-panoramas}
+OUT=${OUT:-bench/results}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2} MKL_NUM_THREADS=${MKL_NUM_THREADS:-2}
+results=()
+evaluate() {  # dataset folder -> results.json of its default pipeline
+  local name=$1
+  "$PY" -m app.cli eval run "$OUT/$name" --out "$OUT/calibration/$name" --methods default \
+    --no-progress >/dev/null
+  results+=("$OUT/calibration/$name/results.json")
+}
+for width in 640 250; do
+  for seed in 0 1; do
+    if [ "$seed" = 0 ]; then per_member=6; per_pano=2; tag=""; else per_member=24; per_pano=6; tag="-cal"; fi
+    "$PY" -m app.cli eval make-cross-capture --series "$SERIES" --distractors "$DISTRACTORS" \
+      --out "$OUT/cc0-cross-capture-$width$tag" --width-px "$width" \
+      --n-per-member "$per_member" --seed "$seed" --no-progress >/dev/null
+    evaluate "cc0-cross-capture-$width$tag"
+    "$PY" -m app.cli eval make-queries --panoramas "$DISTRACTORS" --sanity \
+      --out "$OUT/cc0-sanity-$width$tag" --width-px "$width" \
+      --n-per-pano "$per_pano" --seed "$seed" --no-progress >/dev/null
+    evaluate "cc0-sanity-$width$tag"
+  done
+done
+"$PY" bench/calibrate_confidence.py "${results[@]}" "$@"
