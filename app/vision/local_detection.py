@@ -10,7 +10,8 @@ Panorama (at ingestion)
    SIFT's scale invariance absorbs; the equirectangular image stretches only horizontally
    (by the same factor), which SIFT's descriptors do not absorb.
 3. Pad the band circularly by ``seam_pad_px`` left and right (the seam is detected like any
-   other column), detect SIFT keypoints, keep one per location and at most ``max_keypoints``:
+   other column), detect SIFT keypoints (without SIFT's 2x-upsampled finest octave unless
+   ``panorama_finest_octave``: `detect_halved`), keep one per location and at most ``max_keypoints``:
    the strongest (detector response) of each of ``n_sectors`` yaw sectors first, so that every
    heading keeps keypoints next to a busy one.
 4. Keep each keypoint's ``(lon_deg, lat_deg)`` and SIFT descriptor (`PanoramaLocalFeatures`:
@@ -107,6 +108,27 @@ def detect_and_describe(
     return _points(kps)[0], np.clip(np.rint(desc), 0, 255).astype(np.uint8)
 
 
+def detect_halved(
+    gray: np.ndarray,
+    config: LocalFeatureConfig,
+    max_detected: int,
+    select: Callable[[np.ndarray, np.ndarray], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """`detect_and_describe` on ``gray`` halved (``INTER_AREA``) -- SIFT's doubled first octave
+    is then ``gray``'s own grid, not twice it -- with the keypoints in ``gray``'s pixel
+    coordinates (for ``select`` too). See ``LocalFeatureConfig.panorama_finest_octave``."""
+    h, w = gray.shape[:2]
+    small = cv2.resize(gray, (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA)
+    sx, sy = w / small.shape[1], h / small.shape[0]
+
+    def to_full(px: np.ndarray) -> np.ndarray:
+        return (px + 0.5) * np.array([sx, sy]) - 0.5  # OpenCV pixel centres at integers
+
+    px, desc = detect_and_describe(small, config, max_detected,
+                                   lambda p, r: select(to_full(p), r))
+    return to_full(px), desc
+
+
 def mercator_band(gray_equirect: np.ndarray, band_lat_deg: float) -> tuple[np.ndarray, float]:
     """Rows within ±``band_lat_deg`` of an equirectangular image resampled to Mercator.
 
@@ -169,7 +191,10 @@ def extract_panorama_local(
 
     # 4x the budget reaches every sector of all but the most lopsided panoramas, and bounds
     # the descriptor time (a 9,500-keypoint forest: 150 ms instead of 330).
-    px, desc = detect_and_describe(band, config, 4 * config.max_keypoints, select)
+    if config.panorama_finest_octave:
+        px, desc = detect_and_describe(band, config, 4 * config.max_keypoints, select)
+    else:
+        px, desc = detect_halved(band, config, 4 * config.max_keypoints, select)
     lat = np.degrees(2 * np.arctan(np.exp(y_top - (px[:, 1] + 0.5) / (w / (2 * math.pi)))) - math.pi / 2)
     lon = (lon_of(px) + 180.0) % 360.0 - 180.0
     return PanoramaLocalFeatures(np.stack([lon, lat], axis=1), desc)

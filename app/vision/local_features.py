@@ -51,6 +51,15 @@ class LocalFeatureConfig:
     query_scale: float = 1.0
     #: ... and to at most this many pixels on its long side.
     max_side_px: int = 640
+    #: SIFT's finest octave on PANORAMAS: OpenCV's SIFT doubles its input first (an octave
+    #: below the image's own pixels), about 3/4 of its pyramid's cost. Off: the band is halved
+    #: before detection, so SIFT's doubled image is the detection grid itself and keypoints
+    #: start at its pixel scale (positions mapped back to it). Measured on the shared sets
+    #: (2026-12-23): panorama SIFT 3.5x cheaper (0.20 -> 0.06 s per panorama, one core), R@1/5/10
+    #: unchanged on cross-capture 640/250 and sanity 640, +1 query on sanity 250; queries with
+    #: a decisive verification 79 -> 77 (sanity 640) and 66 -> 69 (sanity 250), the right
+    #: top-1's median inliers 42 -> 31 and 28 -> 27. Queries keep their finest octave (cheap).
+    panorama_finest_octave: bool = False
     #: OpenCV SIFT's contrast threshold (its default 0.04).
     contrast_threshold: float = 0.04
     #: Upright descriptors (angle 0: photos and panoramas are level) need a second pyramid

@@ -54,9 +54,13 @@ def _blobs_panorama(points_deg: list[tuple[float, float]], width: int = WIDTH) -
     return np.repeat(img.reshape(height, width)[:, :, None], 3, axis=2)
 
 
-def test_keypoints_land_where_the_blobs_are_including_across_the_seam():
+@pytest.mark.parametrize("finest_octave", [False, True], ids=["halved", "finest-octave"])
+def test_keypoints_land_where_the_blobs_are_including_across_the_seam(finest_octave):
+    # Halved (the default): detected on the band at half size, positions mapped back to the
+    # detection grid; they must land on the blobs as the full-size detection's do.
     points = [(0.0, 0.0), (60.0, 30.0), (-100.0, -40.0), (179.5, 10.0)]
-    feats = extract_panorama_local(_blobs_panorama(points))
+    config = LocalFeatureConfig(panorama_finest_octave=finest_octave)
+    feats = extract_panorama_local(_blobs_panorama(points), config)
     for lon, lat in points:
         centre = lonlat_to_bearing(np.array([[lon, lat]]))[0]
         d = np.degrees(np.arccos(np.clip(feats.bearings() @ centre, -1, 1)))

@@ -160,4 +160,6 @@ def test_a_real_panorama_decoded_at_half_size_has_the_same_descriptors():
     assert band_cosine > 0.99, band_cosine  # measured 0.996
     la, lb = real.extract_panorama_local(full), real.extract_panorama_local(reduced)
     gap_deg = np.abs(la.lonlat_deg[:, None] - lb.lonlat_deg[None]).max(axis=2).min(axis=1)
-    assert len(lb) == len(la) and (gap_deg < 0.2).mean() > 0.8  # measured 0.87 at the same place
+    # Fewer than the budget (480) on this panorama, and not exactly as many: 428 vs 411.
+    assert abs(len(lb) - len(la)) <= 0.1 * len(la), (len(la), len(lb))
+    assert (gap_deg < 0.2).mean() > 0.8, (gap_deg < 0.2).mean()  # measured 0.94 (0.87 with SIFT's finest octave)
