@@ -11,18 +11,19 @@ For each database size it prints and writes (JSON):
   (``posix_fadvise(DONTNEED)`` on our own files), for queries of known and of unknown FOV;
 - recall against exact search (the exact search's top-1 panorama is the compact top-1: R@1;
   is in the compact top 10: R@10; the exact top 15 — what the service re-ranks — all there);
-- R@1 of the service's whole ranking (`app.vision.localize.rank_candidates` with the
-  service's default stages: spatial re-scoring) fed by exact and by compact search, on the
-  sanity queries (rendered from cc0-panoramas: correct = their panorama) and the cross-capture
-  ones (rendered from cc0-series members: correct = another member of the series; the member
-  itself and its cc0-panoramas twins left out, /work/notes/i10-twins.md);
+- R@1 of the service's whole ranking (`VisionModel.rank` with the service's default stages:
+  spatial re-scoring, geometric verification, neighbour fusion) fed by exact and by compact
+  search, on the sanity queries (rendered from cc0-panoramas: correct = their panorama) and
+  the cross-capture ones (rendered from cc0-series members: correct = another member of the
+  series; the member itself and the cc0-panoramas that copy a member left out, the
+  cross-capture protocol's rule: `index_scale_data.twin_names`);
 - where it fits in RAM (``--exact-index-max``), today's exact index (SQfp16 over every
   window) side by side: RAM, build time, p50/p95;
 - the restart: time to write the compact snapshot and to load it back (verified).
 
 The exact ground truth is streamed (every window of every panorama against every query, in
 chunks), so it is computed at any size without holding the database in memory; it is cached
-in /work/notes/cache/i12/. At sizes where the 92 KB/panorama window store does not fit on this
+in bench/results/cache/index_scale/ (gitignored). At sizes where the 92 KB/panorama window store does not fit on this
 disk (``--virtual-store-above``) the fine stage regenerates the candidates' windows from the
 synthetic recipe instead of reading them (same scores; its time is then not a disk time and is
 reported from the largest size with a real store instead).
@@ -198,10 +199,12 @@ def evict(index) -> None:
                 os.close(fd)
 
 
-def time_search(index, Q, near, top_n: int, cold: bool) -> tuple[list, list, list, list]:
+def time_search(index, Q, near, top_n: int, cold: bool,
+                candidates: list | None = None) -> tuple[list, list, list, list]:
     """Per query: the compact answer, total wall seconds, coarse wall seconds, total CPU
     seconds of the searching thread (FAISS on this one thread: what the query costs on an
-    otherwise idle core, whatever the other processes of this shared machine do)."""
+    otherwise idle core, whatever the other processes of this shared machine do).
+    ``candidates``: receives each query's coarse candidates (panorama ids)."""
     answers, total, coarse, cpu = [], [], [], []
     keys_all = index.fovs_deg
     threads = faiss.omp_get_max_threads()
@@ -214,8 +217,10 @@ def time_search(index, Q, near, top_n: int, cold: bool) -> tuple[list, list, lis
         ans = index.search(q[None], top_n, fov_deg=fov)
         c1, t1 = time.thread_time(), time.perf_counter()
         keys = keys_all if fov is None else [fov]
-        index._coarse(q[None], keys, max(index.config.candidates, top_n), None)
+        cands = index._coarse(q[None], keys, max(index.config.candidates, top_n), None)
         t2 = time.perf_counter()
+        if candidates is not None:
+            candidates.append(cands)
         answers.append(ans)
         total.append(t1 - t0)
         coarse.append(t2 - t1)
@@ -227,51 +232,112 @@ def time_search(index, Q, near, top_n: int, cold: bool) -> tuple[list, list, lis
 # --- the service's ranking after the search ----------------------------------------------------
 
 class PipelineRanker:
-    """`rank_candidates` (the service's stages from `Settings()`) over synthetic candidates:
-    each one's windows and band are its base panorama's turned by its shift, noise added to
-    the band like the windows (sigma x the per-channel spread)."""
+    """The service's ranking after the search (`VisionModel.rank` with `Settings()`'s stages:
+    spatial re-scoring, geometric verification, neighbour fusion) over real and synthetic
+    candidates, built as `app.services.search` builds them. A synthetic candidate is its base
+    panorama turned by its shift: windows as `SyntheticPanoramas` makes them, band rolled by
+    as many columns with noise like the windows' (sigma x the per-channel spread), the base's
+    local features with their keypoint positions shuffled (its SIFT descriptors match like its
+    base's, the geometry does not fit: a look-alike, not the same place), no position (fusion
+    neither counts it nor lets it count). Real candidates carry their manifest positions; the
+    fusion radius follows their spacing (`app.services.spacing`'s rule)."""
 
     def __init__(self, real: RealData, syn: SyntheticPanoramas, sigma: float):
+        from dataclasses import replace
+
         from app.core.config import Settings
+        from app.core.geo import median_nearest_neighbour_m
         from app.services.model import VisionModel
         from app.storage import DescriptorStore
+        from app.vision.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 
         self.settings = Settings(data_dir=real.descriptors_dir.parent)
         self.model = VisionModel.from_settings(self.settings)
+        self.real = real
         self.syn = syn
         store = DescriptorStore(self.settings)
         self.stored = [store.load(i) for i in range(len(real.names))]
         bands = np.stack([s.band for s in self.stored])
         self.band_spread = bands.std(axis=(0, 2, 3)).astype(np.float32)[:, None, None]
+        # Band columns per window column (the synthetic shift turns the band as many).
+        self.band_cols_per_shift = bands.shape[3] // min(len(b) for b in syn.blocks)
         self.sigma = sigma
         self.meta = self.stored[0].windows
+        spacing = median_nearest_neighbour_m(real.lat.tolist(), real.lon.tolist(),
+                                             cap_m=FUSION_RADIUS_MAX_M / 2)
+        self.options = self.model.rank_options
+        if self.options.neighbour_fusion:
+            self.options = replace(self.options, fusion_radius_m=neighbour_radius_m(spacing))
 
     def candidate(self, pid: int):
+        from app.vision.local_features import PanoramaLocalFeatures
         from app.vision.ranking import Candidate
         from app.vision.windows import WindowSet
 
         syn = self.syn
         base, shift = int(syn.base[pid]), int(syn.shift[pid])
         stored = self.stored[base]
-        band = np.roll(stored.band, -shift, axis=2)
-        if pid >= syn.n_real:
-            rng = np.random.default_rng(pid)
-            band = band + self.sigma * self.band_spread * rng.standard_normal(band.shape, np.float32)
         w = self.meta
         windows = WindowSet(syn.windows(np.array([pid]))[0], w.yaw_deg, w.fov_deg, w.width_cells,
                             w.start_cell)
+        if pid < syn.n_real:
+            return Candidate(key=pid, windows=windows, band=stored.band,
+                             band_top_cell=stored.band_top_cell,
+                             map_height_cells=stored.map_height_cells, pano_heading_deg=None,
+                             local_features=stored.local_features,
+                             lat=float(self.real.lat[pid]), lon=float(self.real.lon[pid]))
+        rng = np.random.default_rng(pid)
+        band = np.roll(stored.band, -shift * self.band_cols_per_shift, axis=2)
+        band = band + self.sigma * self.band_spread * rng.standard_normal(band.shape, np.float32)
+        local = stored.local_features
+        if local is not None:
+            local = PanoramaLocalFeatures(local.lonlat_deg[rng.permutation(len(local))],
+                                          local.descriptors)
         return Candidate(key=pid, windows=windows, band=band, band_top_cell=stored.band_top_cell,
-                         map_height_cells=stored.map_height_cells, pano_heading_deg=None)
+                         map_height_cells=stored.map_height_cells, pano_heading_deg=None,
+                         local_features=local)
 
     def top1(self, query, hits: list[int]) -> int | None:
-        from app.vision.localize import rank_candidates
-
         if not hits:
             return None
-        ranked = self.model.run(rank_candidates, query, [self.candidate(p) for p in hits],
-                                self.model.rank_options, self.model.backbone, self.model.pooling,
-                                self.model.pano_width_px)
+        ranked = self.model.rank(query, [self.candidate(p) for p in hits], self.options)
         return int(ranked[0].key)
+
+
+def list_diagnostics(real, syn, src, gt_ids, gt_scores, top, cands) -> dict:
+    """Why the compact top 15 differs from the exact one: per query, the share of the exact
+    top 15 (the service's list, leave-outs dropped) the compact top 15 holds; of the exact top
+    15's REAL panoramas (the only ones a query can be right with), how many the compact list
+    misses and whether the coarse stage had them (a coarse miss) or not (then the fine stage
+    ranked them otherwise: it scores as the exact search does, so only a score tie can); how
+    far apart the exact 15th and 16th scores are (the look-alike copies' density)."""
+    overlap, real_in, real_missed, missed_in_coarse, gap_15_16 = [], 0, 0, 0, []
+    syn_missed_in_coarse = syn_missed = 0
+    for s, g, gs, t, c in zip(src, gt_ids, gt_scores, top, cands):
+        drop = leave_out(real, int(s))
+        keep = [i for i, p in enumerate(g.tolist()) if p not in drop]
+        e15 = [int(g[i]) for i in keep[:SERVICE_TOP_N]]
+        if len(keep) > SERVICE_TOP_N:
+            gap_15_16.append(float(gs[keep[SERVICE_TOP_N - 1]] - gs[keep[SERVICE_TOP_N]]))
+        c15 = set([p for p in t if p not in drop][:SERVICE_TOP_N])
+        cset = set(c)
+        overlap.append(len(c15 & set(e15)) / SERVICE_TOP_N)
+        for p in e15:
+            if p < syn.n_real:
+                real_in += 1
+            if p in c15:
+                continue
+            if p < syn.n_real:
+                real_missed += 1
+                missed_in_coarse += p in cset
+            else:
+                syn_missed += 1
+                syn_missed_in_coarse += p in cset
+    return {"top15_overlap": float(np.mean(overlap)),
+            "exact_top15_real": real_in, "real_missed": real_missed,
+            "real_missed_but_in_coarse": missed_in_coarse,
+            "synthetic_missed": syn_missed, "synthetic_missed_but_in_coarse": syn_missed_in_coarse,
+            "score_gap_15_16_p50": float(np.median(gap_15_16)) if gap_15_16 else None}
 
 
 def correct(real: RealData, source: int, top1: int | None) -> bool:
@@ -296,7 +362,9 @@ def leave_out(real: RealData, source: int) -> set[int]:
 def run_size(real, n, args, pipeline: bool) -> dict:
     from app.index.faiss_compact import CompactConfig
 
-    print(f"\n== {n} panoramas (sigma {args.sigma:g}) ==", flush=True)
+    print(f"\n== {n} panoramas (sigma {args.sigma:g}), load average {os.getloadavg()} ==",
+          flush=True)
+    load_start = os.getloadavg()
     syn = SyntheticPanoramas(real, n, args.sigma)
     fovs = np.unique(real.fov_deg)
     sets = query_sets(real, fovs)
@@ -313,8 +381,12 @@ def run_size(real, n, args, pipeline: bool) -> dict:
         index, build_s = build_compact(syn, config, work, virtual)
         coarse = index.coarse_bytes()
         tables = python_table_bytes(index)
+        # The store keeps each segment's per-row FOV array in RAM (the vectors stay mapped).
+        fov_rows = (n * syn.n_windows * 4 if virtual else
+                    sum(int(seg.fov_deg.nbytes) for seg in index.store.segments))
         out.update(build_s=build_s, nlist=index.nlist, coarse_bytes=coarse, tables_bytes=tables,
-                   ram_bytes_per_pano=(coarse + tables) / n,
+                   fov_rows_bytes=fov_rows,
+                   ram_bytes_per_pano=(coarse + tables + fov_rows) / n,
                    coarse_bytes_per_pano=coarse / n,
                    store_disk_bytes_per_pano=(0 if virtual else sum(
                        (work / f"{s.name}.f16").stat().st_size + (work / f"{s.name}.fov").stat().st_size
@@ -326,11 +398,14 @@ def run_size(real, n, args, pipeline: bool) -> dict:
             out["sweep"] = sweep(index, syn, sets, sel, args)
         ranker = PipelineRanker(real, syn, args.sigma) if pipeline else None
         for kind, (Q, near, feats) in sets.items():
-            gt_ids, _ = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            gt_ids, gt_scores = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            cands: list = []
             answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6,
-                                                        cold=False)
+                                                        cold=False, candidates=cands)
+            fine_s = np.asarray(total) - np.asarray(coarse_s)
             res = {"p50_ms": _pct(total)[0], "p95_ms": _pct(total)[1],
                    "coarse_p50_ms": _pct(coarse_s)[0], "coarse_p95_ms": _pct(coarse_s)[1],
+                   "fine_p50_ms": _pct(fine_s)[0],
                    "cpu_p50_ms": _pct(cpu)[0], "cpu_p95_ms": _pct(cpu)[1]}
             if not virtual:
                 _, cold_t, _, _ = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6, cold=True)
@@ -342,26 +417,41 @@ def run_size(real, n, args, pipeline: bool) -> dict:
                                                 for t, g in zip(top, gt_ids)]))
             src = np.array([real.queries[i].pano for i in sel])
             res["exact_top1_is_source"] = float(np.mean(gt_ids[:, 0] == src))
+            res["lists"] = list_diagnostics(real, syn, src, gt_ids, gt_scores, top, cands)
             if ranker is not None:
+                per_query = {}
                 for name, lists in (("exact", [g.tolist() for g in gt_ids]), ("compact", top)):
                     hit = {"sanity": [], "cross": []}
+                    inside = {"sanity": [], "cross": []}
+                    per_query[name] = []
                     for qi, s, hits in zip(sel, src, lists):
                         drop = leave_out(real, int(s))
                         hits = [p for p in hits if p not in drop][:SERVICE_TOP_N]
-                        ok = correct(real, int(s), ranker.top1(feats[qi], hits))
-                        hit["cross" if real.series[s] else "sanity"].append(ok)
+                        top1 = ranker.top1(feats[qi], hits)
+                        ok = correct(real, int(s), top1)
+                        bench = "cross" if real.series[s] else "sanity"
+                        hit[bench].append(ok)
+                        inside[bench].append(any(correct(real, int(s), p) for p in hits))
+                        per_query[name].append([int(qi), bench, top1, bool(ok)])
                     for bench, oks in hit.items():
                         res[f"pipeline_R@1_{bench}_{name}"] = float(np.mean(oks)) if oks else None
+                        res[f"right_in_top15_{bench}_{name}"] = (float(np.mean(inside[bench]))
+                                                                 if inside[bench] else None)
+                res["pipeline_per_query"] = per_query
             out[kind] = res
             print(f"  {kind:7s} FOV: p50 {res['p50_ms']:.1f} ms (CPU {res['cpu_p50_ms']:.1f}, coarse "
                   f"{res['coarse_p50_ms']:.1f}"
                   + (f", cold {res['cold_p50_ms']:.1f}" if 'cold_p50_ms' in res else "")
                   + f"), p95 {res['p95_ms']:.1f}; R@1 vs exact {res['R@1_vs_exact']:.3f}, R@10 "
-                  f"{res['R@10_vs_exact']:.3f}, top-15 same {res['top15_same']:.3f}", flush=True)
+                  f"{res['R@10_vs_exact']:.3f}, top-15 same {res['top15_same']:.3f}; lists "
+                  f"{json.dumps(res['lists'])}" + "".join(
+                      f"; {k} {v:.3f}" for k, v in res.items()
+                      if k.startswith(("pipeline_R@1", "right_in")) and v is not None), flush=True)
         if not virtual:
             out["restart"] = time_restart(index, work)
-            print(f"  snapshot write {out['restart']['write_s']:.1f} s, load "
-                  f"{out['restart']['load_s']:.1f} s", flush=True)
+            print(f"  snapshot write {out['restart']['write_s']:.1f} s, load cold "
+                  f"{out['restart']['load_cold_s']:.2f} s, warm {out['restart']['load_warm_s']:.2f} s",
+                  flush=True)
         else:
             out["restart"] = time_coarse_reload(index, work)
             print(f"  coarse files write {out['restart']['write_s']:.1f} s, verified load "
@@ -369,6 +459,8 @@ def run_size(real, n, args, pipeline: bool) -> dict:
         del index
         if n <= args.exact_index_max:
             out["exact_index"] = run_exact_index(syn, sets, sel)
+        out["loadavg_start"], out["loadavg_end"] = load_start, os.getloadavg()
+        out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return out
@@ -407,7 +499,21 @@ def sweep(index, syn, sets, sel, args) -> list[dict]:
     return rows
 
 
+def _evict_files(paths) -> None:
+    """Drop these files' pages from the page cache (our own files only)."""
+    for path in paths:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
 def time_restart(index, work: Path) -> dict:
+    """The compact snapshot through the service's own path (`snapshot.stage` + `commit`, the
+    compact kind's files), then `snapshot.load` (every coarse file and the locations verified
+    by SHA-256, segment sizes checked), cold (the snapshot's files and the window store's FOV
+    files evicted from the page cache) and warm."""
     from app.index import snapshot
     from app.index.faiss_kinds import CompactKind
 
@@ -417,10 +523,18 @@ def time_restart(index, work: Path) -> dict:
     t0 = time.perf_counter()
     snapshot.commit(work, snapshot.stage(work, key, state, kind))
     t1 = time.perf_counter()
-    loaded = snapshot.load(work, key, sorted(index.windows), {kind.name: kind})
+    ids = sorted(index.windows)
+    _evict_files([p for p in work.iterdir() if p.suffix in (".index", ".npz", ".fov", ".json")])
     t2 = time.perf_counter()
+    loaded = snapshot.load(work, key, ids, {kind.name: kind})
+    t3 = time.perf_counter()
     assert not isinstance(loaded, str), loaded
-    return {"write_s": t1 - t0, "load_s": t2 - t1,
+    del loaded
+    t4 = time.perf_counter()
+    loaded = snapshot.load(work, key, ids, {kind.name: kind})
+    t5 = time.perf_counter()
+    assert not isinstance(loaded, str), loaded
+    return {"write_s": t1 - t0, "load_s": t3 - t2, "load_cold_s": t3 - t2, "load_warm_s": t5 - t4,
             "coarse_file_bytes": sum(p.stat().st_size for p in work.glob("compact-*"))}
 
 

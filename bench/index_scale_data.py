@@ -6,9 +6,11 @@ Real data (`extract`): every panorama of ``../shared/data/cc0-panoramas`` (49, t
 and ``../shared/data/cc0-series`` (18, the cross-capture set) through
 ``VisionModel.from_settings(Settings())`` (the service's default model and windows: 144
 windows x 320 dims), saved as the service's own descriptor files (`DescriptorStore`), plus
-``n_per_pano`` queries per panorama rendered by `app.eval.make_queries` (random yaw, pitch,
-FOV 60-100 deg, photometric change, JPEG) and described twice: at their FOV (known FOV,
-source "request") and at the default 90 deg (unknown FOV, source "default").
+their local features (SIFT, what geometric verification reads) and their manifest positions,
+plus ``n_per_pano`` queries per panorama rendered by `app.eval.make_queries` (random yaw,
+pitch, FOV 60-100 deg, photometric change, JPEG) and described twice, with their local
+features: at their FOV (known FOV, source "request") and at the default 90 deg (unknown FOV,
+source "default"). Cached in ``bench/results/cache/index_scale/`` (gitignored).
 
 Synthetic panoramas (`SyntheticPanoramas`): panorama ``i`` >= n_real is real panorama
 ``base(i)`` — one of the 44 cc0-panoramas that are not copies of a cc0-series member, so a
@@ -36,15 +38,28 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO / ".." / "shared" / "data"
-CACHE = Path("/work/notes/cache/i12")
+CACHE = REPO / "bench" / "results" / "cache" / "index_scale"
 sys.path.insert(0, str(REPO))
 
 #: Version of the synthetic recipe (in the names of cached ground truths).
 RECIPE = "r2"
-#: cc0-panoramas that are copies of cc0-series members (/work/notes/i10-twins.md): left out
-#: of the cross-capture answers (the cross-capture protocol's suggested fix).
-TWINS = ("ph_kiara_1_dawn.jpg", "ph_kloppenheim_05.jpg", "ph_moonless_golf.jpg",
-         "ph_blue_grotto.jpg", "ph_cave_wall.jpg")
+#: Version of the cached real data (v2: local features, positions).
+REAL_VERSION = "v2"
+
+
+def twin_names() -> tuple[str, ...]:
+    """The cc0-panoramas that copy a cc0-series member (same source asset: the cross-capture
+    protocol's rule, `app.eval.cross_capture.asset_id`): left out of the cross-capture
+    answers, as that protocol leaves them out of its database."""
+    from app.eval.cross_capture import load_distractors, load_series
+
+    members = load_series(SHARED / "cc0-series")
+    assets = {m.asset_id for m in members} | {m.member.lower() for m in members}
+    return tuple(sorted(d.record.name for d in load_distractors(SHARED / "cc0-panoramas")
+                        if d.asset_id in assets))
+
+
+TWINS = twin_names()
 
 
 @dataclass
@@ -63,11 +78,13 @@ class RealData:
     fov_deg: np.ndarray  # (n_windows,) FOV of each window (the same for every panorama)
     descriptors_dir: Path  # the service's descriptor files, <i>.npz (i = index in names)
     queries: list[RealQuery]
+    lat: np.ndarray  # (n_real,) WGS84 degrees, from the manifests
+    lon: np.ndarray
 
 
 def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
-    """The real panoramas and queries, from the cache when there (else ~2 min here)."""
-    path = cache / f"real_q{n_per_pano}.pkl"
+    """The real panoramas and queries, from the cache when there (else ~10 min here)."""
+    path = cache / f"real_{REAL_VERSION}_q{n_per_pano}.pkl"
     if path.is_file():
         with open(path, "rb") as fh:
             return pickle.load(fh)
@@ -97,7 +114,7 @@ def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
     for i, rec in enumerate(records):
         rgb = read_rgb(rec.path)
         feats = model.extract_panorama(resize_panorama(rgb, model.pano_config.height_px))
-        store.save(i, feats, model.fingerprint)
+        store.save(i, feats, model.fingerprint, model.extract_panorama_local(rgb))
         windows.append(feats.windows.descriptors.astype(np.float32))
         if fov_deg is None:
             fov_deg = feats.windows.fov_deg.astype(np.float32)
@@ -105,8 +122,10 @@ def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
         for rendered, jpeg in render_queries_for_panorama(rgb, rec, i, config):
             view = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR),
                                 cv2.COLOR_BGR2RGB)
-            known = model.describe_query(view, rendered.fov_deg, "request")
-            unknown = model.describe_query(view, settings.default_query_fov_deg, "default")
+            # With local features (the service's defaults verify geometrically).
+            known = model.describe_query(view, rendered.fov_deg, "request", with_local=True)
+            unknown = model.describe_query(view, settings.default_query_fov_deg, "default",
+                                           with_local=True)
             queries.append(RealQuery(i, rendered.fov_deg, known, unknown))
         print(f"  {i + 1}/{len(records)} {rec.name} {time.perf_counter() - t0:.0f} s", flush=True)
     data = RealData(
@@ -114,6 +133,7 @@ def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
         series=[series_of.get(r.name) for r in records],
         windows=np.stack(windows), fov_deg=fov_deg,
         descriptors_dir=settings.descriptors_dir, queries=queries,
+        lat=np.array([r.lat for r in records]), lon=np.array([r.lon for r in records]),
     )
     cache.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as fh:

@@ -7,6 +7,12 @@ candidate panoramas are recomputed from these vectors. At 1M panoramas x 144 win
 dims they are 92 GB: they stay on disk and the OS pages in the few hundred panoramas a query
 reads (a panorama's windows are one contiguous run of rows, its FOVs in consecutive blocks).
 
+A query's scores are computed from the float16 rows directly (`Fp16Scorer`: FAISS's float16
+decoder into a small float32 buffer that stays in the CPU cache, then one matrix-vector
+product per buffer), not through a float32 copy of every candidate row: converting 200
+candidates x 144 windows x 320 dims with numpy took ~20 ms of CPU and wrote 37 MB, the
+scores themselves ~4 ms (docs/index-scale.md).
+
 Panoramas added since the last `flush` are held in RAM (at most ``max_pending_bytes`` of
 them, then flushed to a new segment); a removed panorama's rows stay in their segment, dead,
 until `compact` rewrites the segments that are mostly dead.
@@ -17,6 +23,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import faiss
 import numpy as np
 
 from app.index.window_segments import Segment, SegmentWriter, open_segment, segment_paths
@@ -25,6 +32,46 @@ logger = logging.getLogger(__name__)
 
 #: A segment with less than this fraction of live rows is rewritten by `compact`.
 COMPACT_LIVE_FRACTION = 0.5
+
+
+#: Rows decoded to float32 per matrix-vector product: 512 x 320 dims x 4 bytes = 640 KB,
+#: about a core's L2 cache (measured here: 5 ms CPU for 28,800 rows, 9-13 ms with 2048- or
+#: 8192-row buffers, 20 ms decoding all rows at once).
+SCORE_BUFFER_BYTES = 640 << 10
+
+
+class Fp16Scorer:
+    """Inner products of one float32 query with float16 rows given as contiguous blocks,
+    decoded block by block into a reused float32 buffer (exact: float16 -> float32 is
+    lossless, the products are float32 as with a float32 copy)."""
+
+    def __init__(self, dim: int, buffer_bytes: int = SCORE_BUFFER_BYTES):
+        self.dim = int(dim)
+        self._quantizer = faiss.ScalarQuantizer(self.dim, faiss.ScalarQuantizer.QT_fp16)
+        self._buffer = np.empty((max(1, buffer_bytes // (4 * self.dim)), self.dim), np.float32)
+
+    def scores(self, parts: list[np.ndarray], q: np.ndarray) -> np.ndarray:
+        """``(sum of len(part),)`` float32: ``part @ q`` for every part, concatenated."""
+        q = np.ascontiguousarray(q, dtype=np.float32).reshape(-1)
+        buf, cap = self._buffer, len(self._buffer)
+        out = np.empty(sum(len(x) for x in parts), dtype=np.float32)
+        filled = done = 0  # rows in the buffer; rows of ``out`` written
+        for x in parts:
+            codes = np.ascontiguousarray(x, dtype="<f2").view(np.uint8)  # rows x (2 * dim)
+            lo = 0
+            while lo < len(codes):
+                take = min(cap - filled, len(codes) - lo)
+                self._quantizer.decode_c(faiss.swig_ptr(codes[lo:lo + take]),
+                                         faiss.swig_ptr(buf[filled:filled + take]), take)
+                filled += take
+                lo += take
+                if filled == cap:
+                    np.matmul(buf, q, out=out[done:done + cap])
+                    done += cap
+                    filled = 0
+        if filled:
+            np.matmul(buf[:filled], q, out=out[done:done + filled])
+        return out
 
 
 class WindowStore:
@@ -43,6 +90,7 @@ class WindowStore:
         self.locations: dict[int, tuple[int, int, int]] = {}
         self._pending: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._pending_bytes = 0
+        self._scorer = Fp16Scorer(self.dim)
 
     def __len__(self) -> int:
         return len(self.locations)
@@ -174,13 +222,9 @@ class WindowStore:
         windows = np.full(len(pids), -1, dtype=np.int64)
         if not parts:
             return best, windows
-        # One float32 block, each part converted straight into it (one copy, not two).
         lengths = np.array([len(x) for x in parts])
         starts = np.r_[0, np.cumsum(lengths[:-1])]
-        block = np.empty((int(lengths.sum()), self.dim), dtype=np.float32)
-        for start, x in zip(starts.tolist(), parts):
-            block[start:start + len(x)] = x
-        scores = block @ q
+        scores = self._scorer.scores(parts, q)  # the parts read straight from the memory map
         best_part = np.maximum.reduceat(scores, starts)
         # The first row of each part that reaches its best score.
         part_of = np.repeat(np.arange(len(parts)), lengths)

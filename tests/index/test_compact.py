@@ -12,7 +12,7 @@ import pytest
 from app.index import PanoramaIndex
 from app.index.compact_build import auto_nlist, build
 from app.index.faiss_compact import CompactConfig, coarse_rows
-from app.index.window_store import WindowStore
+from app.index.window_store import Fp16Scorer, WindowStore
 from app.storage import DescriptorStore
 from tests.index.support import DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, brute_force, make_ready
 
@@ -225,6 +225,18 @@ def test_window_store_flush_compact_and_restore(tmp_path):
         bad = store.describe()
         bad["segments"][0]["rows"] += 1
         WindowStore.restore(tmp_path, bad, store.location_arrays())
+
+
+@pytest.mark.parametrize("buffer_rows", [1, 3, 7, 1000])
+def test_fp16_scorer_gives_the_float32_products_across_buffer_boundaries(buffer_rows):
+    rng = np.random.default_rng(2)
+    parts = [rng.normal(size=(n, DIM)).astype(np.float16) for n in (0, 5, 1, 9, 0, 4)]
+    q = rng.normal(size=DIM).astype(np.float32)
+    scores = Fp16Scorer(DIM, buffer_bytes=buffer_rows * 4 * DIM).scores(parts, q)
+    expected = np.concatenate([x.astype(np.float32) @ q for x in parts])
+    assert scores.dtype == np.float32 and scores.shape == expected.shape
+    np.testing.assert_allclose(scores, expected, rtol=1e-6, atol=1e-6)
+    assert Fp16Scorer(DIM).scores([], q).shape == (0,)
 
 
 def test_coarse_rows_take_every_step_th_window_per_fov_and_nlist_grows_with_size():
