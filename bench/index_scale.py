@@ -56,6 +56,8 @@ sys.path.insert(0, str(REPO / "bench"))
 
 import faiss  # noqa: E402
 
+from app.vision.windows import nearest_fov  # noqa: E402
+
 from index_scale_data import CACHE, RECIPE, TWINS, RealData, SyntheticPanoramas, extract  # noqa: E402
 
 #: What the service asks the index for: max(top_n * 3, rerank_k) with top_n = 5.
@@ -304,6 +306,81 @@ class PipelineRanker:
         return int(ranked[0].key)
 
 
+def pipeline_scores(real, ranker, sel, src, feats, lists) -> tuple[dict, list]:
+    """The service's ranking fed by ``lists`` (one search answer per query, leave-outs dropped,
+    its top 15): R@1 and "right answer in the top 15" per benchmark, and per query
+    ``[query, benchmark, top-1, right]``."""
+    hit: dict[str, list] = {"sanity": [], "cross": []}
+    inside: dict[str, list] = {"sanity": [], "cross": []}
+    per_query = []
+    for qi, s, hits in zip(sel, src, lists):
+        drop = leave_out(real, int(s))
+        hits = [p for p in hits if p not in drop][:SERVICE_TOP_N]
+        top1 = ranker.top1(feats[qi], hits)
+        ok = correct(real, int(s), top1)
+        bench = "cross" if real.series[s] else "sanity"
+        hit[bench].append(ok)
+        inside[bench].append(any(correct(real, int(s), p) for p in hits))
+        per_query.append([int(qi), bench, top1, bool(ok)])
+    out = {}
+    for bench in hit:
+        out[f"pipeline_R@1_{bench}"] = float(np.mean(hit[bench])) if hit[bench] else None
+        out[f"right_in_top15_{bench}"] = float(np.mean(inside[bench])) if inside[bench] else None
+    return out, per_query
+
+
+class NumpyScorer:
+    """The fine stage's scores as the store computed them before `Fp16Scorer`: every
+    candidate row copied into one float32 block (numpy's float16 conversion), one product."""
+
+    def __init__(self, dim: int):
+        self.dim = dim
+
+    def scores(self, parts, q):
+        lengths = [len(x) for x in parts]
+        block = np.empty((sum(lengths), self.dim), dtype=np.float32)
+        start = 0
+        for x in parts:
+            block[start:start + len(x)] = x
+            start += len(x)
+        return block @ np.asarray(q, np.float32).reshape(-1)
+
+
+def time_fine(index, Q, near, cands, rounds: int = 2) -> dict:
+    """The fine stage alone (`WindowStore.best_windows` of each query's coarse candidates),
+    p50/p95 wall and CPU ms, with the store's `Fp16Scorer` and with `NumpyScorer` (the
+    previous code): whole passes over the queries, alternated ``rounds`` times (A B A B), so
+    both see the same drift of this shared machine's load. (Alternating query by query made
+    the float16 path erratic: the float32 path's 37 MB allocations and multi-threaded
+    products disturbed the call after them.)"""
+    store = index.store
+    if not hasattr(store, "_scorer"):
+        return {}
+    mine = store._scorer
+    scorers = {"fp16_scorer": mine, "numpy_copy": NumpyScorer(store.dim)}
+    wall: dict[str, list] = {name: [] for name in scorers}
+    cpu: dict[str, list] = {name: [] for name in scorers}
+    keys = index.fovs_deg
+    fov_keys = [None if np.isnan(f) else float(nearest_fov(keys, float(f))) for f in near]
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    for _ in range(rounds):
+        for name, scorer in scorers.items():
+            store._scorer = scorer
+            for q, fov_key, c in zip(Q, fov_keys, cands):
+                c0, t0 = time.thread_time(), time.perf_counter()
+                store.best_windows(c, q, fov_key)
+                wall[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.thread_time() - c0)
+    store._scorer = mine
+    faiss.omp_set_num_threads(threads)
+    out = {}
+    for name in scorers:
+        out[f"{name}_p50_ms"], out[f"{name}_p95_ms"] = _pct(wall[name])
+        out[f"{name}_cpu_p50_ms"], out[f"{name}_cpu_p95_ms"] = _pct(cpu[name])
+    return out
+
+
 def list_diagnostics(real, syn, src, gt_ids, gt_scores, top, cands) -> dict:
     """Why the compact top 15 differs from the exact one: per query, the share of the exact
     top 15 (the service's list, leave-outs dropped) the compact top 15 holds; of the exact top
@@ -338,6 +415,35 @@ def list_diagnostics(real, syn, src, gt_ids, gt_scores, top, cands) -> dict:
             "real_missed_but_in_coarse": missed_in_coarse,
             "synthetic_missed": syn_missed, "synthetic_missed_but_in_coarse": syn_missed_in_coarse,
             "score_gap_15_16_p50": float(np.median(gap_15_16)) if gap_15_16 else None}
+
+
+def coarse_bias(index, syn, Q, near, gt_ids) -> dict:
+    """The coarse stage's score error on the exact top 15, real and synthetic panoramas apart:
+    per (query, panorama), its best coarse score (its coarse vectors as the IVF-PQ codes
+    reconstruct them, `sa_encode` + `sa_decode`) minus the exact score of the same vectors.
+    Candidates are chosen by the coarse score: a group whose error is lower loses its places
+    to the other."""
+    from app.index.faiss_compact import coarse_rows
+
+    groups = coarse_rows(syn.fov_deg, index.config.window_step)
+    errors: dict[str, list] = {"real": [], "synthetic": []}
+    for q, f, g in zip(Q, near, gt_ids):
+        keys = list(groups) if np.isnan(f) else [float(nearest_fov(list(groups), float(f)))]
+        ids = g[:SERVICE_TOP_N]
+        x = syn.windows(ids).astype(np.float16).astype(np.float32)
+        coarse = np.full(len(ids), -np.inf, np.float32)
+        exact = np.full(len(ids), -np.inf, np.float32)
+        for key in keys:
+            rows = groups[key]
+            v = x[:, rows].reshape(-1, syn.dim)
+            sub = index.sub_indices[key]
+            rec = sub.sa_decode(sub.sa_encode(v))
+            coarse = np.maximum(coarse, (rec @ q).reshape(len(ids), -1).max(1))
+            exact = np.maximum(exact, (v @ q).reshape(len(ids), -1).max(1))
+        for p, c, e in zip(ids.tolist(), coarse.tolist(), exact.tolist()):
+            errors["real" if p < syn.n_real else "synthetic"].append(c - e)
+    return {f"coarse_minus_exact_{k}_mean": float(np.mean(v)) if v else None
+            for k, v in errors.items()} | {f"n_{k}": len(v) for k, v in errors.items()}
 
 
 def correct(real: RealData, source: int, top1: int | None) -> bool:
@@ -394,18 +500,19 @@ def run_size(real, n, args, pipeline: bool) -> dict:
                    peak_rss_growth_mb=(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024)
         print(f"  compact: built in {build_s:.0f} s, nlist {index.nlist}, RAM "
               f"{out['ram_bytes_per_pano']:.0f} B/panorama (coarse {coarse / n:.0f})", flush=True)
-        if args.sweep:
-            out["sweep"] = sweep(index, syn, sets, sel, args)
         ranker = PipelineRanker(real, syn, args.sigma) if pipeline else None
+        if args.sweep:
+            out["sweep"] = sweep(index, real, syn, sets, sel, args, ranker)
         for kind, (Q, near, feats) in sets.items():
             gt_ids, gt_scores = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
             cands: list = []
             answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6,
                                                         cold=False, candidates=cands)
             fine_s = np.asarray(total) - np.asarray(coarse_s)
+            fine_cpu = time_fine(index, Q[sel], near[sel], cands)  # the store's pages warm
             res = {"p50_ms": _pct(total)[0], "p95_ms": _pct(total)[1],
                    "coarse_p50_ms": _pct(coarse_s)[0], "coarse_p95_ms": _pct(coarse_s)[1],
-                   "fine_p50_ms": _pct(fine_s)[0],
+                   "fine_p50_ms": _pct(fine_s)[0], "fine_cpu": fine_cpu,
                    "cpu_p50_ms": _pct(cpu)[0], "cpu_p95_ms": _pct(cpu)[1]}
             if not virtual:
                 _, cold_t, _, _ = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6, cold=True)
@@ -418,25 +525,12 @@ def run_size(real, n, args, pipeline: bool) -> dict:
             src = np.array([real.queries[i].pano for i in sel])
             res["exact_top1_is_source"] = float(np.mean(gt_ids[:, 0] == src))
             res["lists"] = list_diagnostics(real, syn, src, gt_ids, gt_scores, top, cands)
+            res["lists"].update(coarse_bias(index, syn, Q[sel], near[sel], gt_ids))
             if ranker is not None:
                 per_query = {}
                 for name, lists in (("exact", [g.tolist() for g in gt_ids]), ("compact", top)):
-                    hit = {"sanity": [], "cross": []}
-                    inside = {"sanity": [], "cross": []}
-                    per_query[name] = []
-                    for qi, s, hits in zip(sel, src, lists):
-                        drop = leave_out(real, int(s))
-                        hits = [p for p in hits if p not in drop][:SERVICE_TOP_N]
-                        top1 = ranker.top1(feats[qi], hits)
-                        ok = correct(real, int(s), top1)
-                        bench = "cross" if real.series[s] else "sanity"
-                        hit[bench].append(ok)
-                        inside[bench].append(any(correct(real, int(s), p) for p in hits))
-                        per_query[name].append([int(qi), bench, top1, bool(ok)])
-                    for bench, oks in hit.items():
-                        res[f"pipeline_R@1_{bench}_{name}"] = float(np.mean(oks)) if oks else None
-                        res[f"right_in_top15_{bench}_{name}"] = (float(np.mean(inside[bench]))
-                                                                 if inside[bench] else None)
+                    scores, per_query[name] = pipeline_scores(real, ranker, sel, src, feats, lists)
+                    res.update({f"{k}_{name}": v for k, v in scores.items()})
                 res["pipeline_per_query"] = per_query
             out[kind] = res
             print(f"  {kind:7s} FOV: p50 {res['p50_ms']:.1f} ms (CPU {res['cpu_p50_ms']:.1f}, coarse "
@@ -466,37 +560,80 @@ def run_size(real, n, args, pipeline: bool) -> dict:
     return out
 
 
-def sweep(index, syn, sets, sel, args) -> list[dict]:
-    """Recall and latency for every (nprobe, candidates) of ``args.sweep`` (search-time
-    knobs: one build)."""
+def sweep(index, real, syn, sets, sel, args, ranker) -> list[dict]:
+    """Recall, list diagnostics, the service ranking's R@1 and latency for every (nprobe,
+    candidates) of ``args.sweep`` (search-time knobs: one build)."""
     from dataclasses import replace
 
     base = index.config
     rows = []
     for item in args.sweep.split(","):
-        nprobe, cand = (int(v) for v in item.split("x"))
+        # Diagnostic suffixes: "d" the coarse stage asks FAISS 4x deeper; "b" deeper and the
+        # real panoramas' coarse scores raised by the measured bias (`_raised_real`).
+        corrected, deeper = item.endswith("b"), item.endswith(("b", "d"))
+        nprobe, cand = (int(v) for v in item.rstrip("bd").split("x"))
         index.config = replace(base, nprobe=nprobe, candidates=cand)
-        row = {"nprobe": nprobe, "candidates": cand}
-        for kind, (Q, near, _) in sets.items():
-            gt_ids, _ = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
-            answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N,
-                                                        cold=False)
+        row = {"nprobe": nprobe, "candidates": cand, "bias_corrected": corrected,
+               "deeper": deeper}
+        for kind, (Q, near, feats) in sets.items():
+            gt_ids, gt_scores = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            if deeper:
+                shift = 0.0
+                if corrected:
+                    bias = coarse_bias(index, syn, Q[sel], near[sel], gt_ids)
+                    shift = (bias["coarse_minus_exact_synthetic_mean"]
+                             - bias["coarse_minus_exact_real_mean"])
+                index._coarse_one = _raised_real(index, syn.n_real, shift)
+            cands: list = []
+            answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6,
+                                                        cold=False, candidates=cands)
             top = [[hit.panorama_id for hit in a] for a in answers]
+            src = np.array([real.queries[i].pano for i in sel])
             row[kind] = {
                 "p50_ms": _pct(total)[0], "p95_ms": _pct(total)[1], "coarse_p50_ms": _pct(coarse_s)[0],
                 "cpu_p50_ms": _pct(cpu)[0], "cpu_p95_ms": _pct(cpu)[1],
                 "R@1_vs_exact": float(np.mean([t[:1] == [g[0]] for t, g in zip(top, gt_ids)])),
                 "R@10_vs_exact": float(np.mean([g[0] in t[:10] for t, g in zip(top, gt_ids)])),
-                "top15_same": float(np.mean([set(t) == set(g[:SERVICE_TOP_N].tolist())
+                "top15_same": float(np.mean([set(t[:SERVICE_TOP_N]) == set(g[:SERVICE_TOP_N].tolist())
                                              for t, g in zip(top, gt_ids)])),
+                "lists": list_diagnostics(real, syn, src, gt_ids, gt_scores, top, cands),
             }
+            if deeper:
+                del index._coarse_one  # the class's own again
+                row[kind]["real_raised_by"] = shift
+            if ranker is not None:
+                scores, _ = pipeline_scores(real, ranker, sel, src, feats, top)
+                row[kind].update({f"{k}_compact": v for k, v in scores.items()})
         rows.append(row)
-        print(f"  sweep nprobe {nprobe:3d} candidates {cand:4d}: " + "; ".join(
+        print(f"  sweep nprobe {nprobe:3d} candidates {cand:4d}{' deeper' if deeper else ''}{' bias-corrected' if corrected else ''}: "
+              + "; ".join(
             f"{kind} R@1 {r['R@1_vs_exact']:.3f} top15 {r['top15_same']:.3f} p50 {r['p50_ms']:.1f} ms "
-            f"(CPU {r['cpu_p50_ms']:.1f}, coarse {r['coarse_p50_ms']:.1f})" for kind, r in row.items() if isinstance(r, dict)),
+            f"(CPU {r['cpu_p50_ms']:.1f}, coarse {r['coarse_p50_ms']:.1f}) overlap "
+            f"{r['lists']['top15_overlap']:.3f} real missed {r['lists']['real_missed']}/"
+            f"{r['lists']['exact_top15_real']} pipeline sanity "
+            f"{r.get('pipeline_R@1_sanity_compact') or float('nan'):.3f} cross "
+            f"{r.get('pipeline_R@1_cross_compact') or float('nan'):.3f}"
+            for kind, r in row.items() if isinstance(r, dict)),
             flush=True)
     index.config = base
     return rows
+
+
+def _raised_real(index, n_real: int, shift: float):
+    """A diagnostic coarse stage (never the service's): `CompactIndex._coarse_one` with the
+    real panoramas' coarse scores raised by ``shift``, the measured mean by which the coarse
+    codes (trained on a sample that is almost all synthetic copies) under-score real
+    panoramas relative to the copies (`coarse_bias`)."""
+    cls_one = type(index)._coarse_one
+
+    def one(sub, q, n_candidates, selector):
+        # 4x the vectors first: a raised real panorama may lie beyond the usual depth.
+        labels, scores = cls_one(index, sub, q, 4 * n_candidates, selector)
+        scores = scores + np.float32(shift) * (labels < n_real)
+        order = np.argsort(-scores, kind="stable")
+        return labels[order], scores[order]
+
+    return one
 
 
 def _evict_files(paths) -> None:
