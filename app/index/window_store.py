@@ -52,7 +52,18 @@ class Fp16Scorer:
 
     def scores(self, parts: list[np.ndarray], q: np.ndarray) -> np.ndarray:
         """``(sum of len(part),)`` float32: ``part @ q`` for every part, concatenated."""
-        q = np.ascontiguousarray(q, dtype=np.float32).reshape(-1)
+        # FAISS's decoder opens an OpenMP region per call: with its default 2 threads on this
+        # busy 2-core machine, waiting for the second thread took 5-200 ms per query where
+        # one thread decodes in ~4 ms. The setting is per calling thread (OpenMP's
+        # nthreads-var), so other threads keep theirs.
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+        try:
+            return self._scores(parts, np.ascontiguousarray(q, dtype=np.float32).reshape(-1))
+        finally:
+            faiss.omp_set_num_threads(threads)
+
+    def _scores(self, parts: list[np.ndarray], q: np.ndarray) -> np.ndarray:
         buf, cap = self._buffer, len(self._buffer)
         out = np.empty(sum(len(x) for x in parts), dtype=np.float32)
         filled = done = 0  # rows in the buffer; rows of ``out`` written
