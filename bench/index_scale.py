@@ -503,7 +503,7 @@ def run_size(real, n, args, pipeline: bool) -> dict:
         ranker = PipelineRanker(real, syn, args.sigma) if pipeline else None
         if args.sweep:
             out["sweep"] = sweep(index, real, syn, sets, sel, args, ranker)
-        for kind, (Q, near, feats) in sets.items():
+        for kind, (Q, near, feats) in (() if args.sweep_only else sets.items()):
             gt_ids, gt_scores = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
             cands: list = []
             answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6,
@@ -541,7 +541,9 @@ def run_size(real, n, args, pipeline: bool) -> dict:
                   f"{json.dumps(res['lists'])}" + "".join(
                       f"; {k} {v:.3f}" for k, v in res.items()
                       if k.startswith(("pipeline_R@1", "right_in")) and v is not None), flush=True)
-        if not virtual:
+        if args.sweep_only:
+            pass
+        elif not virtual:
             out["restart"] = time_restart(index, work)
             print(f"  snapshot write {out['restart']['write_s']:.1f} s, load cold "
                   f"{out['restart']['load_cold_s']:.2f} s, warm {out['restart']['load_warm_s']:.2f} s",
@@ -551,7 +553,7 @@ def run_size(real, n, args, pipeline: bool) -> dict:
             print(f"  coarse files write {out['restart']['write_s']:.1f} s, verified load "
                   f"{out['restart']['load_s']:.1f} s (store: memory-mapped, not read)", flush=True)
         del index
-        if n <= args.exact_index_max:
+        if n <= args.exact_index_max and not args.sweep_only:
             out["exact_index"] = run_exact_index(syn, sets, sel)
         out["loadavg_start"], out["loadavg_end"] = load_start, os.getloadavg()
         out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
@@ -792,6 +794,7 @@ def main() -> int:
     ap.add_argument("--virtual-store-above", type=int, default=200000)
     ap.add_argument("--no-pipeline", action="store_true", help="skip the service-ranking R@1")
     ap.add_argument("--sweep", default="", help="nprobe x candidates pairs, e.g. 8x100,16x200")
+    ap.add_argument("--sweep-only", action="store_true", help="the sweep, no default-settings pass")
     ap.add_argument("--band-dims", default="", help="e.g. 320,128,64: the band experiment only")
     ap.add_argument("--threads", type=int, default=2, help="FAISS threads (2 = this machine)")
     ap.add_argument("--tmp", default=None, help="where the window store is written")
@@ -846,7 +849,7 @@ def print_tables(sizes: list[dict]) -> None:
                       "load avg (1 min) start → end"], rows))
     rows = []
     for r in sizes:
-        for kind in ("known", "unknown"):
+        for kind in ("known", "unknown") if "known" in r else ():
             k, ex = r[kind], r.get("exact_index", {})
             fc = k.get("fine_cpu", {})
             rows.append([
@@ -867,7 +870,7 @@ def print_tables(sizes: list[dict]) -> None:
                       "right answer in top 15, cross exact → compact"], rows))
     rows = []
     for r in sizes:
-        for kind in ("known", "unknown"):
+        for kind in ("known", "unknown") if "known" in r else ():
             li = r[kind]["lists"]
             rows.append([
                 f"{r['n']:,}", kind, f"{li['real_missed']} / {li['exact_top15_real']}",
