@@ -786,7 +786,7 @@ def main() -> int:
     ap.add_argument("--sigma", type=float, default=1.0, help="noise of the synthetic copies")
     ap.add_argument("--factory", default="IVF{nlist},PQ32")
     ap.add_argument("--nlist", type=int, default=0)
-    ap.add_argument("--nprobe", type=int, default=16)
+    ap.add_argument("--nprobe", type=int, default=0, help="0: the service default (auto_nprobe)")
     ap.add_argument("--window-step", type=int, default=6)
     ap.add_argument("--candidates", type=int, default=200)
     ap.add_argument("--gt-queries", type=int, default=10**9, help="queries with exact ground truth")

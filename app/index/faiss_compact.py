@@ -53,7 +53,7 @@ class CompactConfig:
 
     factory: str = DEFAULT_FACTORY
     nlist: int = 0  # 0: `compact_build.auto_nlist`
-    nprobe: int = 16
+    nprobe: int = 0  # 0: `auto_nprobe` (the same share of the lists at every size)
     window_step: int = 6
     candidates: int = 200
     #: An ``allowed_ids`` set of at most this many panoramas is scored exactly, no coarse stage.
@@ -63,6 +63,20 @@ class CompactConfig:
     def key(self) -> str:
         """What a snapshot must have been made with (search-time knobs excluded)."""
         return f"{self.factory}|nlist={self.nlist}|step={self.window_step}"
+
+
+#: `auto_nprobe` visits this share of the IVF lists (and at least `_MIN_AUTO_NPROBE`).
+AUTO_NPROBE_FRACTION = 1 / 16
+_MIN_AUTO_NPROBE = 16
+
+
+def auto_nprobe(nlist: int) -> int:
+    """Lists a coarse search visits when ``nprobe`` is 0: 1/16 of them, at least 16 (all of
+    them below 16). A fixed nprobe visits an ever smaller share as `auto_nlist` grows with the
+    database (16 of 256 lists at 10k panoramas, 16 of 1024 at 100k), and at 100k the coarse
+    stage then missed half the exact top 15's real panoramas: the service's ranking fed by it
+    lost 11 points of R@1 on cross-capture queries, none with 64 lists (docs/index-scale.md)."""
+    return int(min(nlist, max(_MIN_AUTO_NPROBE, round(nlist * AUTO_NPROBE_FRACTION))))
 
 
 def coarse_rows(fov_deg: np.ndarray, step: int) -> dict[float, np.ndarray]:
@@ -196,7 +210,7 @@ class CompactIndex:
         sub-index, enough for ``n_candidates`` distinct panoramas when it has them."""
         ivf = faiss.try_extract_index_ivf(index)
         nlist = int(ivf.nlist) if ivf is not None else 1
-        nprobe = min(nlist, self.config.nprobe)
+        nprobe = min(nlist, self.config.nprobe or auto_nprobe(nlist))
         k = min(int(index.ntotal), n_candidates * _K_PER_CANDIDATE)
         while True:
             if ivf is not None:

@@ -11,7 +11,7 @@ import pytest
 
 from app.index import PanoramaIndex
 from app.index.compact_build import auto_nlist, build
-from app.index.faiss_compact import CompactConfig, coarse_rows
+from app.index.faiss_compact import CompactConfig, auto_nprobe, coarse_rows
 from app.index.window_store import Fp16Scorer, WindowStore
 from app.storage import DescriptorStore
 from tests.index.support import DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, brute_force, make_ready
@@ -245,6 +245,11 @@ def test_coarse_rows_take_every_step_th_window_per_fov_and_nlist_grows_with_size
     assert {k: v.tolist() for k, v in rows.items()} == {60.0: [0, 3], 90.0: [6, 9], 120.0: [12, 15]}
     assert auto_nlist(100) == 16 and auto_nlist(1_600_000) == 1024 and auto_nlist(10**9) == 1024
     assert auto_nlist(160_000) == 512
+
+
+def test_auto_nprobe_visits_the_same_share_of_lists_at_every_size():
+    assert [auto_nprobe(n) for n in (8, 16, 128, 256, 512, 1024)] == [8, 16, 16, 16, 32, 64]
+    assert CompactConfig().nprobe == 0  # the default is the automatic one
 
 
 def test_compact_with_whitening_scores_as_the_exact_whitened_index(db_settings, db_engine):
