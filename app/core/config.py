@@ -153,7 +153,8 @@ class Settings(BaseSettings):
     )
     index_compact_nlist: int = Field(0, ge=0, description="Coarse IVF lists; 0 = ~sqrt(vectors), <= 1024.")
     index_compact_nprobe: int = Field(
-        0, ge=0, description="Coarse IVF lists visited per search; 0 = 1/16 of the lists, at least 16."
+        0, ge=0, description="Coarse IVF lists visited per search; 0 = 1/16 of the lists, at least 16 "
+        "(16 at 10k panoramas, 64 from ~100k: docs/index-scale.md)."
     )
     index_compact_window_step: int = Field(
         6, ge=1, description="Every n-th window (per FOV, in yaw order) goes into the coarse index."
