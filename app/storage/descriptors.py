@@ -81,6 +81,11 @@ def _atomic_file(final_path: Path, tmp_dir: Path, what: str) -> Iterator[IO[byte
         ) from exc
 
 
+def _format_version(data) -> int:
+    """The ``format_version`` of an open descriptor file; a file without the entry is format 1."""
+    return int(data["format_version"]) if "format_version" in data.files else 1
+
+
 @dataclass
 class StoredDescriptors:
     """One panorama's descriptors as read back from its ``.npz`` file."""
@@ -218,16 +223,15 @@ class DescriptorStore:
         when the file is missing or unreadable."""
         path = self.path(panorama_id)
         try:
-            with np.load(path, allow_pickle=False) as data:
-                version = int(data["format_version"]) if "format_version" in data.files else 1
-                if version == DESCRIPTOR_FORMAT_VERSION:
+            with np.load(path, allow_pickle=False) as data:  # read once
+                if _format_version(data) == DESCRIPTOR_FORMAT_VERSION:
                     return False
                 local = {k: data[k] for k in (*LOCAL_ARRAY_KEYS, LOCAL_CONFIG_KEY) if k in data.files}
+                stored = self._parse(data, path)  # StorageError for a format it cannot read
         except FileNotFoundError as exc:
             raise StorageError(f"descriptor file {path} is missing") from exc
-        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
             raise StorageError(f"descriptor file {path} is unreadable or corrupt: {exc}") from exc
-        stored = self.load(panorama_id)  # StorageError for a format it cannot read
         arrays = self._descriptor_arrays(stored.to_features(), stored.fingerprint)
         arrays.update(local)
         self._write(panorama_id, arrays)
@@ -255,42 +259,46 @@ class DescriptorStore:
         path = self.path(panorama_id)
         try:
             with np.load(path, allow_pickle=False) as data:
-                version = int(data["format_version"]) if "format_version" in data.files else 1
-                if version not in READABLE_FORMAT_VERSIONS:
-                    raise StorageError(
-                        f"descriptor file {path} has format {version}; this panoloc reads formats "
-                        f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))} (was it written by a newer one?)")
-                if version == 1:
-                    descriptors = data["descriptors"].astype(np.float32)
-                    band = data["band"].astype(np.float32)
-                else:
-                    descriptors = dequantize_windows(data["window_codes"], data["window_scale"])
-                    band = dequantize_band(data["band_codes"], data["band_scale"],
-                                           int(data["band_channels"]))
-                windows = WindowSet(
-                    descriptors=descriptors,
-                    yaw_deg=data["yaw_deg"].astype(np.float32),
-                    fov_deg=data["fov_deg"].astype(np.float32),
-                    width_cells=data["width_cells"].astype(np.int64),
-                    start_cell=data["start_cell"].astype(np.int64),
-                )
-                return StoredDescriptors(
-                    windows=windows,
-                    band=band,
-                    band_top_cell=int(data["band_top_cell"]),
-                    map_height_cells=int(data["map_height_cells"]),
-                    map_width_cells=int(data["map_width_cells"]),
-                    width_px=int(data["width_px"]),
-                    height_px=int(data["height_px"]),
-                    # Format 1 stored the JSON as a str array, format 2 as bytes.
-                    fingerprint=json.loads(data["fingerprint"].item()),
-                    local_features=(PanoramaLocalFeatures.from_arrays(data)
-                                    if self._local_current(data) else None),
-                )
+                return self._parse(data, path)
         except FileNotFoundError as exc:
             raise StorageError(f"descriptor file {path} is missing (run `panoloc reindex --re-extract`)") from exc
         except (OSError, KeyError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
             raise StorageError(f"descriptor file {path} is unreadable or corrupt: {exc}") from exc
+
+    def _parse(self, data, path: Path) -> StoredDescriptors:
+        """The descriptors of an open file (``np.load``'s mapping) of any readable format."""
+        version = _format_version(data)
+        if version not in READABLE_FORMAT_VERSIONS:
+            raise StorageError(
+                f"descriptor file {path} has format {version}; this panoloc reads formats "
+                f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))} (was it written by a newer one?)")
+        if version == 1:
+            descriptors = data["descriptors"].astype(np.float32)
+            band = data["band"].astype(np.float32)
+        else:
+            descriptors = dequantize_windows(data["window_codes"], data["window_scale"])
+            band = dequantize_band(data["band_codes"], data["band_scale"],
+                                   int(data["band_channels"]))
+        windows = WindowSet(
+            descriptors=descriptors,
+            yaw_deg=data["yaw_deg"].astype(np.float32),
+            fov_deg=data["fov_deg"].astype(np.float32),
+            width_cells=data["width_cells"].astype(np.int64),
+            start_cell=data["start_cell"].astype(np.int64),
+        )
+        return StoredDescriptors(
+            windows=windows,
+            band=band,
+            band_top_cell=int(data["band_top_cell"]),
+            map_height_cells=int(data["map_height_cells"]),
+            map_width_cells=int(data["map_width_cells"]),
+            width_px=int(data["width_px"]),
+            height_px=int(data["height_px"]),
+            # Format 1 stored the JSON as a str array, format 2 as bytes.
+            fingerprint=json.loads(data["fingerprint"].item()),
+            local_features=(PanoramaLocalFeatures.from_arrays(data)
+                            if self._local_current(data) else None),
+        )
 
     def exists(self, panorama_id: int) -> bool:
         return self.path(panorama_id).is_file()
