@@ -16,12 +16,7 @@
 # Extra arguments go to bench/calibrate_confidence.py. Environment: PYTHON (default python),
 # OUT (default bench/results), SERIES and DISTRACTORS (the shared data).
 set -euo pipefail
-cd "$(dirname "$0")/.."
-PY=${PYTHON:-python}
-SERIES=${SERIES:-../shared/data/cc0-series}
-DISTRACTORS=${DISTRACTORS:-../shared/data/cc0-panoramas}
-OUT=${OUT:-bench/results}
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2} MKL_NUM_THREADS=${MKL_NUM_THREADS:-2}
+source "$(dirname "$0")/shared_data.sh"  # cd to the repository root; PY, SERIES, DISTRACTORS, OUT
 results=()
 evaluate() {  # dataset folder -> results.json of its default pipeline
   local name=$1

@@ -9,12 +9,7 @@
 # Extra arguments go to `eval run`. Environment: PYTHON (default python), SERIES,
 # DISTRACTORS (the shared data), OUT (default bench/results), WIDTHS (default "640 250").
 set -euo pipefail
-cd "$(dirname "$0")/.."
-PY=${PYTHON:-python}
-SERIES=${SERIES:-../shared/data/cc0-series}
-DISTRACTORS=${DISTRACTORS:-../shared/data/cc0-panoramas}
-OUT=${OUT:-bench/results}
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2} MKL_NUM_THREADS=${MKL_NUM_THREADS:-2}
+source "$(dirname "$0")/shared_data.sh"  # cd to the repository root; PY, SERIES, DISTRACTORS, OUT
 for width in ${WIDTHS:-640 250}; do
   "$PY" -m app.cli eval make-cross-capture --series "$SERIES" --distractors "$DISTRACTORS" \
     --out "$OUT/cc0-cross-capture-$width" --width-px "$width" --n-per-member 6 --seed 0 \
