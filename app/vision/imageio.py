@@ -19,6 +19,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import simplejpeg
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
@@ -145,6 +146,40 @@ def _check_pixels(width: int, height: int, max_pixels: int, limit_setting: str) 
         )
 
 
+#: EXIF orientation -> the numpy turn that makes the stored pixels upright (as PIL's
+#: ``ImageOps.exif_transpose``: 2 mirror, 3 rotate 180, 4 flip, 5 transpose, 6 rotate 90
+#: clockwise, 7 transverse, 8 rotate 90 counter-clockwise).
+_UPRIGHT = {
+    2: lambda a: a[:, ::-1],
+    3: lambda a: a[::-1, ::-1],
+    4: lambda a: a[::-1],
+    5: lambda a: a.transpose(1, 0, 2),
+    6: lambda a: np.rot90(a, -1),
+    7: lambda a: a[::-1, ::-1].transpose(1, 0, 2),
+    8: lambda a: np.rot90(a, 1),
+}
+
+
+def _decode_jpeg_reduced(data: bytes, img: Image.Image, want: tuple[int, int],
+                         orientation: int) -> np.ndarray | None:
+    """A YCbCr or grey JPEG decoded by libjpeg-turbo (``simplejpeg``) at the smallest of its
+    scalings m/8 whose stored size is at least ``want`` ``(width, height)``, then turned
+    upright; None where PIL should decode it instead (CMYK, or anything libjpeg-turbo
+    refuses: PIL then decodes it or says why not). PIL's own reductions are 1/2, 1/4 and
+    1/8 only: a 4096 x 2048 panorama that the CNN needs at 1536 x 768 was decoded at 2048 x
+    1024 and resized (INTER_AREA, ~20 ms); at 3/8 it is decoded at 1536 x 768 directly, in
+    about half the time of the 1/2 decode and resize (README, Speed)."""
+    if img.mode not in ("RGB", "L"):
+        return None
+    try:
+        rgb = simplejpeg.decode_jpeg(data, "RGB", min_width=want[0], min_height=want[1])
+    except ValueError as exc:
+        logger.debug("libjpeg-turbo did not decode the JPEG (%s): PIL decodes it", exc)
+        return None
+    turn = _UPRIGHT.get(orientation)
+    return np.ascontiguousarray(turn(rgb)) if turn else rgb
+
+
 def _to_rgb(img: Image.Image) -> np.ndarray:
     """Any PIL mode -> ``H x W x 3`` uint8 RGB."""
     mode = img.mode
@@ -230,10 +265,10 @@ def decode_image(
     ``limit_setting`` names the setting behind ``max_pixels`` (``PANOLOC_MAX_PANORAMA_PIXELS``
     or ``PANOLOC_MAX_QUERY_PIXELS``) for the error message. ``min_size_px`` ``(width,
     height)``, as displayed: what the caller needs at least; a JPEG is then decoded directly
-    at the largest of libjpeg's reductions 1/2, 1/4, 1/8 (sides rounded up) that keeps both
-    sides at least that (its DCT scaling skips most of the work: a 4096 x 2048 panorama at 1/2
-    in 20 ms instead of 32 ms, and no copies of the full image), other formats at full size.
-    The pixel limit and the EXIF FOV are judged on the full size.
+    at the smallest of libjpeg-turbo's scalings 1/8, 2/8, ..., 8/8 (sides rounded up) that
+    keeps both sides at least that (`_decode_jpeg_reduced`: its DCT scaling skips most of the
+    work, and no copy of the full image is made), other formats at full size. The pixel limit
+    and the EXIF FOV are judged on the full size.
     """
     img = _open(data)
     _check_pixels(img.width, img.height, max_pixels, limit_setting)
@@ -244,19 +279,24 @@ def decode_image(
         orientation = int(exif.get(_TAG_ORIENTATION, 1) or 1)
     except Exception:  # noqa: BLE001 - a malformed EXIF block is ignored, not fatal
         exif, orientation = Image.Exif(), 1
+    rgb = None
     if min_size_px is not None and fmt == "JPEG":
         want_w, want_h = (max(1, int(n)) for n in min_size_px)
-        # As stored: orientations 5-8 swap the axes. PIL picks the reduction from this size.
-        img.draft(None, (want_h, want_w) if orientation in (5, 6, 7, 8) else (want_w, want_h))
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            img.load()
-            # exif_transpose copies the image even when there is nothing to turn.
-            upright = (ImageOps.exif_transpose(img) or img) if orientation != 1 else img
-            rgb = _to_rgb(upright)
-    except (OSError, SyntaxError, ValueError, EOFError) as exc:
-        raise UnsupportedMediaError(f"the {fmt} image could not be decoded: {exc}") from exc
+        # As stored: orientations 5-8 swap the axes.
+        want = (want_h, want_w) if orientation in (5, 6, 7, 8) else (want_w, want_h)
+        rgb = _decode_jpeg_reduced(data, img, want, orientation)
+        if rgb is None:  # PIL's reductions (1/2, 1/4, 1/8), picked from the stored size
+            img.draft(None, want)
+    if rgb is None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                img.load()
+                # exif_transpose copies the image even when there is nothing to turn.
+                upright = (ImageOps.exif_transpose(img) or img) if orientation != 1 else img
+                rgb = _to_rgb(upright)
+        except (OSError, SyntaxError, ValueError, EOFError) as exc:
+            raise UnsupportedMediaError(f"the {fmt} image could not be decoded: {exc}") from exc
     fov = exif_fov_deg(exif, stored_w, stored_h, orientation)
     if fov is not None and not 1.0 <= fov < 179.0:
         logger.info("ignoring implausible EXIF FOV %.1f°", fov)

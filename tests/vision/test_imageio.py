@@ -96,6 +96,8 @@ def test_truncated_jpeg_could_not_be_decoded():
     data = _save(Image.fromarray(_gradient(256, 256)), "JPEG")
     with pytest.raises(UnsupportedMediaError, match="could not be decoded"):
         decode_image(data[: len(data) // 2], max_pixels=BIG)
+    with pytest.raises(UnsupportedMediaError, match="could not be decoded"):  # reduced: the same
+        decode_image(data[: len(data) // 2], max_pixels=BIG, min_size_px=(64, 64))
 
 
 def test_header_claiming_40000x20000_is_refused_without_decoding():
@@ -156,6 +158,11 @@ def test_cmyk_jpeg_becomes_rgb():
     assert out.rgb.shape == (16, 32, 3)
     r, g, b = out.rgb[8, 16].astype(int)
     assert r > 200 and g < 60 and b < 60
+    # A reduced decode leaves CMYK to PIL (libjpeg-turbo would not undo Adobe's inversion).
+    reduced = decode_image(_save(cmyk, "JPEG", quality=95), max_pixels=BIG, min_size_px=(16, 8))
+    assert reduced.rgb.shape == (8, 16, 3)
+    r, g, b = reduced.rgb[4, 8].astype(int)
+    assert r > 200 and g < 60 and b < 60
 
 
 def test_rgba_png_is_composited_on_the_background():
@@ -186,23 +193,51 @@ def test_exif_orientation_6_rotates_to_upright():
     assert out.rgb[5, 20, 0] > 200 and out.rgb[75, 20, 0] < 60
 
 
-def test_a_jpeg_is_decoded_at_the_largest_reduction_that_keeps_the_size_asked_for():
+def test_a_jpeg_is_decoded_at_the_smallest_eighth_that_keeps_the_size_asked_for():
     rng = np.random.default_rng(0)
     big = cv2.resize(rng.integers(0, 256, (64, 128, 3), dtype=np.uint8), (1600, 800),
                      interpolation=cv2.INTER_CUBIC)
     jpeg = _save(Image.fromarray(big), "JPEG", quality=95)
     sizes = {want: decode_image(jpeg, BIG, min_size_px=want).rgb.shape[:2]
-             for want in [(1536, 768), (800, 400), (700, 350), (300, 150), (150, 75), (10, 5)]}
-    assert sizes == {(1536, 768): (800, 1600), (800, 400): (400, 800), (700, 350): (400, 800),
-                     (300, 150): (200, 400), (150, 75): (100, 200), (10, 5): (100, 200)}
-    # Close to the full decode resized down the same way (DCT scaling is an area filter).
-    reduced = decode_image(jpeg, BIG, min_size_px=(400, 200)).rgb
-    resized = cv2.resize(decode_image(jpeg, BIG).rgb, (400, 200), interpolation=cv2.INTER_AREA)
-    assert np.abs(reduced.astype(int) - resized).mean() < 2.0
+             for want in [(3000, 1500), (1536, 768), (1400, 700), (1000, 500), (800, 400),
+                          (700, 350), (600, 300), (300, 150), (150, 75), (10, 5)]}
+    # libjpeg-turbo scales by m/8 (sides rounded up): 1600 x 800 at 8/8, 7/8, 5/8, 4/8, 3/8, ...
+    assert sizes == {(3000, 1500): (800, 1600), (1536, 768): (800, 1600), (1400, 700): (700, 1400),
+                     (1000, 500): (500, 1000), (800, 400): (400, 800), (700, 350): (400, 800),
+                     (600, 300): (300, 600), (300, 150): (200, 400), (150, 75): (100, 200),
+                     (10, 5): (100, 200)}
+    # Close to the full decode resized down the same way (DCT scaling is an area filter),
+    # whether the scaling is a power of two or not.
+    full = decode_image(jpeg, BIG).rgb
+    for want in [(400, 200), (600, 300)]:
+        reduced = decode_image(jpeg, BIG, min_size_px=want).rgb
+        resized = cv2.resize(full, want, interpolation=cv2.INTER_AREA)
+        assert np.abs(reduced.astype(int) - resized).mean() < 2.0, want
+    # At 8/8 it is the full decode itself, pixel for pixel.
+    assert np.array_equal(decode_image(jpeg, BIG, min_size_px=(1600, 800)).rgb, full)
     # Other formats decode in full; the pixel limit is judged on the full size.
     assert decode_image(_save(Image.fromarray(big), "PNG"), BIG, min_size_px=(400, 200)).width == 1600
     with pytest.raises(PayloadTooLargeError):
         decode_image(jpeg, 1600 * 800 - 1, min_size_px=(400, 200))
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_a_reduced_decode_turns_every_exif_orientation_as_the_full_decode(orientation):
+    rgb = cv2.resize(np.random.default_rng(orientation).integers(0, 256, (6, 10, 3), dtype=np.uint8),
+                     (80, 48), interpolation=cv2.INTER_NEAREST)
+    jpeg = _exif_jpeg(rgb, base={0x0112: orientation})
+    full = decode_image(jpeg, BIG)  # PIL's decode and exif_transpose
+    reduced = decode_image(jpeg, BIG, min_size_px=(full.width, full.height))  # at 8/8
+    assert (reduced.width, reduced.height) == (full.width, full.height)
+    assert np.array_equal(reduced.rgb, full.rgb)
+    assert reduced.rgb.flags.c_contiguous
+
+
+def test_a_grey_jpeg_decodes_reduced_to_rgb():
+    grey = cv2.resize(_gradient(64, 32)[:, :, 0], (640, 320))
+    out = decode_image(_save(Image.fromarray(grey), "JPEG", quality=95), BIG, min_size_px=(240, 120))
+    assert out.rgb.shape == (120, 240, 3)  # 3/8
+    assert np.array_equal(out.rgb[..., 0], out.rgb[..., 2])
 
 
 def test_a_reduced_decode_turns_by_the_exif_orientation_and_keeps_the_upright_size():

@@ -136,9 +136,9 @@ def test_decode_panorama_asks_for_the_size_the_extraction_needs(model):
 
 
 @pytest.mark.slow
-def test_a_real_panorama_decoded_at_half_size_has_the_same_descriptors():
-    """The bundled Lite0 on a shared panorama as a 4096 x 2048 JPEG: decoded at 1/2 (what the
-    worker does) against the full decode, both resized to the CNN's 1536 x 768."""
+def test_a_real_panorama_decoded_at_a_reduced_size_has_the_same_descriptors():
+    """The bundled Lite0 on a shared panorama as a 4096 x 2048 JPEG: decoded at 3/8, the CNN's
+    1536 x 768 (what the worker does), against the full decode resized to it (INTER_AREA)."""
     path = SHARED / "humus_yokohama3.jpg"
     if not path.exists():
         pytest.skip(f"shared panoramas not found at {SHARED}")
@@ -152,7 +152,7 @@ def test_a_real_panorama_decoded_at_half_size_has_the_same_descriptors():
     data = buf.getvalue()
     full = decode_image(data, 1 << 26).rgb
     reduced = decode_panorama(data, real, 1 << 26, with_local=True)
-    assert reduced.shape == (1024, 2048, 3)
+    assert reduced.shape == (768, 1536, 3)
     a, b = real.extract_panoramas([full, reduced])
     cosine = np.sum(a.windows.descriptors * b.windows.descriptors, axis=1)
     assert cosine.min() > 0.99, cosine.min()  # measured 0.998
