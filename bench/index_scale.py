@@ -114,17 +114,34 @@ def exact_topk(syn: SyntheticPanoramas, Q: np.ndarray, near: np.ndarray, k: int 
     return best_i, best_s
 
 
-def ground_truth(syn, sigma, kind, Q, near, sel) -> tuple[np.ndarray, np.ndarray]:
-    path = CACHE / f"gt_{RECIPE}_n{syn.n}_s{sigma:g}_{kind}_q{len(sel)}_{hash(tuple(sel)) & 0xffffffff:x}.npz"
-    if path.is_file():
-        d = np.load(path)
-        return d["ids"], d["scores"]
-    t0 = time.perf_counter()
-    ids, scores = exact_topk(syn, Q[sel], near[sel])
-    np.savez(path, ids=ids, scores=scores)
-    print(f"    exact ground truth ({kind}, {len(sel)} queries, n={syn.n}): "
-          f"{time.perf_counter() - t0:.0f} s", flush=True)
-    return ids, scores
+def _gt_path(syn, sigma, kind, sel) -> Path:
+    return CACHE / f"gt_{RECIPE}_n{syn.n}_s{sigma:g}_{kind}_q{len(sel)}_{hash(tuple(sel)) & 0xffffffff:x}.npz"
+
+
+def ground_truths(syn, sigma, sets, sel) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """kind -> the exact ``(ids, scores)`` of every query set of ``sets`` (``query_sets``),
+    cached per kind; the kinds not cached yet are computed in ONE pass over the database
+    (their queries stacked: generating the synthetic windows costs as much as scoring them)."""
+    out, todo = {}, []
+    for kind in sets:
+        path = _gt_path(syn, sigma, kind, sel)
+        if path.is_file():
+            with np.load(path) as d:
+                out[kind] = d["ids"], d["scores"]
+        else:
+            todo.append(kind)
+    if todo:
+        t0 = time.perf_counter()
+        Q = np.concatenate([sets[kind][0][sel] for kind in todo])
+        near = np.concatenate([sets[kind][1][sel] for kind in todo])
+        ids, scores = exact_topk(syn, Q, near)
+        for i, kind in enumerate(todo):
+            part = slice(i * len(sel), (i + 1) * len(sel))
+            out[kind] = ids[part], scores[part]
+            np.savez(_gt_path(syn, sigma, kind, sel), ids=ids[part], scores=scores[part])
+        print(f"    exact ground truth ({', '.join(todo)}; {len(sel)} queries each, n={syn.n}): "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return out
 
 
 # --- the compact index -----------------------------------------------------------------------
@@ -503,8 +520,9 @@ def run_size(real, n, args, pipeline: bool) -> dict:
         ranker = PipelineRanker(real, syn, args.sigma) if pipeline else None
         if args.sweep:
             out["sweep"] = sweep(index, real, syn, sets, sel, args, ranker)
+        truths = ground_truths(syn, args.sigma, sets, sel.tolist())
         for kind, (Q, near, feats) in (() if args.sweep_only else sets.items()):
-            gt_ids, gt_scores = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            gt_ids, gt_scores = truths[kind]
             cands: list = []
             answers, total, coarse_s, cpu = time_search(index, Q[sel], near[sel], SERVICE_TOP_N + 6,
                                                         cold=False, candidates=cands)
@@ -549,9 +567,10 @@ def run_size(real, n, args, pipeline: bool) -> dict:
                   f"{out['restart']['load_cold_s']:.2f} s, warm {out['restart']['load_warm_s']:.2f} s",
                   flush=True)
         else:
-            out["restart"] = time_coarse_reload(index, work)
-            print(f"  coarse files write {out['restart']['write_s']:.1f} s, verified load "
-                  f"{out['restart']['load_s']:.1f} s (store: memory-mapped, not read)", flush=True)
+            out["restart"] = time_sparse_restart(index, syn, work)
+            print(f"  snapshot (sparse window store) write {out['restart']['write_s']:.1f} s, "
+                  f"load cold {out['restart']['load_cold_s']:.2f} s, warm "
+                  f"{out['restart']['load_warm_s']:.2f} s", flush=True)
         del index
         if n <= args.exact_index_max and not args.sweep_only:
             out["exact_index"] = run_exact_index(syn, sets, sel)
@@ -569,6 +588,7 @@ def sweep(index, real, syn, sets, sel, args, ranker) -> list[dict]:
 
     base = index.config
     rows = []
+    truths = ground_truths(syn, args.sigma, sets, sel.tolist())
     for item in args.sweep.split(","):
         # Diagnostic suffixes: "d" the coarse stage asks FAISS 4x deeper; "b" deeper and the
         # real panoramas' coarse scores raised by the measured bias (`_raised_real`).
@@ -578,7 +598,7 @@ def sweep(index, real, syn, sets, sel, args, ranker) -> list[dict]:
         row = {"nprobe": nprobe, "candidates": cand, "bias_corrected": corrected,
                "deeper": deeper}
         for kind, (Q, near, feats) in sets.items():
-            gt_ids, gt_scores = ground_truth(syn, args.sigma, kind, Q, near, sel.tolist())
+            gt_ids, gt_scores = truths[kind]
             if deeper:
                 shift = 0.0
                 if corrected:
@@ -677,35 +697,39 @@ def time_restart(index, work: Path) -> dict:
             "coarse_file_bytes": sum(p.stat().st_size for p in work.glob("compact-*"))}
 
 
-def time_coarse_reload(index, work: Path) -> dict:
-    """At virtual-store sizes: the coarse files and the locations table as the snapshot
-    writes them, then read back and verified as a start does."""
-    from app.core.files import sha256_file
+def time_sparse_restart(index, syn: SyntheticPanoramas, work: Path) -> dict:
+    """At virtual-store sizes: the service's own restart (`time_restart`: the snapshot staged,
+    committed, loaded back verified, cold and warm) with a window store whose vector file is
+    SPARSE -- its size right (92 GB at 1M), its blocks never written, so this disk need not
+    hold it -- and whose FOV file is real. A load checks the vector file's size and maps it
+    without reading it, as it does a real store's, so the load time is a real one; only the
+    search keeps regenerating the windows (`SyntheticStore`)."""
+    from app.index.window_segments import SEGMENT_PREFIX, open_segment, segment_paths
+    from app.index.window_store import WindowStore
 
-    t0 = time.perf_counter()
-    paths = []
-    for fov, sub in index.sub_indices.items():
-        path = work / f"compact-bench-fov{fov:.2f}.index"
-        faiss.write_index(sub, str(path))
-        paths.append(path)
-    ids = np.arange(len(index.windows), dtype=np.int64)
-    np.savez(work / "compact-bench-locations.npz", panorama_id=ids, segment=np.zeros_like(ids),
-             start=ids * 144, count=np.full_like(ids, 144))
-    (work / "manifest.json").write_text(json.dumps({"panorama_ids": ids.tolist()}))
-    t1 = time.perf_counter()
-    for path in paths + [work / "compact-bench-locations.npz"]:
-        sha256_file(path)
-    subs = [faiss.read_index(str(p)) for p in paths]
-    with np.load(work / "compact-bench-locations.npz") as d:
-        arrays = {k: d[k] for k in d.files}
-    ids_back = json.loads((work / "manifest.json").read_text())["panorama_ids"]
-    windows = dict(zip(ids_back, arrays["count"].tolist()))
-    locations = {p: (0, s, c) for p, s, c in zip(ids_back, arrays["start"].tolist(), arrays["count"].tolist())}
-    t2 = time.perf_counter()
-    assert sum(s.ntotal for s in subs) == sum(s.ntotal for s in index.sub_indices.values())
-    assert len(windows) == len(locations) == len(ids)
-    return {"write_s": t1 - t0, "load_s": t2 - t1,
-            "coarse_file_bytes": sum(p.stat().st_size for p in paths)}
+    per = syn.n_windows
+    rows = syn.n * per
+    name = SEGMENT_PREFIX + "benchsparse"
+    vec_path, fov_path = segment_paths(work, name)
+    with open(vec_path, "wb") as fh:
+        fh.truncate(rows * syn.dim * 2)
+    block = np.tile(syn.fov_deg.astype("<f4"), 10000)
+    with open(fov_path, "wb") as fh:
+        for lo in range(0, syn.n, 10000):
+            fh.write(block[: min(10000, syn.n - lo) * per].tobytes())
+    store = WindowStore(work, syn.dim)
+    store.segments.append(open_segment(work, name, rows, syn.dim))
+    store.locations = {pid: (0, pid * per, per) for pid in range(syn.n)}
+    virtual, index.store = index.store, store
+    try:
+        out = time_restart(index, work)
+    finally:
+        index.store = virtual
+    del store
+    out.update(sparse_store=True, store_apparent_bytes=vec_path.stat().st_size,
+               store_allocated_bytes=vec_path.stat().st_blocks * 512,
+               fov_file_bytes=fov_path.stat().st_size)
+    return out
 
 
 def run_exact_index(syn, sets, sel) -> dict:
