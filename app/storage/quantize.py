@@ -5,8 +5,10 @@ codes and scales out, and back. Pure numpy.
   4 significant bits (at most 1/8 coarser). An L2-normalised 320-dimensional window keeps a
   cosine above 0.9999 with its original; its inner products with a unit query (the index, the
   window scores) move by about 4e-4 RMS. The rounded scale makes every decoded value (a 7-bit
-  code times a 4-bit mantissa) exact in float16, so the float16 index (SQfp16, the compact
-  store) holds exactly what the file holds. (With a float32 scale the index's float16 rounding
+  code times a 4-bit mantissa) exact in float16, so the float16 index (SQfp16) holds exactly
+  what the file holds. Quantising decoded windows again gives their codes and scales back (see
+  `quantize_windows`), so the compact index's window store holds them as int8 exactly
+  (`app.index.window_segments`). (With a float32 scale the index's float16 rounding
   of ``code * scale`` errs alike for codes that share a mantissa, so the errors add up in an
   inner product: its scores strayed 2.4e-4 from the file's, above the 2e-4 tests/index allow.)
 - Feature band: 4 bits per value, ONE scale per cell (the ``K`` channels of a band cell share
@@ -40,16 +42,40 @@ def _check_finite(x: np.ndarray, what: str) -> None:
 
 
 def quantize_windows(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``N x D`` float -> (``N x D`` int8 codes, ``N`` float32 scales): ``x ~ code * scale``."""
+    """``N x D`` float -> (``N x D`` int8 codes, ``N`` float32 scales): ``x ~ code * scale``;
+    idempotent: ``quantize_windows(dequantize_windows(codes, scale)) == (codes, scale)``."""
     x = np.asarray(descriptors, dtype=np.float32)
     if x.ndim != 2:
         raise ValueError(f"expected N x D window descriptors, got shape {x.shape}")
     _check_finite(x, "the window descriptors")
     mantissa, exponent = np.frexp(np.abs(x).max(axis=1, initial=0.0) / WINDOW_LEVELS)
-    scale = np.ldexp(np.ceil(mantissa * 16) / 16, exponent).astype(np.float32)  # 4 bits, up
-    safe = np.where(scale > 0, scale, 1.0)[:, None]
-    codes = np.clip(np.rint(x / safe), -WINDOW_LEVELS, WINDOW_LEVELS).astype(np.int8)
+    steps = np.ceil(mantissa * 16)  # the scale's 4-bit mantissa, in sixteenths (0: a zero row)
+    top = steps == 16  # 16/16 is 8/16 of the next power of two: its step up is 9/16 of that
+    steps[top], exponent[top] = 8, exponent[top] + 1
+    scale = np.ldexp(steps / 16, exponent).astype(np.float32)
+    codes = _window_codes(x, scale)
+    # Idempotent: windows that are codes times a scale already (decoded from a file) get that
+    # scale and those codes back. Rounding a row's largest value DOWN to its code can leave
+    # ``code * scale`` at or below 127 times the 4-bit scale one step below, which the rule
+    # above then picks (1.1% of unit windows), and whose codes do not give the values back.
+    # Such a row (never a row that decodes exactly at ``scale``) takes the scale one step up.
+    again = np.flatnonzero(~_decodes_to(codes, scale, x))
+    if len(again):
+        up = np.ldexp((steps[again] + 1) / 16, exponent[again]).astype(np.float32)
+        up_codes = _window_codes(x[again], up)
+        exact = _decodes_to(up_codes, up, x[again])
+        codes[again[exact]], scale[again[exact]] = up_codes[exact], up[exact]
     return codes, scale
+
+
+def _window_codes(x: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    safe = np.where(scale > 0, scale, 1.0)[:, None]
+    return np.clip(np.rint(x / safe), -WINDOW_LEVELS, WINDOW_LEVELS).astype(np.int8)
+
+
+def _decodes_to(codes: np.ndarray, scale: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Per row: do ``codes * scale`` give ``x`` back exactly?"""
+    return (dequantize_windows(codes, scale) == x).all(axis=1)
 
 
 def dequantize_windows(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:

@@ -30,6 +30,30 @@ def test_windows_round_trip_keeps_inner_products():
     np.testing.assert_array_equal(y.astype(np.float16).astype(np.float32), y)  # float16 exact
 
 
+def test_windows_quantizer_is_idempotent_on_decoded_windows():
+    """quantize(dequantize(codes, scale)) == (codes, scale): what the window store relies on
+    to hold a descriptor file's windows as int8 exactly."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(20000, 320)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    x[:100] *= rng.uniform(1e-3, 1e3, size=(100, 1)).astype(np.float32)  # other magnitudes
+    x[100] = 0.0
+
+    def max_rule(v):  # max |v| / 127 rounded up to 4 significant bits
+        mantissa, exponent = np.frexp(np.abs(v).max(axis=1) / 127)
+        return np.ldexp(np.ceil(mantissa * 16) / 16, exponent).astype(np.float32)
+
+    codes, scale = quantize_windows(x)
+    np.testing.assert_array_equal(scale, max_rule(x))  # windows not decoded ones: that rule
+    y = dequantize_windows(codes, scale)
+    # The case the second try is for: the largest value rounded down to its code, times the
+    # scale, is no more than 127 x the scale one 4-bit step below, which the rule then picks.
+    assert (max_rule(y) < scale).sum() > 100
+    again_codes, again_scale = quantize_windows(y)
+    np.testing.assert_array_equal(again_scale, scale)
+    np.testing.assert_array_equal(again_codes, codes)
+
+
 def test_band_round_trip_keeps_cell_cosines():
     rng = np.random.default_rng(1)
     band = rng.normal(size=(320, 16, 48)).astype(np.float32) * rng.uniform(0.5, 5, (1, 16, 48))
