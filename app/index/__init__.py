@@ -8,7 +8,7 @@
 - `faiss_exact.WindowIndex` (``faiss-exact``): every window in per-FOV FAISS sub-indices;
 - `faiss_compact.CompactIndex` (``faiss-compact``): the coarse-to-fine index of
   ``index_mode=compact`` (a compressed coarse index in RAM, exact re-scoring from
-  `window_store`'s memory-mapped float16 windows in `window_segments` files), built by
+  `window_store`'s memory-mapped int8 or float16 windows in `window_segments` files), built by
   `compact_build`; `faiss_kinds`: the two FAISS backend kinds;
 - `snapshot`: the on-disk snapshot (manifest, checksums, atomic write, verified load), with
   each backend's part in `exact_snapshot` and `compact_snapshot`;

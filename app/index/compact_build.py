@@ -1,6 +1,6 @@
 """Building a `faiss_compact.CompactIndex` in two phases: `write_windows` streams every
-panorama's windows to one new window-store segment once (drawing the training sample as it
-goes), then `from_store` trains the coarse template and fills the coarse indices from the
+panorama's windows to new window-store segments once (one per encoding: int8 where it holds
+the windows exactly, `window_segments`; drawing the training sample as it goes), then `from_store` trains the coarse template and fills the coarse indices from the
 store. The second phase reads only the store, so it runs while the old index still serves
 (a rebuild, or an exact index converted at the threshold: `facade.PanoramaIndex`).
 """
@@ -17,7 +17,7 @@ import numpy as np
 
 from app.index.backend import WindowItems
 from app.index.faiss_compact import CompactConfig, CompactIndex, coarse_rows
-from app.index.window_segments import SegmentWriter
+from app.index.window_segments import StoreWriter
 from app.index.window_store import WindowStore
 
 logger = logging.getLogger(__name__)
@@ -58,20 +58,20 @@ def build(items: WindowItems, n_items: int, config: CompactConfig, directory: Pa
 def write_windows(items: WindowItems, n_items: int, config: CompactConfig, directory: Path,
                   seed: int = 0) -> tuple[WindowStore, np.ndarray, int]:
     """Phase 1 of a build: ``items`` (``(pid, vectors (N, dim), fov_deg (N,))``, about
-    ``n_items`` of them, read ONCE) streamed to one new store segment, while a random
+    ``n_items`` of them, read ONCE) streamed to new store segments, while a random
     sample of the panoramas gives the training vectors. Returns ``(store, training
     vectors, nlist)``. Memory: the training sample, whatever ``n_items``."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    writer: SegmentWriter | None = None
-    rows: dict[int, tuple[int, int]] = {}
+    writer: StoreWriter | None = None
+    rows: dict[int, tuple[int, int, int]] = {}
     train: list[np.ndarray] = []
     train_pick = np.zeros(0, dtype=bool)
     nlist = 0
     try:
         for i, (pid, x, fov) in enumerate(items):
             if writer is None:
-                writer = SegmentWriter(Path(directory), x.shape[1])
+                writer = StoreWriter(Path(directory), x.shape[1])
                 # The sample size, from the first panorama's coarse vectors per FOV.
                 groups = coarse_rows(fov, config.window_step)
                 per_pano = sum(len(r) for r in groups.values())
@@ -81,20 +81,21 @@ def write_windows(items: WindowItems, n_items: int, config: CompactConfig, direc
                 train_pick[rng.choice(n_items, size=n_pick, replace=False)] = True
             if x.shape[1] != writer.dim:
                 raise ValueError(f"panorama {pid}: {x.shape[1]}-dim windows, index {writer.dim}")
-            x16 = np.ascontiguousarray(x, dtype=np.float16)
-            rows[int(pid)] = (writer.write(x16, fov), len(x16))
+            rows[int(pid)] = (*writer.write(x, fov), len(x))
             if i < n_items and train_pick[i]:
                 picked = np.concatenate(list(coarse_rows(fov, config.window_step).values()))
-                train.append(x16[picked].astype(np.float32))
+                # float16-rounded as the training always was (the same values for windows
+                # that int8 holds exactly, the stored ones for the others).
+                train.append(np.asarray(x[picked], np.float16).astype(np.float32))
         if writer is None:
             raise ValueError("no panoramas to build a compact index from")
-        segment = writer.close()
+        segments = writer.close()
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
-    store = WindowStore(Path(directory), segment.vectors.shape[1])
-    store.add_segment(segment, rows)
+    store = WindowStore(Path(directory), writer.dim)
+    store.add_segments(segments, rows)
     logger.info("compact index: %d panoramas' windows written in %.1f s (%d training "
                 "panoramas)", len(rows), time.perf_counter() - t0, len(train))
     return store, np.concatenate(train), nlist

@@ -6,8 +6,10 @@ current manifest lists:
 - ``compact-<token>-fov<fov>.index``: the coarse FAISS index of each FOV;
 - ``compact-<token>-template.index``: the trained empty coarse index (for FOVs seen later);
 - ``compact-<token>-locations.npz``: panorama id -> window store segment, first row, count;
-- ``seg-<token>.f16`` / ``.fov``: the window store's segments (`window_segments`), immutable,
-  checked by size (at 1M panoramas they are 92 GB: hashing them would take minutes).
+- ``seg-<token>.i8`` + ``.scale`` (int8) or ``.f16`` (float16, and every segment of a snapshot
+  written before int8 segments: still loaded) / ``.fov``: the window store's segments
+  (`window_segments`; the manifest's entry of each gives its encoding), immutable, checked by
+  size (at 1M panoramas they are 47 GB in int8: hashing them would take minutes).
 
 The FAISS files and the locations are checked by SHA-256. Files no manifest lists are removed
 once older than ``STALE_FILE_S`` (another process sharing the folder may be writing its own).

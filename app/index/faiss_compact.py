@@ -9,7 +9,9 @@ one id range and a GPS prior is one id selector. A query takes the ``candidates`
 with the best coarse scores.
 
 Stage 2 (fine, from disk): the candidates' exact best windows are recomputed from all their
-float16 windows (`window_store.WindowStore`, memory-mapped), the windows of the nearest FOV
+windows (`window_store.WindowStore`, memory-mapped: int8 codes with a scale per window, the
+descriptor files' own values, 47 KB per panorama; float16 where int8 would not hold them
+exactly, e.g. whitened windows), the windows of the nearest FOV
 only when the query's FOV is known — the same scores the exact index gives, so ``search``
 returns what the exact index returns whenever the exact top panoramas are among the
 candidates (bench/index_scale.py measures how often: docs/index-scale.md).
@@ -86,7 +88,7 @@ def coarse_rows(fov_deg: np.ndarray, step: int) -> dict[float, np.ndarray]:
 
 
 class CompactIndex:
-    """Coarse FAISS indices per FOV + the float16 `WindowStore`: an
+    """Coarse FAISS indices per FOV + the `WindowStore` of every window: an
     `app.index.backend.IndexBackend`. Built by `compact_build` (the template needs training).
 
     Not thread-safe: the owner (`app.index.facade.PanoramaIndex`) serialises every call.

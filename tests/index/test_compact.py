@@ -1,6 +1,7 @@
 """The compact (coarse-to-fine) index: the same top panorama as exact search, exact scores,
 GPS prior, known FOV, remove, incremental adds after training, the conversion from exact at
-the threshold, snapshot round trip and rebuild on mismatch; its float16 window store."""
+the threshold, snapshot round trip and rebuild on mismatch, a snapshot of float16 segments
+(before int8 ones) restarting without a rebuild. The window store: test_window_store.py."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 from app.index import PanoramaIndex
 from app.index.compact_build import auto_nlist, build
 from app.index.faiss_compact import CompactConfig, auto_nprobe, coarse_rows
-from app.index.window_store import Fp16Scorer, WindowStore
+from app.index.window_segments import FLOAT16, INT8, SegmentWriter, open_segment
 from app.storage import DescriptorStore
 from tests.index.support import DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, brute_force, make_ready
 
@@ -187,56 +188,51 @@ def test_compact_snapshot_round_trip_and_rebuild_on_mismatch(compact_db, db_engi
     data[len(data) // 2] ^= 0xFF
     path.write_bytes(bytes(data))
     assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+    for suffix in (".scale", ".i8"):  # a segment's file missing
+        manifest = json.loads((index_dir / "manifest.json").read_text())
+        (segment,) = manifest["store"]["segments"]
+        assert segment["encoding"] == "int8"  # the descriptor files' windows: held exactly
+        (index_dir / f"{segment['name']}{suffix}").unlink()
+        assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+
+
+def test_a_snapshot_with_float16_segments_restarts_without_a_rebuild(compact_db, db_engine):
+    """A snapshot written before int8 segments: its float16 segment loads and scores as the
+    int8 one of the same windows; the next snapshot keeps it; compacting it writes int8."""
+    settings, ids, index = compact_db
+    index.snapshot()
+    index_dir = settings.index_dir
     manifest = json.loads((index_dir / "manifest.json").read_text())
-    (index_dir / f"{manifest['store']['segments'][0]['name']}.f16").unlink()
-    assert PanoramaIndex(settings, FP).load_or_rebuild(db_engine) == "rebuilt"
+    (entry,) = manifest["store"]["segments"]
+    assert entry.pop("encoding") == "int8"  # the entry as it was written before int8 segments
+    name, rows = entry["name"], entry["rows"]
+    int8 = open_segment(index_dir, name, rows, DIM, INT8)
+    writer = SegmentWriter(index_dir, DIM, FLOAT16)  # the same windows, as float16 held them
+    writer.write(int8.values(0, rows).astype(np.float16), int8.fov_deg)
+    legacy = writer.close()
+    for suffix in (".i8", ".scale", ".fov"):
+        (index_dir / f"{name}{suffix}").unlink()
+    for suffix in (".f16", ".fov"):
+        (index_dir / f"{legacy.name}{suffix}").rename(index_dir / f"{name}{suffix}")
+    (index_dir / "manifest.json").write_text(json.dumps(manifest))
 
-
-def test_window_store_flush_compact_and_restore(tmp_path):
-    rng = np.random.default_rng(1)
-    store = WindowStore(tmp_path, DIM, max_pending_bytes=1 << 30)
-    fov = np.repeat(np.asarray(FOVS), 4).astype(np.float32)
-    x = {p: rng.normal(size=(12, DIM)).astype(np.float32) for p in range(10)}
-    for p in range(6):
-        store.add(p, x[p], fov)
-    store.flush()
-    for p in range(6, 10):
-        store.add(p, x[p], fov)  # pending, in RAM
-    q = rng.normal(size=DIM).astype(np.float32)
-    expected = np.array([(x[p] @ q).max() for p in range(10)])
-    scores, windows = store.best_windows(list(range(10)), q)
-    np.testing.assert_allclose(scores, expected, atol=1e-2)
-    assert windows.tolist() == [int(np.argmax(x[p].astype(np.float16).astype(np.float32) @ q)) for p in range(10)]
-    only_90 = np.array([(x[p][4:8] @ q).max() for p in range(10)])
-    scores, windows = store.best_windows(list(range(10)), q, 90.0)
-    np.testing.assert_allclose(scores, only_90, atol=1e-2)
-    assert set(windows.tolist()) <= {4, 5, 6, 7}
-    scores, windows = store.best_windows([0], q, 75.0)
-    assert np.isneginf(scores).all() and windows.tolist() == [-1]  # no window of that FOV
-    for p in range(4):
-        store.remove(p)  # 4 of the first segment's 6 panoramas dead
-    store.flush()
-    assert len(store.segments) == 2 and store.compact() == 1 and len(store.segments) == 2
-    assert store.live_rows == store.total_rows == 6 * 12
-    restored = WindowStore.restore(tmp_path, store.describe(), store.location_arrays())
-    np.testing.assert_array_equal(restored.best_windows(list(range(4, 10)), q)[0],
-                                  store.best_windows(list(range(4, 10)), q)[0])
-    with pytest.raises(ValueError):
-        bad = store.describe()
-        bad["segments"][0]["rows"] += 1
-        WindowStore.restore(tmp_path, bad, store.location_arrays())
-
-
-@pytest.mark.parametrize("buffer_rows", [1, 3, 7, 1000])
-def test_fp16_scorer_gives_the_float32_products_across_buffer_boundaries(buffer_rows):
-    rng = np.random.default_rng(2)
-    parts = [rng.normal(size=(n, DIM)).astype(np.float16) for n in (0, 5, 1, 9, 0, 4)]
-    q = rng.normal(size=DIM).astype(np.float32)
-    scores = Fp16Scorer(DIM, buffer_bytes=buffer_rows * 4 * DIM).scores(parts, q)
-    expected = np.concatenate([x.astype(np.float32) @ q for x in parts])
-    assert scores.dtype == np.float32 and scores.shape == expected.shape
-    np.testing.assert_allclose(scores, expected, rtol=1e-6, atol=1e-6)
-    assert Fp16Scorer(DIM).scores([], q).shape == (0,)
+    loaded = PanoramaIndex(settings, FP)
+    assert loaded.load_or_rebuild(db_engine) == "loaded"
+    assert [s.encoding for s in loaded.backend.store.segments] == [FLOAT16]
+    for _, q in window_queries(settings, ids, 8, seed=4):
+        for fov in (None, 60.0):
+            got, expected = loaded.search(q, 3, fov_deg=fov), index.search(q, 3, fov_deg=fov)
+            assert [p for p, _ in got] == [p for p, _ in expected]
+            np.testing.assert_allclose([s for _, s in got], [s for _, s in expected], rtol=0, atol=1e-6)
+    for pid in ids[:20]:  # most of the float16 segment dead: compacted into int8
+        loaded.remove(pid)
+    loaded.snapshot()
+    manifest = json.loads((index_dir / "manifest.json").read_text())
+    assert [s["encoding"] for s in manifest["store"]["segments"]] == ["float16"]  # kept as it is
+    assert loaded.backend.store.compact() == 1
+    assert [s.encoding for s in loaded.backend.store.segments] == [INT8]
+    for pid, q in window_queries(settings, ids[20:], 4, seed=5):
+        assert loaded.search(q, 1)[0][0] == pid
 
 
 def test_coarse_rows_take_every_step_th_window_per_fov_and_nlist_grows_with_size():
