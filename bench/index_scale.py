@@ -5,7 +5,8 @@ copies of them (bench/index_scale_data.py says exactly how both are made).
 For each database size it prints and writes (JSON):
 
 - RAM of the searchable index in bytes per panorama (coarse FAISS codes + ids + centroids, and
-  the Python tables), the disk of the float16 window store, build time;
+  the Python tables), the disk of the window store (int8: the synthetic windows are
+  quantised as the descriptor files hold them, `index_scale_data`), build time;
 - search p50/p95 (ms) of the compact index, split into coarse and fine (exact re-scoring from
   the memory-mapped windows), warm and with the store's pages evicted from the page cache
   (``posix_fadvise(DONTNEED)`` on our own files), for queries of known and of unknown FOV;
@@ -23,7 +24,7 @@ For each database size it prints and writes (JSON):
 
 The exact ground truth is streamed (every window of every panorama against every query, in
 chunks), so it is computed at any size without holding the database in memory; it is cached
-in bench/results/cache/index_scale/ (gitignored). At sizes where the 92 KB/panorama window store does not fit on this
+in bench/results/cache/index_scale/ (gitignored). At sizes where the 47 KB/panorama window store does not fit on this
 disk (``--virtual-store-above``) the fine stage regenerates the candidates' windows from the
 synthetic recipe instead of reading them (same scores; its time is then not a disk time and is
 reported from the largest size with a real store instead).
@@ -100,7 +101,7 @@ def exact_topk(syn: SyntheticPanoramas, Q: np.ndarray, near: np.ndarray, k: int 
     for qi, f in enumerate(near):
         groups.setdefault(None if np.isnan(f) else float(f), []).append(qi)
     for ids, x in syn.chunks(chunk):
-        x = x.astype(np.float16).astype(np.float32)  # as the indices store them (float16)
+        # The windows are int8 codes times a scale (the recipe): both indices hold them exactly.
         s = (x.reshape(-1, x.shape[2]) @ Q.T).reshape(len(ids), x.shape[1], nq)
         per = np.empty((nq, len(ids)), np.float32)
         for f, qis in groups.items():
@@ -206,16 +207,17 @@ def python_table_bytes(index) -> int:
     return int(sys.getsizeof(index.windows) + n * per_entry)
 
 
+def store_files(store) -> list[Path]:
+    """Every file of the window store's segments (none for a `SyntheticStore`)."""
+    from app.index.window_segments import segment_paths
+
+    return [path for seg in getattr(store, "segments", [])
+            for path in segment_paths(store.directory, seg.name, seg.encoding)]
+
+
 def evict(index) -> None:
     """Drop the window store's pages from the page cache (our own files only)."""
-    for seg in getattr(index.store, "segments", []):
-        for suffix in (".f16", ".fov"):
-            path = index.store.directory / f"{seg.name}{suffix}"
-            fd = os.open(path, os.O_RDONLY)
-            try:
-                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-            finally:
-                os.close(fd)
+    _evict_files(store_files(index.store))
 
 
 def time_search(index, Q, near, top_n: int, cold: bool,
@@ -347,25 +349,30 @@ def pipeline_scores(real, ranker, sel, src, feats, lists) -> tuple[dict, list]:
 
 
 class NumpyScorer:
-    """The fine stage's scores as the store computed them before `Fp16Scorer`: every
-    candidate row copied into one float32 block (numpy's float16 conversion), one product."""
+    """The fine stage's scores as the store computed them before its block-wise `RowScorer`:
+    every candidate row copied into one float32 block (numpy's conversion), one product (then
+    the int8 rows' scales)."""
 
     def __init__(self, dim: int):
         self.dim = dim
 
     def scores(self, parts, q):
-        lengths = [len(x) for x in parts]
+        lengths = [len(x) for x, _ in parts]
         block = np.empty((sum(lengths), self.dim), dtype=np.float32)
         start = 0
-        for x in parts:
+        for x, _ in parts:
             block[start:start + len(x)] = x
             start += len(x)
-        return block @ np.asarray(q, np.float32).reshape(-1)
+        out = block @ np.asarray(q, np.float32).reshape(-1)
+        if any(scale is not None for _, scale in parts):
+            out *= np.concatenate([np.ones(len(x), np.float32) if scale is None else scale
+                                   for x, scale in parts])
+        return out
 
 
 def time_fine(index, Q, near, cands, rounds: int = 2) -> dict:
     """The fine stage alone (`WindowStore.best_windows` of each query's coarse candidates),
-    p50/p95 wall and CPU ms, with the store's `Fp16Scorer` and with `NumpyScorer` (the
+    p50/p95 wall and CPU ms, with the store's `RowScorer` and with `NumpyScorer` (the
     previous code): whole passes over the queries, alternated ``rounds`` times (A B A B), so
     both see the same drift of this shared machine's load. (Alternating query by query made
     the float16 path erratic: the float32 path's 37 MB allocations and multi-threaded
@@ -374,7 +381,7 @@ def time_fine(index, Q, near, cands, rounds: int = 2) -> dict:
     if not hasattr(store, "_scorer"):
         return {}
     mine = store._scorer
-    scorers = {"fp16_scorer": mine, "numpy_copy": NumpyScorer(store.dim)}
+    scorers = {"block_scorer": mine, "numpy_copy": NumpyScorer(store.dim)}
     wall: dict[str, list] = {name: [] for name in scorers}
     cpu: dict[str, list] = {name: [] for name in scorers}
     keys = index.fovs_deg
@@ -447,7 +454,7 @@ def coarse_bias(index, syn, Q, near, gt_ids) -> dict:
     for q, f, g in zip(Q, near, gt_ids):
         keys = list(groups) if np.isnan(f) else [float(nearest_fov(list(groups), float(f)))]
         ids = g[:SERVICE_TOP_N]
-        x = syn.windows(ids).astype(np.float16).astype(np.float32)
+        x = syn.windows(ids)  # int8 codes times a scale: as both indices hold them
         coarse = np.full(len(ids), -np.inf, np.float32)
         exact = np.full(len(ids), -np.inf, np.float32)
         for key in keys:
@@ -512,8 +519,7 @@ def run_size(real, n, args, pipeline: bool) -> dict:
                    ram_bytes_per_pano=(coarse + tables + fov_rows) / n,
                    coarse_bytes_per_pano=coarse / n,
                    store_disk_bytes_per_pano=(0 if virtual else sum(
-                       (work / f"{s.name}.f16").stat().st_size + (work / f"{s.name}.fov").stat().st_size
-                       for s in index.store.segments) / n),
+                       p.stat().st_size for p in store_files(index.store)) / n),
                    peak_rss_growth_mb=(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024)
         print(f"  compact: built in {build_s:.0f} s, nlist {index.nlist}, RAM "
               f"{out['ram_bytes_per_pano']:.0f} B/panorama (coarse {coarse / n:.0f})", flush=True)
@@ -699,26 +705,28 @@ def time_restart(index, work: Path) -> dict:
 
 def time_sparse_restart(index, syn: SyntheticPanoramas, work: Path) -> dict:
     """At virtual-store sizes: the service's own restart (`time_restart`: the snapshot staged,
-    committed, loaded back verified, cold and warm) with a window store whose vector file is
-    SPARSE -- its size right (92 GB at 1M), its blocks never written, so this disk need not
-    hold it -- and whose FOV file is real. A load checks the vector file's size and maps it
-    without reading it, as it does a real store's, so the load time is a real one; only the
-    search keeps regenerating the windows (`SyntheticStore`)."""
-    from app.index.window_segments import SEGMENT_PREFIX, open_segment, segment_paths
+    committed, loaded back verified, cold and warm) with an int8 window store whose code and
+    scale files are SPARSE -- their sizes right (46 GB + 0.6 GB at 1M), their blocks never
+    written, so this disk need not hold them -- and whose FOV file is real. A load checks the
+    files' sizes and maps the codes and scales without reading them, as it does a real
+    store's, so the load time is a real one; only the search keeps regenerating the windows
+    (`SyntheticStore`)."""
+    from app.index.window_segments import INT8, SEGMENT_PREFIX, open_segment, segment_paths
     from app.index.window_store import WindowStore
 
     per = syn.n_windows
     rows = syn.n * per
     name = SEGMENT_PREFIX + "benchsparse"
-    vec_path, fov_path = segment_paths(work, name)
-    with open(vec_path, "wb") as fh:
-        fh.truncate(rows * syn.dim * 2)
+    vec_path, scale_path, fov_path = segment_paths(work, name, INT8)
+    for path, size in ((vec_path, rows * syn.dim), (scale_path, rows * 4)):
+        with open(path, "wb") as fh:
+            fh.truncate(size)
     block = np.tile(syn.fov_deg.astype("<f4"), 10000)
     with open(fov_path, "wb") as fh:
         for lo in range(0, syn.n, 10000):
             fh.write(block[: min(10000, syn.n - lo) * per].tobytes())
     store = WindowStore(work, syn.dim)
-    store.segments.append(open_segment(work, name, rows, syn.dim))
+    store.segments.append(open_segment(work, name, rows, syn.dim, INT8))
     store.locations = {pid: (0, pid * per, per) for pid in range(syn.n)}
     virtual, index.store = index.store, store
     try:
@@ -726,8 +734,9 @@ def time_sparse_restart(index, syn: SyntheticPanoramas, work: Path) -> dict:
     finally:
         index.store = virtual
     del store
-    out.update(sparse_store=True, store_apparent_bytes=vec_path.stat().st_size,
-               store_allocated_bytes=vec_path.stat().st_blocks * 512,
+    out.update(sparse_store=True,
+               store_apparent_bytes=vec_path.stat().st_size + scale_path.stat().st_size,
+               store_allocated_bytes=(vec_path.stat().st_blocks + scale_path.stat().st_blocks) * 512,
                fov_file_bytes=fov_path.stat().st_size)
     return out
 
@@ -880,14 +889,15 @@ def print_tables(sizes: list[dict]) -> None:
                 f"{r['n']:,}", kind, f"{k['p50_ms']:.1f} / {k['p95_ms']:.1f}",
                 f"{k['cpu_p50_ms']:.1f} / {k['cpu_p95_ms']:.1f}", f"{k['coarse_p50_ms']:.1f}",
                 f1(k.get("fine_p50_ms")),
-                f"{f1(fc.get('fp16_scorer_p50_ms'))} / {f1(fc.get('numpy_copy_p50_ms'))}",
+                f"{f1(fc.get('block_scorer_p50_ms', fc.get('fp16_scorer_p50_ms')))} / "
+                f"{f1(fc.get('numpy_copy_p50_ms'))}",
                 f"{f1(k.get('cold_p50_ms'))} / {f1(k.get('cold_p95_ms'))}",
                 f"{ex[kind]['p50_ms']:.1f} / {ex[kind]['p95_ms']:.1f}" if ex else "—",
                 f"{k['R@1_vs_exact']:.3f}", f"{k['R@10_vs_exact']:.3f}", f"{k['top15_same']:.3f}",
                 f"{k['lists']['top15_overlap']:.3f}", _pair(k, "sanity"), _pair(k, "cross"),
                 _pair(k, "cross", "right_in_top15")])
     print("\n" + _md(["panoramas", "query FOV", "compact p50 / p95 ms", "compact CPU p50 / p95 ms",
-                      "coarse p50 ms", "fine p50 ms", "fine alone p50 ms: float16 scorer / float32 copy",
+                      "coarse p50 ms", "fine p50 ms", "fine alone p50 ms: block scorer / float32 copy",
                       "cold store p50 / p95 ms", "exact p50 / p95 ms", "R@1 vs exact",
                       "R@10 vs exact", "top-15 same", "top-15 overlap",
                       "pipeline R@1 sanity exact → compact", "pipeline R@1 cross exact → compact",

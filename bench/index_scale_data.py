@@ -18,8 +18,11 @@ cross-capture query never meets a copy of the member it was rendered from (left 
 database by its protocol) — turned by a random yaw (its windows circularly shifted by ``shift(i)`` columns
 within each FOV, its band rolled by as many columns: exactly what turning the camera does to
 the sliding windows), plus Gaussian noise of ``sigma`` times the per-dimension spread of the
-real windows, then L2-renormalised. The noise comes from a fixed pool of ``n_noise`` noise
-blocks (one block = every window of one panorama), block ``noise(i)``: so a panorama's
+real windows, then L2-renormalised. Every window (real ones too) is then quantised as a
+format-2 descriptor file holds it (`app.storage.quantize.quantize_windows`: int8 codes times one
+scale per window), the values the service's indices hold exactly (the compact one's window
+store as int8); recipe r2 kept the float32 windows. The noise comes from a fixed pool of
+``n_noise`` noise blocks (one block = every window of one panorama), block ``noise(i)``: so a panorama's
 windows are a pure function of ``i`` (the fine stage and the exact baseline regenerate the
 same ones) and cost one add and one normalisation to make (a million panoramas take minutes,
 not the hour fresh Gaussian noise would). (base, shift, noise) is distinct for every ``i``.
@@ -41,8 +44,10 @@ SHARED = REPO / ".." / "shared" / "data"
 CACHE = REPO / "bench" / "results" / "cache" / "index_scale"
 sys.path.insert(0, str(REPO))
 
+from app.storage.quantize import dequantize_windows, quantize_windows  # noqa: E402
+
 #: Version of the synthetic recipe (in the names of cached ground truths).
-RECIPE = "r2"
+RECIPE = "r3"
 #: Version of the cached real data (v2: local features, positions).
 REAL_VERSION = "v2"
 
@@ -177,14 +182,15 @@ class SyntheticPanoramas:
                                for s in range(n_cols)])
 
     def windows(self, ids: np.ndarray) -> np.ndarray:
-        """``(len(ids), n_windows, dim)`` float32 L2-normalised windows of panoramas ``ids``."""
+        """``(len(ids), n_windows, dim)`` float32 L2-normalised windows of panoramas ``ids``,
+        as a descriptor file gives them back (int8 codes times a scale)."""
         ids = np.asarray(ids)
         x = self.real.windows[self.base[ids][:, None], self._perm[self.shift[ids]]]
         syn = ids >= self.n_real
         if syn.any():
             x[syn] += self.noise[self.noise_of[ids[syn]]]
             x[syn] /= np.linalg.norm(x[syn], axis=2, keepdims=True)
-        return x
+        return dequantize_windows(*quantize_windows(x.reshape(-1, self.dim))).reshape(x.shape)
 
     def chunks(self, chunk: int = 2000):
         """``(ids, windows)`` over the whole database, ``chunk`` panoramas at a time."""
