@@ -104,6 +104,16 @@ class Settings(BaseSettings):
         "head|blocks, resnet50 layer3|layer4; empty = the backbone's default.",
     )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
+    # bfloat16 measured 2026-12-24 on this 2-core AMD EPYC (AVX512-BF16): the Lite0 band pass
+    # 261 vs 437 ms CPU; the shared benchmarks' R@1 in README "Speed". Not the default: on a
+    # CPU without native bfloat16 it is emulated (slower), and the descriptors differ a little
+    # from float32's (a cell cosine of ~0.998), so it is in their fingerprint: changing it
+    # means `panoloc reindex --re-extract`.
+    cnn_dtype: Literal["float32", "bfloat16"] = Field(
+        "float32",
+        description="Precision the CNN computes in: bfloat16 is ~1.7x faster on CPUs with "
+        "AVX512-BF16 or AMX (and on GPUs); part of the descriptors' fingerprint.",
+    )
     pooling: Literal["gem", "mac", "rmac"] = Field("gem", description="Window pooling: gem, mac or rmac.")
     gem_p: float = Field(
         GeM.default_conf["p"], gt=0,

@@ -127,7 +127,7 @@ class VisionModel:
         executor = ThreadPoolExecutor(1, thread_name_prefix="panoloc-torch")
         backbone = executor.submit(
             create_backbone, settings.backbone, backbone_conf_from_settings(settings),
-            device=settings.device,
+            device=settings.device, dtype=settings.cnn_dtype,
         ).result()
         pooling_conf = pooling_conf_from_settings(settings, backbone)
         pooling = create_pooling(settings.pooling, pooling_conf)
@@ -148,7 +148,10 @@ class VisionModel:
             "pano_config": asdict(pano_config),
             "window_config": asdict(window_config),
         }
-        logger.info("vision model %s on %s", settings.backbone, settings.device)
+        if settings.cnn_dtype != "float32":  # absent for float32: older fingerprints stay valid
+            fingerprint["cnn_dtype"] = settings.cnn_dtype
+        logger.info("vision model %s on %s (%s)", settings.backbone, settings.device,
+                    settings.cnn_dtype)
         return cls(
             backbone=backbone,
             pooling=pooling,

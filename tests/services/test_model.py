@@ -44,6 +44,19 @@ def test_gem_pools_with_the_checkpoints_learned_p_unless_gem_p_is_set(vgg_checkp
     assert _model(vgg_checkpoints["cirtorch"], pooling="mac").fingerprint["pooling_conf"] == {}
 
 
+def test_the_cnn_dtype_is_in_the_fingerprint_only_when_not_float32():
+    def model(**overrides):
+        return VisionModel.from_settings(Settings(_env_file=None, backbone="tiny-test",
+                                                  pano_height_px=128, **overrides))
+
+    default, b16 = model(), model(cnn_dtype="bfloat16")
+    assert "cnn_dtype" not in default.fingerprint  # descriptors stored before it stay valid
+    assert default.fingerprint_hash == model(cnn_dtype="float32").fingerprint_hash
+    assert b16.fingerprint["cnn_dtype"] == "bfloat16"
+    assert b16.fingerprint_hash != default.fingerprint_hash
+    assert b16.backbone.dtype == torch.bfloat16
+
+
 def test_rank_is_rank_candidates_with_the_models_parts():
     model = VisionModel.from_settings(Settings(_env_file=None, backbone="tiny-test",
                                                pano_height_px=128))

@@ -138,6 +138,19 @@ def test_lite0_bundled_state_dict_loads_strictly(lite0):
     assert (lite0.input_mean, lite0.input_std) == ((127.0,) * 3, (128.0,) * 3)
 
 
+def test_lite0_in_bfloat16_computes_in_it_and_stays_close_to_float32(lite0):
+    b16 = create_backbone("efficientnet-lite0", dtype="bfloat16")
+    assert b16.dtype == torch.bfloat16 and lite0.dtype == torch.float32
+    image = _image(256, 512, seed=3)
+    a, b = lite0.feature_map(image), b16.feature_map(image)
+    assert b.dtype == np.float32 and b.shape == a.shape
+    cosine = np.sum(a * b, axis=0) / (np.linalg.norm(a, axis=0) * np.linalg.norm(b, axis=0) + 1e-12)
+    assert cosine.min() > 0.98, cosine.min()  # a real panorama band: ~0.998 mean
+    assert not np.array_equal(a, b)  # really another precision
+    with pytest.raises(ValueError, match="unknown dtype"):
+        create_backbone("tiny-test", dtype="float16")
+
+
 @pytest.mark.parametrize(("layer", "channels"), [("head", 1280), ("blocks", 320)])
 @pytest.mark.parametrize(("h", "w"), [(64, 128), (96, 320)])
 def test_lite0_shapes(lite0, layer, channels, h, w):

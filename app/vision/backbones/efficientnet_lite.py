@@ -286,4 +286,4 @@ class EfficientNetLite0Backbone(Backbone):
     @torch.inference_mode()
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """``B x 3 x H x W`` preprocessed -> ``B x 1000`` ImageNet class probabilities."""
-        return self.net(x).softmax(dim=1)
+        return self.net(x.to(self.dtype)).float().softmax(dim=1)
