@@ -167,8 +167,8 @@ def _decode_jpeg_reduced(data: bytes, img: Image.Image, want: tuple[int, int],
     upright; None where PIL should decode it instead (CMYK, or anything libjpeg-turbo
     refuses: PIL then decodes it or says why not). PIL's own reductions are 1/2, 1/4 and
     1/8 only: a 4096 x 2048 panorama that the CNN needs at 1536 x 768 was decoded at 2048 x
-    1024 and resized (INTER_AREA, ~20 ms); at 3/8 it is decoded at 1536 x 768 directly, in
-    about half the time of the 1/2 decode and resize (README, Speed)."""
+    1024 and resized (INTER_AREA); at 3/8 it is decoded at 1536 x 768 directly: decode and
+    resize 57-61 -> 32-37 ms CPU in the workers (README, Speed)."""
     if img.mode not in ("RGB", "L"):
         return None
     try:
