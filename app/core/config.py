@@ -106,9 +106,9 @@ class Settings(BaseSettings):
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
     # bfloat16 measured 2026-12-24 on this 2-core AMD EPYC (AVX512-BF16): the Lite0 band pass
     # 261 vs 437 ms CPU; the shared benchmarks' R@1 in README "Speed". Not the default: on a
-    # CPU without native bfloat16 it is emulated (slower), and the descriptors differ a little
-    # from float32's (a cell cosine of ~0.998), so it is in their fingerprint: changing it
-    # means `panoloc reindex --re-extract`.
+    # CPU without native bfloat16 oneDNN emulates it (not timed here: no such CPU), and the
+    # descriptors differ a little from float32's (a cell cosine of ~0.998), so it is in their
+    # fingerprint: changing it means `panoloc reindex --re-extract`.
     cnn_dtype: Literal["float32", "bfloat16"] = Field(
         "float32",
         description="Precision the CNN computes in: bfloat16 is ~1.7x faster on CPUs with "

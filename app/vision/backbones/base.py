@@ -130,7 +130,7 @@ def create_backbone(name: str, conf: dict[str, Any] | None = None, device: str =
     weights and computation in ``dtype``: a `DTYPES` name). bfloat16 keeps float32's range
     with an 8-bit mantissa: on a CPU with AVX512-BF16 or AMX, oneDNN runs the convolutions
     ~1.7x faster (the bundled Lite0 on a panorama band: 261 vs 437 ms), the feature map within
-    a cell cosine of ~0.998 of float32's; elsewhere it is emulated (slower)."""
+    a cell cosine of ~0.998 of float32's; elsewhere oneDNN emulates it (not timed here)."""
     if dtype not in DTYPES:
         raise ValueError(f"unknown dtype {dtype!r}; valid: {', '.join(DTYPES)}")
     from app.vision import backbones as _  # noqa: F401  (registers the built-in backbones)
