@@ -57,6 +57,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 import faiss  # noqa: E402
 
+from app.index.faiss_compact import DEFAULT_FACTORY  # noqa: E402
 from app.vision.windows import nearest_fov  # noqa: E402
 
 from index_scale_data import CACHE, RECIPE, TWINS, RealData, SyntheticPanoramas, extract  # noqa: E402
@@ -91,7 +92,7 @@ def query_sets(real: RealData, fovs: np.ndarray) -> dict[str, tuple[np.ndarray, 
 
 
 def exact_topk(syn: SyntheticPanoramas, Q: np.ndarray, near: np.ndarray, k: int = 40,
-               chunk: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+               chunk: int = 250) -> tuple[np.ndarray, np.ndarray]:
     """Exact best-window score per panorama (windows of FOV ``near[q]`` only when not nan),
     streamed over the database: ``(ids (nq, k), scores (nq, k))`` best first."""
     nq = len(Q)
@@ -817,7 +818,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="10000,100000")
     ap.add_argument("--sigma", type=float, default=1.0, help="noise of the synthetic copies")
-    ap.add_argument("--factory", default="IVF{nlist},PQ32")
+    ap.add_argument("--factory", default=DEFAULT_FACTORY)
     ap.add_argument("--nlist", type=int, default=0)
     ap.add_argument("--nprobe", type=int, default=0, help="0: the service default (auto_nprobe)")
     ap.add_argument("--window-step", type=int, default=6)

@@ -159,7 +159,8 @@ class Settings(BaseSettings):
         20_000, ge=1, description="compact mode trains its coarse index at this many panoramas."
     )
     index_compact_factory: str = Field(
-        "IVF{nlist},PQ32", description="FAISS factory of the coarse index ({nlist}: lists)."
+        "IVF{nlist},PQ64x4fs",
+        description="FAISS factory of the coarse index ({nlist}: lists; x4fs: 4-bit fast-scan codes).",
     )
     index_compact_nlist: int = Field(0, ge=0, description="Coarse IVF lists; 0 = ~sqrt(vectors), <= 1024.")
     index_compact_nprobe: int = Field(

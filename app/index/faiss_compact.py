@@ -40,11 +40,10 @@ from app.vision.windows import nearest_fov
 logger = logging.getLogger(__name__)
 
 #: ``{nlist}`` is replaced by the number of IVF lists (`compact_build.auto_nlist` unless
-#: configured). Not the 4-bit fast-scan codes (``PQ32x4fs``, 2x smaller and faster to scan):
-#: in FAISS 1.16 an ``add`` after a ``remove_ids`` on an IVF fast-scan index corrupts it
-#: (codes of other panoramas get wrong ids; measured: 10% of the vectors added after a removal
-#: no longer find themselves), and panoramas are removed and added all the time.
-DEFAULT_FACTORY = "IVF{nlist},PQ32"
+#: configured). 4-bit fast-scan codes (``PQ64x4fs``: 64 sub-quantisers of 16 centroids,
+#: 32 bytes per vector as ``PQ32`` but scanned with SIMD lookups, ~5x faster: bench/index_scale.py
+#: and docs/index-scale.md). Their packed lists need `_clear_stale_slots` after a removal.
+DEFAULT_FACTORY = "IVF{nlist},PQ64x4fs"
 #: A coarse search asks each FOV's index for this many vectors per wanted candidate first.
 _K_PER_CANDIDATE = 4
 
@@ -155,7 +154,10 @@ class CompactIndex:
         # Which sub-indices hold it is not kept (it would cost RAM per panorama): each is
         # asked; an IVF removal scans its id lists (tens of ms at 1M panoramas).
         for index in self.sub_indices.values():
+            before = _packed_list_sizes(index)
             index.remove_ids(faiss.IDSelectorRange(pid, pid + 1))
+            if before is not None:
+                _clear_stale_slots(index, before)
         self.store.remove(pid)
         self.n_vectors -= count
         return True
@@ -243,7 +245,13 @@ class CompactIndex:
             if ivf is None:
                 total += int(faiss.serialize_index(index).nbytes)
                 continue
-            total += int(ivf.ntotal) * (int(ivf.code_size) + 8)  # codes + int64 ids
+            sizes = _packed_list_sizes(index)
+            if sizes is None:
+                total += int(ivf.ntotal) * (int(ivf.code_size) + 8)  # codes + int64 ids
+            else:  # fast-scan: codes in whole blocks of `n_per_block` vectors
+                lists = faiss.downcast_InvertedLists(ivf.invlists)
+                blocks = -(-sizes // int(lists.n_per_block))
+                total += int(blocks.sum()) * int(lists.block_size) + int(ivf.ntotal) * 8
             total += int(ivf.quantizer.ntotal) * int(ivf.d) * 4
             pq = getattr(faiss.downcast_index(ivf), "pq", None)
             if pq is not None:
@@ -256,3 +264,38 @@ class CompactIndex:
         for pid in sorted(self.windows):
             x, fov = self.store.windows(pid)
             yield pid, np.asarray(x, dtype=np.float32), np.asarray(fov)
+
+
+# --- FAISS fast-scan lists ---------------------------------------------------------------------
+
+def _packed_list_sizes(index: faiss.Index) -> np.ndarray | None:
+    """Every list's size when ``index`` is an IVF fast-scan index (its codes packed in blocks
+    of ``n_per_block`` vectors: `faiss.BlockInvertedLists`); None for any other index."""
+    ivf = faiss.try_extract_index_ivf(index)
+    if ivf is None:
+        return None
+    lists = faiss.downcast_InvertedLists(ivf.invlists)
+    if not isinstance(lists, faiss.BlockInvertedLists):
+        return None
+    return np.fromiter((lists.list_size(i) for i in range(ivf.nlist)), np.int64, ivf.nlist)
+
+
+def _clear_stale_slots(index: faiss.Index, before: np.ndarray) -> None:
+    """Zero the slots a removal freed in each list's last block (``before``: the list sizes
+    before it). FAISS 1.16's fast-scan ``remove_ids`` leaves the moved codes behind there, and
+    ``add`` packs new codes into a block by XOR, assuming free slots are zero: without this, the
+    codes added after a removal are corrupted (measured: 5–10% of them no longer found their own
+    vector; tests/index/test_compact.py)."""
+    ivf = faiss.try_extract_index_ivf(index)
+    lists = faiss.downcast_InvertedLists(ivf.invlists)
+    per_block = int(lists.n_per_block)
+    zero = np.zeros(int(ivf.code_size), dtype=np.uint8)
+    after = _packed_list_sizes(index)
+    for list_no in np.flatnonzero(after < before).tolist():
+        size = int(after[list_no])
+        end = min(int(before[list_no]), -(-size // per_block) * per_block)
+        if end <= size:
+            continue  # the freed slots were whole blocks: FAISS dropped them (and zeroes new ones)
+        codes = lists.get_codes(list_no)
+        for slot in range(size, end):
+            lists.packer.pack_1_c(faiss.swig_ptr(zero), slot, codes)

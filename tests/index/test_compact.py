@@ -21,7 +21,7 @@ from tests.index.support import DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, brute_forc
 #: panorama of these small databases would be a candidate).
 COMPACT = {
     "index_mode": "compact", "index_compact_min_panoramas": 20,
-    "index_compact_factory": "IVF{nlist},PQ8x4", "index_compact_window_step": 1,
+    "index_compact_factory": "IVF{nlist},PQ8x4fs", "index_compact_window_step": 1,
     "index_compact_candidates": 4,
 }
 
@@ -260,3 +260,38 @@ def test_compact_with_whitening_scores_as_the_exact_whitened_index(db_settings, 
         got, expected = index.search(q, 2), exact.search(q, 2)
         assert got[0][0] == expected[0][0]
         assert abs(got[0][1] - expected[0][1]) < SCORE_ATOL
+
+
+def test_fast_scan_codes_added_after_removals_find_their_own_vectors(tmp_path, monkeypatch):
+    """FAISS 1.16's fast-scan lists keep a removed code's moved copy in the freed slot and
+    pack new codes over it by XOR: without `_clear_stale_slots` some of the vectors added
+    after removals no longer find themselves (5% here)."""
+    from app.index import faiss_compact
+
+    rng = np.random.default_rng(3)
+    dim, n = 32, 600
+    x = rng.normal(size=(n, 1, dim)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=2, keepdims=True)
+    fov = np.array([90.0])
+    config = CompactConfig(factory="IVF4,PQ16x4fs", window_step=1, candidates=1,
+                           exact_max_panoramas=0)
+
+    def run() -> tuple[float, float]:
+        index = build(((p, x[p], fov) for p in range(n // 2)), n // 2, config,
+                      tmp_path / str(len(list(tmp_path.iterdir()))))
+        index.config = CompactConfig(**{**vars(config), "nprobe": 4})  # every list
+        removed = list(range(0, n // 2, 7))
+        for p in removed:
+            assert index.remove(p)
+        for p in range(n // 2, n):
+            index.add(p, x[p], fov)
+        found = [index.search(x[p], 1)[0].panorama_id == p
+                 for p in range(n) if p not in removed]
+        late = np.mean(found[-(n // 2):])  # the panoramas added after the removals
+        gone = [h.panorama_id for p in removed for h in index.search(x[p], 3)]
+        assert not set(gone) & set(removed)
+        return float(np.mean(found)), float(late)
+
+    assert run() == (1.0, 1.0)
+    monkeypatch.setattr(faiss_compact, "_clear_stale_slots", lambda index, before: None)
+    assert run()[1] < 0.99  # the FAISS behaviour the fix works around
