@@ -171,19 +171,39 @@ class SyntheticStore:
         return scores.max(1), rows[scores.argmax(1)]
 
 
-def build_compact(syn: SyntheticPanoramas, config, directory: Path, virtual: bool):
+def reused_store(syn: SyntheticPanoramas, directory: Path):
+    """The window store an earlier run of the same size wrote into ``directory`` (its one
+    int8 segment of ``n x n_windows`` rows, panorama ``i`` at rows ``i * n_windows``: what
+    `write_windows` makes of `SyntheticPanoramas.chunks`), checked against the recipe on a
+    sample of panoramas. Hard-link an earlier run's segment files there to keep them."""
+    from app.index.window_segments import INT8, open_segment
+    from app.index.window_store import WindowStore
+
+    (vectors,) = Path(directory).glob("seg-*.i8")
+    per = syn.n_windows
+    segment = open_segment(Path(directory), vectors.stem, syn.n * per, syn.dim, INT8)
+    store = WindowStore(Path(directory), syn.dim)
+    store.add_segments([segment], {pid: (0, pid * per, per) for pid in range(syn.n)})
+    for pid in np.linspace(0, syn.n - 1, 50).astype(int).tolist():
+        if not np.array_equal(store.windows(pid)[0], syn.windows(np.array([pid]))[0]):
+            raise SystemExit(f"{directory}: panorama {pid} is not this recipe's (size, sigma?)")
+    return store
+
+
+def build_compact(syn: SyntheticPanoramas, config, directory: Path, virtual: bool,
+                  reuse: Path | None = None):
     from app.index.compact_build import auto_nlist, build, from_store
     from app.index.faiss_compact import coarse_rows
 
     t0 = time.perf_counter()
-    if not virtual:
+    if not virtual and reuse is None:
         def items():
             for ids, x in syn.chunks(1000):
                 for pid, xi in zip(ids.tolist(), x):
                     yield pid, xi, syn.fov_deg
         index = build(items(), syn.n, config, directory)
         return index, time.perf_counter() - t0
-    # Virtual store: the same two phases, training sample drawn the same way.
+    # Virtual (or reused) store: the same two phases, training sample drawn the same way.
     from app.index.compact_build import _TRAIN_PER_LIST
 
     groups = coarse_rows(syn.fov_deg, config.window_step)
@@ -195,7 +215,7 @@ def build_compact(syn: SyntheticPanoramas, config, directory: Path, virtual: boo
     rows = np.concatenate(list(groups.values()))
     train = np.concatenate([syn.windows(pick[i:i + 1000])[:, rows].reshape(-1, syn.dim)
                             for i in range(0, len(pick), 1000)])
-    store = SyntheticStore(syn)
+    store = SyntheticStore(syn) if reuse is None else reused_store(syn, reuse)
     index = from_store(store, train, nlist, config)
     return index, time.perf_counter() - t0
 
@@ -503,13 +523,14 @@ def run_size(real, n, args, pipeline: bool) -> dict:
     sel = np.arange(n_q) if args.gt_queries >= n_q else np.linspace(0, n_q - 1, args.gt_queries).astype(int)
     config = CompactConfig(factory=args.factory, nlist=args.nlist, nprobe=args.nprobe,
                            window_step=args.window_step, candidates=args.candidates)
-    virtual = n > args.virtual_store_above
+    reuse = args.reuse_store
+    virtual = n > args.virtual_store_above and reuse is None
     work = Path(tempfile.mkdtemp(prefix="index_scale_", dir=args.tmp))
     out: dict = {"n": n, "sigma": args.sigma, "config": vars(config) | {"key": config.key},
                  "virtual_store": virtual, "n_queries": int(len(sel))}
     try:
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        index, build_s = build_compact(syn, config, work, virtual)
+        index, build_s = build_compact(syn, config, work, virtual, reuse)
         coarse = index.coarse_bytes()
         tables = python_table_bytes(index)
         # The store keeps each segment's per-row FOV array in RAM (the vectors stay mapped).
@@ -569,7 +590,7 @@ def run_size(real, n, args, pipeline: bool) -> dict:
         if args.sweep_only:
             pass
         elif not virtual:
-            out["restart"] = time_restart(index, work)
+            out["restart"] = time_restart(index, reuse or work)
             print(f"  snapshot write {out['restart']['write_s']:.1f} s, load cold "
                   f"{out['restart']['load_cold_s']:.2f} s, warm {out['restart']['load_warm_s']:.2f} s",
                   flush=True)
@@ -832,6 +853,10 @@ def main() -> int:
     ap.add_argument("--band-dims", default="", help="e.g. 320,128,64: the band experiment only")
     ap.add_argument("--threads", type=int, default=2, help="FAISS threads (2 = this machine)")
     ap.add_argument("--tmp", default=None, help="where the window store is written")
+    ap.add_argument("--reuse-store", type=Path, default=None, metavar="DIR",
+                    help="a real window store of this size written by an earlier run (its "
+                    "segment files hard-linked into DIR): the build reads it instead of "
+                    "writing one (its build time then leaves out the writing)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "index_scale.json"))
     ap.add_argument("--tables", nargs="+", default=None, metavar="JSON",
                     help="only print the tables of earlier runs' JSON files")

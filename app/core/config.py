@@ -104,15 +104,15 @@ class Settings(BaseSettings):
         "head|blocks, resnet50 layer3|layer4; empty = the backbone's default.",
     )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
-    # bfloat16 measured 2026-12-24 on this 2-core AMD EPYC (AVX512-BF16): the Lite0 band pass
-    # 261 vs 437 ms CPU; the shared benchmarks' R@1 in README "Speed". Not the default: on a
-    # CPU without native bfloat16 oneDNN emulates it (not timed here: no such CPU), and the
-    # descriptors differ a little from float32's (a cell cosine of ~0.998), so it is in their
-    # fingerprint: changing it means `panoloc reindex --re-extract`.
-    cnn_dtype: Literal["float32", "bfloat16"] = Field(
-        "float32",
-        description="Precision the CNN computes in: bfloat16 is ~1.7x faster on CPUs with "
-        "AVX512-BF16 or AMX (and on GPUs); part of the descriptors' fingerprint.",
+    # Measured 2026-12-24 on a 2-core AMD EPYC with AVX512-BF16: the Lite0 band pass 261 ms in
+    # bfloat16 vs 437 ms in float32, ingestion 4.7 vs 3.0 panoramas/s (two workers), the shared
+    # benchmarks' R@1 the same within a query or two (README "Speed"). Without native bfloat16
+    # oneDNN would emulate it (untimed: no such CPU here), hence float32 there.
+    cnn_dtype: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto",
+        description="Precision the CNN computes in; auto: bfloat16 on a CPU that computes it "
+        "natively (AVX512-BF16 or AMX: ~1.7x faster), float32 elsewhere (GPUs included). Not in "
+        "the descriptors' fingerprint: the two agree within a window cosine of 0.99 (median 0.9995).",
     )
     pooling: Literal["gem", "mac", "rmac"] = Field("gem", description="Window pooling: gem, mac or rmac.")
     gem_p: float = Field(
@@ -159,8 +159,9 @@ class Settings(BaseSettings):
         20_000, ge=1, description="compact mode trains its coarse index at this many panoramas."
     )
     index_compact_factory: str = Field(
-        "IVF{nlist},PQ64x4fs",
-        description="FAISS factory of the coarse index ({nlist}: lists; x4fs: 4-bit fast-scan codes).",
+        "IVF{nlist},PQ32",
+        description="FAISS factory of the coarse index ({nlist}: lists; e.g. PQ64x4fs: 4-bit "
+        "fast-scan codes, faster, less recall at 1M: docs/index-scale.md).",
     )
     index_compact_nlist: int = Field(0, ge=0, description="Coarse IVF lists; 0 = ~sqrt(vectors), <= 1024.")
     index_compact_nprobe: int = Field(

@@ -40,10 +40,11 @@ from app.vision.windows import nearest_fov
 logger = logging.getLogger(__name__)
 
 #: ``{nlist}`` is replaced by the number of IVF lists (`compact_build.auto_nlist` unless
-#: configured). 4-bit fast-scan codes (``PQ64x4fs``: 64 sub-quantisers of 16 centroids,
-#: 32 bytes per vector as ``PQ32`` but scanned with SIMD lookups, ~5x faster: bench/index_scale.py
-#: and docs/index-scale.md). Their packed lists need `_clear_stale_slots` after a removal.
-DEFAULT_FACTORY = "IVF{nlist},PQ64x4fs"
+#: configured). 8-bit PQ codes. The 4-bit fast-scan codes of the same size (``PQ64x4fs``,
+#: scanned with SIMD lookups) work too (`_clear_stale_slots`) and scan ~15x faster, but at 1M
+#: panoramas they lost the exact top panorama for 4.9% of the known-FOV queries and 3 points
+#: of the ranking's R@1 (docs/index-scale.md, "Fast-scan codes").
+DEFAULT_FACTORY = "IVF{nlist},PQ32"
 #: A coarse search asks each FOV's index for this many vectors per wanted candidate first.
 _K_PER_CANDIDATE = 4
 

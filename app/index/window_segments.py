@@ -26,7 +26,10 @@ same file.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import logging
+import mmap
 import os
 import secrets
 import time
@@ -106,6 +109,43 @@ def open_segment(directory: Path, name: str, rows: int, dim: int, encoding: str 
         scale = np.memmap(paths[1], dtype="<f4", mode="r", shape=(rows,)).view(np.ndarray)
     fov = np.array(np.memmap(paths[-1], dtype="<f4", mode="r", shape=(rows,)))  # small: in RAM
     return Segment(name, vectors, fov, scale)
+
+
+def _libc_madvise():
+    """libc's ``madvise`` (None where there is none, e.g. Windows: advice is optional)."""
+    advice = getattr(mmap, "MADV_WILLNEED", None)
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None, None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return (fn, advice) if advice is not None else (None, None)
+
+
+_MADVISE, _WILLNEED = _libc_madvise()
+
+
+def prefetch(arrays) -> int:
+    """Ask the OS to start reading the pages of every array of ``arrays`` (views of the
+    memory-mapped segments) at once (``madvise(MADV_WILLNEED)``), before they are read one
+    after the other. Where the store is larger than the page cache (1M panoramas: 47 GB) a
+    query's candidates are on disk: their pages read fault by fault took ~530 ms for 200
+    candidates here, advised first ~5-9 ms (the disk serves them in parallel;
+    docs/index-scale.md). Only advice: returns how many ranges were advised (0 where
+    ``madvise`` is unavailable); arrays in RAM are harmless to advise."""
+    if _MADVISE is None:
+        return 0
+    page = mmap.PAGESIZE
+    n = 0
+    for a in arrays:
+        if a is None or a.nbytes == 0 or not a.flags.c_contiguous:
+            continue
+        start = a.ctypes.data
+        aligned = start - start % page
+        _MADVISE(aligned, a.nbytes + (start - aligned), _WILLNEED)  # failures: no advice
+        n += 1
+    return n
 
 
 class SegmentWriter:

@@ -30,7 +30,8 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from app.index.window_segments import FLOAT16, Segment, StoreWriter, open_segment, segment_paths
+from app.index.window_segments import (FLOAT16, Segment, StoreWriter, open_segment, prefetch,
+                                       segment_paths)
 
 logger = logging.getLogger(__name__)
 
@@ -266,7 +267,10 @@ class WindowStore:
             return best, windows
         lengths = np.array([len(x) for x, _ in parts])
         starts = np.r_[0, np.cumsum(lengths[:-1])]
-        scores = self._scorer.scores(parts, q)  # the parts read straight from the memory map
+        # Every candidate's rows asked from the disk at once (`prefetch`), then read straight
+        # from the memory map.
+        prefetch(a for part in parts for a in part)
+        scores = self._scorer.scores(parts, q)
         best_part = np.maximum.reduceat(scores, starts)
         # The first row of each part that reaches its best score.
         part_of = np.repeat(np.arange(len(parts)), lengths)

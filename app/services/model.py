@@ -148,10 +148,14 @@ class VisionModel:
             "pano_config": asdict(pano_config),
             "window_config": asdict(window_config),
         }
-        if settings.cnn_dtype != "float32":  # absent for float32: older fingerprints stay valid
-            fingerprint["cnn_dtype"] = settings.cnn_dtype
+        # The CNN's precision is not in it, as the device is not (float32 on two CPUs or a GPU
+        # differs in the last bits): bfloat16's windows have a cosine of 0.9995 with float32's
+        # (median; 1%: 0.991; the stored int8 rounding: 0.99998), its band cells 0.997 (1%:
+        # 0.955; the stored 4-bit rounding: 0.994, 0.987), and databases and queries of either
+        # precision are searched together: R@1 the same within 1-3 queries of 108 on the
+        # cross-capture sets, every pair (bench/cnn_dtype.py, README "Speed").
         logger.info("vision model %s on %s (%s)", settings.backbone, settings.device,
-                    settings.cnn_dtype)
+                    str(backbone.dtype).removeprefix("torch."))
         return cls(
             backbone=backbone,
             pooling=pooling,

@@ -92,7 +92,7 @@ def faiss_compact_kind(directory):
     from app.index.faiss_compact import CompactConfig
     from app.index.faiss_kinds import CompactKind
 
-    config = CompactConfig(factory="IVF{nlist},PQ8x4fs", window_step=1, candidates=8,
+    config = CompactConfig(factory="IVF{nlist},PQ8x4", window_step=1, candidates=8,
                            exact_max_panoramas=0)
     return CompactKind(config, directory)
 
@@ -180,7 +180,7 @@ BACKEND_KINDS = {
 MODE_SETTINGS = {
     "faiss-exact": {"index_mode": "exact"},
     "faiss-compact": {"index_mode": "compact", "index_compact_min_panoramas": 20,
-                      "index_compact_factory": "IVF{nlist},PQ8x4fs",
+                      "index_compact_factory": "IVF{nlist},PQ8x4",
                       "index_compact_window_step": 1},
     "milvus-lite": milvus_lite_settings,
     "milvus-server": milvus_server_settings,

@@ -262,3 +262,41 @@ def test_row_scorer_gives_the_float32_products_across_buffer_boundaries(buffer_r
     assert scores.dtype == np.float32 and scores.shape == expected.shape
     np.testing.assert_allclose(scores, expected, rtol=1e-6, atol=1e-6)
     assert RowScorer(DIM).scores([], q).shape == (0,)
+
+
+def test_best_windows_advises_every_candidates_rows_of_the_memory_map_first(tmp_path, monkeypatch):
+    """A store larger than the page cache is read at the disk's parallelism, not fault by
+    fault: the candidates' rows and scales (page-aligned ranges of the mapped files) are
+    advised before any is scored."""
+    import mmap
+
+    from app.index import window_segments
+
+    rng = np.random.default_rng(2)
+    x = {p: file_windows(rng) for p in range(6)}
+    store = WindowStore(tmp_path, DIM_BIG)
+    for p in range(6):
+        store.add(p, x[p], FOV_BIG)
+    store.flush()
+    seg = store.segments[0]
+    advised: list[tuple[int, int]] = []
+
+    def madvise(addr, length, advice):
+        assert advice == mmap.MADV_WILLNEED and addr % mmap.PAGESIZE == 0
+        advised.append((addr, addr + length))
+        return 0
+
+    monkeypatch.setattr(window_segments, "_MADVISE", madvise)
+    q = unit(rng, 1, DIM_BIG)[0]
+    for fov_key, rows in ((None, slice(0, N_BIG)), (90.0, slice(48, 96))):
+        advised.clear()
+        scores, _ = store.best_windows([4, 1], q, fov_key)
+        np.testing.assert_allclose(scores, best(x, [4, 1], q, fov_key)[0], rtol=0, atol=1e-6)
+        for p in (4, 1):  # each candidate's codes and scales inside an advised range
+            for arr in (seg.vectors, seg.scale):
+                part = arr[p * N_BIG:(p + 1) * N_BIG][rows]
+                lo, hi = part.ctypes.data, part.ctypes.data + part.nbytes
+                assert any(a <= lo and hi <= b for a, b in advised), (p, fov_key)
+        assert len(advised) == 4
+    monkeypatch.undo()
+    assert window_segments.prefetch([seg.vectors[:10], None, seg.vectors[::2]]) == 1  # real call

@@ -44,17 +44,25 @@ def test_gem_pools_with_the_checkpoints_learned_p_unless_gem_p_is_set(vgg_checkp
     assert _model(vgg_checkpoints["cirtorch"], pooling="mac").fingerprint["pooling_conf"] == {}
 
 
-def test_the_cnn_dtype_is_in_the_fingerprint_only_when_not_float32():
+def test_the_cnn_dtype_is_not_in_the_fingerprint_and_auto_follows_the_cpu(monkeypatch):
+    from app.vision.backbones import base
+
     def model(**overrides):
         return VisionModel.from_settings(Settings(_env_file=None, backbone="tiny-test",
                                                   pano_height_px=128, **overrides))
 
-    default, b16 = model(), model(cnn_dtype="bfloat16")
-    assert "cnn_dtype" not in default.fingerprint  # descriptors stored before it stay valid
-    assert default.fingerprint_hash == model(cnn_dtype="float32").fingerprint_hash
-    assert b16.fingerprint["cnn_dtype"] == "bfloat16"
-    assert b16.fingerprint_hash != default.fingerprint_hash
-    assert b16.backbone.dtype == torch.bfloat16
+    f32, b16 = model(cnn_dtype="float32"), model(cnn_dtype="bfloat16")
+    assert (f32.backbone.dtype, b16.backbone.dtype) == (torch.float32, torch.bfloat16)
+    # Either precision's descriptors are searched together (bench/cnn_dtype.py).
+    assert "cnn_dtype" not in f32.fingerprint and f32.fingerprint_hash == b16.fingerprint_hash
+    for native, dtype in ((True, torch.bfloat16), (False, torch.float32)):
+        monkeypatch.setattr(base, "native_bfloat16", lambda device="cpu", n=native: n)
+        assert model().backbone.dtype == dtype  # the default: auto
+    monkeypatch.undo()
+    assert not base.native_bfloat16("cuda")  # GPUs stay float32 until timed on one
+    assert base.resolve_dtype("auto") in ("float32", "bfloat16")
+    with pytest.raises(ValueError, match="unknown dtype"):
+        base.resolve_dtype("float16")
 
 
 def test_rank_is_rank_candidates_with_the_models_parts():

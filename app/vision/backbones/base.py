@@ -124,15 +124,33 @@ def register_backbone(cls: type[Backbone]) -> type[Backbone]:
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
+def native_bfloat16(device: str = "cpu") -> bool:
+    """Whether ``device`` computes bfloat16 natively: a CPU with AVX512-BF16 or AMX (PyTorch's
+    own CPU probes). GPUs: False (their path is float32 until timed on one)."""
+    if torch.device(device).type != "cpu":
+        return False
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, probe, lambda: False)()) for probe in probes)
+
+
+def resolve_dtype(dtype: str, device: str = "cpu") -> str:
+    """A `DTYPES` name for ``dtype`` (``auto``: bfloat16 where `native_bfloat16`, else float32)."""
+    if dtype == "auto":
+        return "bfloat16" if native_bfloat16(device) else "float32"
+    if dtype not in DTYPES:
+        raise ValueError(f"unknown dtype {dtype!r}; valid: auto, {', '.join(DTYPES)}")
+    return dtype
+
+
 def create_backbone(name: str, conf: dict[str, Any] | None = None, device: str = "cpu",
                     dtype: str = "float32") -> Backbone:
     """Instantiate the backbone registered as ``name`` (eval mode, on ``device``, its
-    weights and computation in ``dtype``: a `DTYPES` name). bfloat16 keeps float32's range
-    with an 8-bit mantissa: on a CPU with AVX512-BF16 or AMX, oneDNN runs the convolutions
-    ~1.7x faster (the bundled Lite0 on a panorama band: 261 vs 437 ms), the feature map within
-    a cell cosine of ~0.998 of float32's; elsewhere oneDNN emulates it (not timed here)."""
-    if dtype not in DTYPES:
-        raise ValueError(f"unknown dtype {dtype!r}; valid: {', '.join(DTYPES)}")
+    weights and computation in ``dtype``: a `DTYPES` name or ``auto``, `resolve_dtype`).
+    bfloat16 keeps float32's range with an 8-bit mantissa: on a CPU with AVX512-BF16 or AMX,
+    oneDNN runs the convolutions ~1.7x faster (the bundled Lite0 on a panorama band: 261 vs
+    437 ms), its windows with a cosine of 0.9995 with float32's (median; bench/cnn_dtype.py);
+    elsewhere oneDNN emulates it (not timed here)."""
+    dtype = resolve_dtype(dtype, device)
     from app.vision import backbones as _  # noqa: F401  (registers the built-in backbones)
 
     try:
