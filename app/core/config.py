@@ -104,15 +104,17 @@ class Settings(BaseSettings):
         "head|blocks, resnet50 layer3|layer4; empty = the backbone's default.",
     )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda.")
-    # Measured 2026-12-24 on a 2-core AMD EPYC with AVX512-BF16: the Lite0 band pass 261 ms in
-    # bfloat16 vs 437 ms in float32, ingestion 4.7 vs 3.0 panoramas/s (two workers), the shared
-    # benchmarks' R@1 the same within a query or two (README "Speed"). Without native bfloat16
-    # oneDNN would emulate it (untimed: no such CPU here), hence float32 there.
-    cnn_dtype: Literal["auto", "float32", "bfloat16"] = Field(
-        "auto",
+    # Measured 2026-12-24 on two 2-core AMD EPYCs with AVX512-BF16: bfloat16 ingests 1.57-1.66x
+    # faster (two workers: 4.70 vs 2.99 panoramas/s on one, 14.66 vs 8.82 on the other), the
+    # shared benchmarks' R@1 the same within a query or two, R@5 1-4 queries of 216 lower
+    # (README "Speed", bench/cnn_dtype.py). float32 stays the default: accuracy first, and
+    # float32 reaches 4 panoramas/s on the second machine. Without native bfloat16 oneDNN would
+    # emulate it (untimed: no such CPU here), hence float32 there under auto.
+    cnn_dtype: Literal["float32", "bfloat16", "auto"] = Field(
+        "float32",
         description="Precision the CNN computes in; auto: bfloat16 on a CPU that computes it "
-        "natively (AVX512-BF16 or AMX: ~1.7x faster), float32 elsewhere (GPUs included). Not in "
-        "the descriptors' fingerprint: the two agree within a window cosine of 0.99 (median 0.9995).",
+        "natively (AVX512-BF16 or AMX: ingestion ~1.6x faster), float32 elsewhere (GPUs included). "
+        "Not in the descriptors' fingerprint: the two agree within a window cosine of 0.99 (median 0.9995).",
     )
     pooling: Literal["gem", "mac", "rmac"] = Field("gem", description="Window pooling: gem, mac or rmac.")
     gem_p: float = Field(

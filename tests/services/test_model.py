@@ -55,9 +55,10 @@ def test_the_cnn_dtype_is_not_in_the_fingerprint_and_auto_follows_the_cpu(monkey
     assert (f32.backbone.dtype, b16.backbone.dtype) == (torch.float32, torch.bfloat16)
     # Either precision's descriptors are searched together (bench/cnn_dtype.py).
     assert "cnn_dtype" not in f32.fingerprint and f32.fingerprint_hash == b16.fingerprint_hash
+    assert model().backbone.dtype == torch.float32  # the default
     for native, dtype in ((True, torch.bfloat16), (False, torch.float32)):
         monkeypatch.setattr(base, "native_bfloat16", lambda device="cpu", n=native: n)
-        assert model().backbone.dtype == dtype  # the default: auto
+        assert model(cnn_dtype="auto").backbone.dtype == dtype
     monkeypatch.undo()
     assert not base.native_bfloat16("cuda")  # GPUs stay float32 until timed on one
     assert base.resolve_dtype("auto") in ("float32", "bfloat16")
