@@ -41,9 +41,10 @@ logger = logging.getLogger(__name__)
 
 #: ``{nlist}`` is replaced by the number of IVF lists (`compact_build.auto_nlist` unless
 #: configured). 8-bit PQ codes. The 4-bit fast-scan codes of the same size (``PQ64x4fs``,
-#: scanned with SIMD lookups) work too (`_clear_stale_slots`) and scan ~15x faster, but at 1M
-#: panoramas they lost the exact top panorama for 4.9% of the known-FOV queries and 3 points
-#: of the ranking's R@1 (docs/index-scale.md, "Fast-scan codes").
+#: scanned with SIMD lookups) work too (`_clear_stale_slots`) and scan ~5x faster, but at 1M
+#: panoramas they lost the exact top panorama for 4.9% of the known-FOV queries and 3.1 / 5.6
+#: points of the ranking's R@1 (sanity / cross-capture; docs/index-scale.md, the second
+#: 2026-12-24 session's 1M results).
 DEFAULT_FACTORY = "IVF{nlist},PQ32"
 #: A coarse search asks each FOV's index for this many vectors per wanted candidate first.
 _K_PER_CANDIDATE = 4
@@ -285,7 +286,7 @@ def _clear_stale_slots(index: faiss.Index, before: np.ndarray) -> None:
     """Zero the slots a removal freed in each list's last block (``before``: the list sizes
     before it). FAISS 1.16's fast-scan ``remove_ids`` leaves the moved codes behind there, and
     ``add`` packs new codes into a block by XOR, assuming free slots are zero: without this, the
-    codes added after a removal are corrupted (measured: 5–10% of them no longer found their own
+    codes added after a removal are corrupted (measured: ~5% of them no longer found their own
     vector; tests/index/test_compact.py)."""
     ivf = faiss.try_extract_index_ivf(index)
     lists = faiss.downcast_InvertedLists(ivf.invlists)
