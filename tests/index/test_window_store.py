@@ -30,6 +30,15 @@ def file_windows(rng, n: int = N_BIG, dim: int = DIM_BIG) -> np.ndarray:
     return dequantize_windows(*quantize_windows(unit(rng, n, dim)))
 
 
+def flushed_store(directory, panoramas: dict[int, np.ndarray], fov=FOV_BIG) -> WindowStore:
+    """A store of ``panoramas`` (pid -> windows) added and flushed to segment files."""
+    store = WindowStore(directory, next(iter(panoramas.values())).shape[1])
+    for p, xp in panoramas.items():
+        store.add(p, xp, fov)
+    store.flush()
+    return store
+
+
 def legacy_store(directory, panoramas: dict[int, np.ndarray], fov=FOV_BIG) -> WindowStore:
     """A store restored from a float16 segment and a manifest entry as written before int8
     segments (no ``encoding``)."""
@@ -59,10 +68,7 @@ def best(x: dict[int, np.ndarray], pids, q, fov_key=None):
 def test_file_windows_are_stored_as_int8_at_half_the_bytes(tmp_path):
     rng = np.random.default_rng(0)
     x = {p: file_windows(rng) for p in range(5)}
-    store = WindowStore(tmp_path, DIM_BIG)
-    for p in range(5):
-        store.add(p, x[p], FOV_BIG)
-    store.flush()
+    store = flushed_store(tmp_path, x)
     (segment,) = store.segments
     assert segment.encoding == INT8 and segment.vectors.dtype == np.int8
     sizes = {path.suffix: path.stat().st_size for path in tmp_path.glob(f"{segment.name}.*")}
@@ -87,10 +93,7 @@ def test_a_known_fov_scores_only_its_windows_in_int8_even_when_they_are_not_cont
     rng = np.random.default_rng(6)
     fov = np.tile(np.asarray(FOVS, np.float32), 4)  # 60, 90, 120, 60, ...: rows picked one by one
     x = {p: file_windows(rng, 12, DIM) for p in range(3)}
-    store = WindowStore(tmp_path, DIM)
-    for p, xp in x.items():
-        store.add(p, xp, fov)
-    store.flush()
+    store = flushed_store(tmp_path, x, fov)
     assert store.segments[0].encoding == INT8
     q = unit(rng, 1, DIM)[0]
     scores, rows = store.best_windows([2, 0, 1], q, 90.0)
@@ -102,10 +105,7 @@ def test_a_known_fov_scores_only_its_windows_in_int8_even_when_they_are_not_cont
 def test_int8_scores_equal_the_float16_store_of_the_same_windows(tmp_path):
     rng = np.random.default_rng(1)
     x = {p: file_windows(rng) for p in range(20)}
-    int8 = WindowStore(tmp_path / "int8", DIM_BIG)
-    for p, xp in x.items():
-        int8.add(p, xp, FOV_BIG)
-    int8.flush()
+    int8 = flushed_store(tmp_path / "int8", x)
     assert [s.encoding for s in int8.segments] == [INT8]
     (tmp_path / "f16").mkdir()
     float16 = legacy_store(tmp_path / "f16", x)
@@ -274,10 +274,7 @@ def test_best_windows_advises_every_candidates_rows_of_the_memory_map_first(tmp_
 
     rng = np.random.default_rng(2)
     x = {p: file_windows(rng) for p in range(6)}
-    store = WindowStore(tmp_path, DIM_BIG)
-    for p in range(6):
-        store.add(p, x[p], FOV_BIG)
-    store.flush()
+    store = flushed_store(tmp_path, x)
     seg = store.segments[0]
     advised: list[tuple[int, int]] = []
 
