@@ -74,7 +74,7 @@ def _data_missing(settings) -> str | None:
 def cmd_reindex(args: argparse.Namespace) -> int:
     from app.core.config import get_settings
     from app.core.logs import configure_logging
-    from app.index.maintenance import reindex
+    from app.services.maintenance import reindex
     from app.jobs import default_worker_id
     from workers.ingest import Worker
 

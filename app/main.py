@@ -38,7 +38,7 @@ from app.api.routes import api_router
 from app.core.config import Settings, get_settings
 from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
-from app.index.refresher import IndexRefresher
+from app.services.index_refresher import IndexRefresher
 from app.services.admission import QueryGate
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel

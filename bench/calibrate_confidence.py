@@ -1,4 +1,4 @@
-"""Refit the confidence model (``app.vision.confidence``) from evaluation outputs and print
+"""Refit the confidence model (``app.vision.ranking.confidence``) from evaluation outputs and print
 its reliability table.
 
     python bench/calibrate_confidence.py RESULTS.json [RESULTS.json ...] [--method NAME]
@@ -6,7 +6,7 @@ its reliability table.
 
 Each file is a ``results.json`` of ``panoloc eval run`` (``app.eval.report.write_json``): per
 query, the first results with the confidence model's features (``features``, see
-``app.vision.confidence``) and whether each is within the dataset's correct radius
+``app.vision.ranking.confidence``) and whether each is within the dataset's correct radius
 (``correct``). The fit is a logistic
 regression (Newton, a small L2 penalty on the slopes) over every stored result of every
 query (the top ``--top-k``): ``confidence`` is the probability of EACH result, not only the
@@ -38,7 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.vision.confidence import (  # noqa: E402
+from app.vision.ranking.confidence import (  # noqa: E402
     DEFAULT_MODEL,
     FEATURES,
     ConfidenceModel,
@@ -101,7 +101,7 @@ def to_model(w: np.ndarray) -> ConfidenceModel:
 
 def predict(model: ConfidenceModel, rows: dict[str, np.ndarray]) -> np.ndarray:
     """The service's confidences: the logistic, then its running minimum down each answer
-    (``app.vision.confidence.confidences``; rows of one answer are consecutive, best first)."""
+    (``app.vision.ranking.confidence.confidences``; rows of one answer are consecutive, best first)."""
     p = probability(rows, model)
     answer = rows["file"] * 1_000_000 + rows["query"]
     starts = np.flatnonzero(np.r_[True, answer[1:] != answer[:-1]])

@@ -1,5 +1,5 @@
 """Index at scale (a benchmark script, not a test): the compact coarse-to-fine index
-(`app.index.faiss_compact`) against exact search, on REAL descriptors mixed with perturbed
+(`app.index.faiss.compact`) against exact search, on REAL descriptors mixed with perturbed
 copies of them (bench/index_scale_data.py says exactly how both are made).
 
 For each database size it prints and writes (JSON):
@@ -57,7 +57,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 import faiss  # noqa: E402
 
-from app.index.faiss_compact import DEFAULT_FACTORY  # noqa: E402
+from app.index.faiss.compact import DEFAULT_FACTORY  # noqa: E402
 from app.vision.windows import nearest_fov  # noqa: E402
 
 from index_scale_data import CACHE, RECIPE, TWINS, RealData, SyntheticPanoramas, extract  # noqa: E402
@@ -176,8 +176,8 @@ def reused_store(syn: SyntheticPanoramas, directory: Path):
     int8 segment of ``n x n_windows`` rows, panorama ``i`` at rows ``i * n_windows``: what
     `write_windows` makes of `SyntheticPanoramas.chunks`), checked against the recipe on a
     sample of panoramas. Hard-link an earlier run's segment files there to keep them."""
-    from app.index.window_segments import INT8, open_segment
-    from app.index.window_store import WindowStore
+    from app.index.faiss.window_segments import INT8, open_segment
+    from app.index.faiss.window_store import WindowStore
 
     (vectors,) = Path(directory).glob("seg-*.i8")
     per = syn.n_windows
@@ -192,8 +192,8 @@ def reused_store(syn: SyntheticPanoramas, directory: Path):
 
 def build_compact(syn: SyntheticPanoramas, config, directory: Path, virtual: bool,
                   reuse: Path | None = None):
-    from app.index.compact_build import auto_nlist, build, from_store
-    from app.index.faiss_compact import coarse_rows
+    from app.index.faiss.compact_build import auto_nlist, build, from_store
+    from app.index.faiss.compact import coarse_rows
 
     t0 = time.perf_counter()
     if not virtual and reuse is None:
@@ -204,7 +204,7 @@ def build_compact(syn: SyntheticPanoramas, config, directory: Path, virtual: boo
         index = build(items(), syn.n, config, directory)
         return index, time.perf_counter() - t0
     # Virtual (or reused) store: the same two phases, training sample drawn the same way.
-    from app.index.compact_build import _TRAIN_PER_LIST
+    from app.index.faiss.compact_build import _TRAIN_PER_LIST
 
     groups = coarse_rows(syn.fov_deg, config.window_step)
     per_pano = sum(len(r) for r in groups.values())
@@ -230,7 +230,7 @@ def python_table_bytes(index) -> int:
 
 def store_files(store) -> list[Path]:
     """Every file of the window store's segments (none for a `SyntheticStore`)."""
-    from app.index.window_segments import segment_paths
+    from app.index.faiss.window_segments import segment_paths
 
     return [path for seg in getattr(store, "segments", [])
             for path in segment_paths(store.directory, seg.name, seg.encoding)]
@@ -291,7 +291,7 @@ class PipelineRanker:
         from app.core.geo import median_nearest_neighbour_m
         from app.services.model import VisionModel
         from app.storage import DescriptorStore
-        from app.vision.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
+        from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 
         self.settings = Settings(data_dir=real.descriptors_dir.parent)
         self.model = VisionModel.from_settings(self.settings)
@@ -312,8 +312,8 @@ class PipelineRanker:
             self.options = replace(self.options, fusion_radius_m=neighbour_radius_m(spacing))
 
     def candidate(self, pid: int):
-        from app.vision.local_features import PanoramaLocalFeatures
-        from app.vision.ranking import Candidate
+        from app.vision.local.features import PanoramaLocalFeatures
+        from app.vision.ranking.candidates import Candidate
         from app.vision.windows import WindowSet
 
         syn = self.syn
@@ -468,7 +468,7 @@ def coarse_bias(index, syn, Q, near, gt_ids) -> dict:
     reconstruct them, `sa_encode` + `sa_decode`) minus the exact score of the same vectors.
     Candidates are chosen by the coarse score: a group whose error is lower loses its places
     to the other."""
-    from app.index.faiss_compact import coarse_rows
+    from app.index.faiss.compact import coarse_rows
 
     groups = coarse_rows(syn.fov_deg, index.config.window_step)
     errors: dict[str, list] = {"real": [], "synthetic": []}
@@ -511,7 +511,7 @@ def leave_out(real: RealData, source: int) -> set[int]:
 # --- one size --------------------------------------------------------------------------------
 
 def run_size(real, n, args, pipeline: bool) -> dict:
-    from app.index.faiss_compact import CompactConfig
+    from app.index.faiss.compact import CompactConfig
 
     print(f"\n== {n} panoramas (sigma {args.sigma:g}), load average {os.getloadavg()} ==",
           flush=True)
@@ -702,7 +702,7 @@ def time_restart(index, work: Path) -> dict:
     by SHA-256, segment sizes checked), cold (the snapshot's files and the window store's FOV
     files evicted from the page cache) and warm."""
     from app.index import snapshot
-    from app.index.faiss_kinds import CompactKind
+    from app.index.faiss.kinds import CompactKind
 
     key = snapshot.SnapshotKey("bench", False)
     kind = CompactKind(index.config, work)
@@ -733,8 +733,8 @@ def time_sparse_restart(index, syn: SyntheticPanoramas, work: Path) -> dict:
     files' sizes and maps the codes and scales without reading them, as it does a real
     store's, so the load time is a real one; only the search keeps regenerating the windows
     (`SyntheticStore`)."""
-    from app.index.window_segments import INT8, SEGMENT_PREFIX, open_segment, segment_paths
-    from app.index.window_store import WindowStore
+    from app.index.faiss.window_segments import INT8, SEGMENT_PREFIX, open_segment, segment_paths
+    from app.index.faiss.window_store import WindowStore
 
     per = syn.n_windows
     rows = syn.n * per
@@ -765,7 +765,7 @@ def time_sparse_restart(index, syn: SyntheticPanoramas, work: Path) -> dict:
 
 def run_exact_index(syn, sets, sel) -> dict:
     """Today's index (SQfp16 over every window) at this size: RAM, build, p50/p95."""
-    from app.index.faiss_exact import WindowIndex
+    from app.index.faiss.exact import WindowIndex
 
     t0 = time.perf_counter()
     index = WindowIndex("SQfp16", 16)

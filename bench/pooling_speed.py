@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from app.vision.pooling import create_pooling
-from app.vision.rerank import spatial_scores
+from app.vision.ranking.rerank import spatial_scores
 from app.vision.sliding import window_starts
 from app.vision.windows import WindowConfig, compute_windows
 

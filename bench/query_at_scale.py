@@ -49,7 +49,7 @@ def _local_features(kind: str):
         return None
     from app.eval.dataset import load_manifest
     from app.eval.make_queries import read_rgb
-    from app.vision.local_detection import extract_panorama_local
+    from app.vision.local.detection import extract_panorama_local
 
     names = ["ph_potsdamer_platz.jpg"] if kind == "same" else [r.path.name for r in load_manifest(SHARED)]
     return [extract_panorama_local(read_rgb(SHARED / name)) for name in names]

@@ -250,7 +250,7 @@ def bench_search(scales: list[int], dim: int, windows_per_pano: int, n_queries: 
     exact search has a meaningful answer. Above ``max_exact_vectors`` windows the exact index
     is searched chunk by chunk over a repeated block (same FLOPs; memory is the analytic
     ``4 * dim`` bytes per window) — labelled "chunked" in the output. With ``n_fovs > 1`` a
-    second exact row times a query of known FOV, which `app.index.faiss_exact` searches in the
+    second exact row times a query of known FOV, which `app.index.faiss.exact` searches in the
     nearest FOV's sub-index only: ``1 / n_fovs`` of the windows (no recall: another window set).
     """
     import faiss

@@ -14,7 +14,7 @@ import pytest
 
 from app.exceptions import StorageError
 from app.storage import DescriptorCache, DescriptorStore, ImageStore
-from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures
+from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures
 from app.vision.panorama import PanoramaFeatures
 from app.vision.windows import WindowSet
 from tests.support import make_test_settings

@@ -41,8 +41,8 @@ from app.jobs import JobQueue
 from app.models import Panorama
 from app.storage import ImageStore
 from app.vision.imageio import decode_image
-from app.vision.local_detection import extract_panorama_local
-from app.vision.local_features import PanoramaLocalFeatures
+from app.vision.local.detection import extract_panorama_local
+from app.vision.local.features import PanoramaLocalFeatures
 from app.vision.panorama import PanoramaFeatures, check_equirectangular
 
 logger = logging.getLogger(__name__)

@@ -20,7 +20,7 @@ from typing import Annotated, Literal
 from pydantic import AliasChoices, Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from app.vision.ranking import RankOptions
+from app.vision.ranking.candidates import RankOptions
 from app.vision.panorama import ASPECT_TOLERANCE, PanoramaConfig
 from app.vision.pooling import GeM
 from app.vision.query import DEFAULT_QUERY_FOV_DEG

@@ -5,7 +5,7 @@ and the feature passes they share. One row's ranking is `app.eval.ranker.Ranker`
 Nothing here re-implements the vision core: windows come from ``app.vision.windows`` /
 ``app.vision.pooling``, views from ``app.vision.projection``, queries from
 ``app.vision.query``, whitening from ``app.vision.whitening`` and every ranking stage after
-the brute-force candidate retrieval from ``app.vision.localize``.
+the brute-force candidate retrieval from ``app.vision.ranking.localize``.
 
 Costs are shared where the methods share work: ONE CNN pass per panorama and feature-pass
 kind (the paper's plain full pass; our seamless band pass) serves every sliding row of that
@@ -24,12 +24,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from app.services.model import VisionModel
-from app.vision.local_features import PanoramaLocalFeatures
+from app.vision.local.features import PanoramaLocalFeatures
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize
 from app.vision.projection import gnomonic_views
 from app.vision.query import query_size_px
-from app.vision.ranking import RankOptions
+from app.vision.ranking.candidates import RankOptions
 from app.vision.windows import WindowConfig, WindowSet, compute_windows, width_cells_for_fov
 
 logger = logging.getLogger(__name__)

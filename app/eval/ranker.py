@@ -11,10 +11,10 @@ import numpy as np
 from app.core.geo import median_nearest_neighbour_m
 from app.eval.methods import LocalPass, MethodSpec, SlidingPass
 from app.services.model import VisionModel
-from app.vision import confidence
-from app.vision.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
+from app.vision.ranking import confidence
+from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 from app.vision.query import QueryFeatures
-from app.vision.ranking import Candidate, RankedCandidate
+from app.vision.ranking.candidates import Candidate, RankedCandidate
 from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowSet
 
@@ -46,7 +46,7 @@ def result_records(ranked: list[RankedCandidate], n: int = 10) -> list[dict]:
 
 class Ranker:
     """One row's ranking: brute-force candidate retrieval over all windows (numpy), then
-    ``app.vision.localize.rank_candidates`` on the best ``max_n + rerank_k + 10`` panoramas by
+    ``app.vision.ranking.localize.rank_candidates`` on the best ``max_n + rerank_k + 10`` panoramas by
     best-window score, as the service ranks its FAISS hits (``top_n x 3``, at least
     ``rerank_k``): the later stages may re-order those only.
 

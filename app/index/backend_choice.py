@@ -15,8 +15,8 @@ from pathlib import Path
 from app.core.config import Settings
 from app.exceptions import ConfigurationError
 from app.index.backend import BackendKind, BaseKind, IndexBackend
-from app.index.faiss_compact import CompactConfig
-from app.index.faiss_kinds import CompactKind, ExactKind
+from app.index.faiss.compact import CompactConfig
+from app.index.faiss.kinds import CompactKind, ExactKind
 
 
 @dataclass(frozen=True)
@@ -59,8 +59,8 @@ def milvus_kind(settings: Settings) -> BaseKind:
     """The Milvus kind of ``settings.index_uri``. A server is shared by several processes,
     each of which would fit its own PCA whitening and write vectors in its own space: refused
     with whitening (milvus-lite serves one process)."""
-    from app.index.milvus_backend import MilvusKind
-    from app.index.milvus_client import MilvusConfig
+    from app.index.milvus.backend import MilvusKind
+    from app.index.milvus.client import MilvusConfig
     from app.index.ready_set import DbCatalog
 
     config = MilvusConfig(

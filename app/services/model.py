@@ -24,10 +24,10 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
-from app.vision.geometry import VerifyConfig
-from app.vision.local_detection import extract_panorama_local, extract_query_local
-from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
-from app.vision.localize import rank_candidates
+from app.vision.local.geometry import VerifyConfig
+from app.vision.local.detection import extract_panorama_local, extract_query_local
+from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
+from app.vision.ranking.localize import rank_candidates
 from app.vision.panorama import (
     ASPECT_TOLERANCE,
     PanoramaConfig,
@@ -37,7 +37,7 @@ from app.vision.panorama import (
 )
 from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query
-from app.vision.ranking import Candidate, RankedCandidate, RankOptions
+from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOptions
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)
@@ -266,7 +266,7 @@ class VisionModel:
         options: RankOptions | None = None,
         timings_ms: dict[str, float] | None = None,
     ) -> list[RankedCandidate]:
-        """`app.vision.localize.rank_candidates` with this model's backbone, pooling and
+        """`app.vision.ranking.localize.rank_candidates` with this model's backbone, pooling and
         panorama width, and its rank options unless ``options`` are given, on the torch
         thread (the rendering stages run the CNN)."""
         return self.run(

@@ -5,7 +5,7 @@ header-checked) -> choose the FOV (request > EXIF > default) -> check its size a
 panoramas' scale (`check_query_shape`) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
 (restricted to the GPS prior when given; meanwhile the model thread extracts the query's local
-features for geometric verification) -> the vision core's ranking (`app.vision.localize`:
+features for geometric verification) -> the vision core's ranking (`app.vision.ranking.localize`:
 best window per panorama, optional spatial re-scoring, geometric verification, rendered
 re-ranking, neighbour fusion with a radius from the database's spacing, heading refinement,
 confidence) -> group panoramas closer than ``position_merge_m`` into one position, scored by
@@ -43,7 +43,7 @@ from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image, probe_image
-from app.vision.ranking import Candidate, RankedCandidate
+from app.vision.ranking.candidates import Candidate, RankedCandidate
 from app.vision.query import choose_fov, query_size_px
 
 logger = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """The database's own panorama spacing, for the fusion stage's neighbour radius.
 
-``app.vision.fusion.neighbour_radius_m`` turns the median nearest-neighbour distance between
+``app.vision.ranking.fusion.neighbour_radius_m`` turns the median nearest-neighbour distance between
 ready panoramas into the radius within which two panoramas count as captures of one place.
 That median is a slow statistic of the database: it is computed from every ready panorama's
 position once, and again only when the number of ready panoramas has changed by more than
@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from app.core.geo import median_nearest_neighbour_m
 from app.models import Panorama, PanoramaStatus
-from app.vision.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
+from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 
 #: Recompute when the ready count has moved by more than this fraction (or from < 2).
 RECOMPUTE_FRACTION = 0.05

@@ -45,8 +45,8 @@ from app.core.config import Settings
 from app.core.files import atomic_write, is_transient_os_error
 from app.exceptions import StorageError
 from app.storage.quantize import dequantize_band, dequantize_windows, quantize_band, quantize_windows
-from app.vision.local_features import ARRAY_KEYS as LOCAL_ARRAY_KEYS
-from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures
+from app.vision.local.features import ARRAY_KEYS as LOCAL_ARRAY_KEYS
+from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures
 from app.vision.windows import WindowSet
 
 if TYPE_CHECKING:  # importing it at run time would pull in torch (via the backbones)

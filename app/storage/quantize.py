@@ -8,7 +8,7 @@ codes and scales out, and back. Pure numpy.
   code times a 4-bit mantissa) exact in float16, so the float16 index (SQfp16) holds exactly
   what the file holds. Quantising decoded windows again gives their codes and scales back (see
   `quantize_windows`), so the compact index's window store holds them as int8 exactly
-  (`app.index.window_segments`). (With a float32 scale the index's float16 rounding
+  (`app.index.faiss.window_segments`). (With a float32 scale the index's float16 rounding
   of ``code * scale`` errs alike for codes that share a mantissa, so the errors add up in an
   inner product: its scores strayed 2.4e-4 from the file's, above the 2e-4 tests/index allow.)
 - Feature band: 4 bits per value, ONE scale per cell (the ``K`` channels of a band cell share

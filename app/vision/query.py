@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from app.exceptions import InvalidInputError
-from app.vision.local_features import QueryLocalFeatures
+from app.vision.local.features import QueryLocalFeatures
 from app.vision.pooling import Pooling
 
 if TYPE_CHECKING:  # a type only: the backbones load torch (Settings import ranking, and so this)

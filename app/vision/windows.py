@@ -113,7 +113,7 @@ def window_yaw_deg(start_cell: np.ndarray, width_cells: int | np.ndarray, map_wi
 def nearest_fov(fovs_deg: Sequence[float] | np.ndarray, fov_deg: float) -> float:
     """The FOV among ``fovs_deg`` nearest to ``fov_deg`` (the smaller one on a tie). The one
     rule for "the query's FOV" shared by the ranking (`localize`) and the index's per-FOV
-    search (`app.index.faiss_exact`)."""
+    search (`app.index.faiss.exact`)."""
     fovs = np.unique(np.asarray(fovs_deg))
     if fovs.size == 0:
         raise ValueError("nearest_fov needs at least one FOV")

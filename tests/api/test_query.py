@@ -95,7 +95,7 @@ def test_geometric_verification_gives_the_fitted_heading_and_its_timing(
     windows are 22.5° apart), and the response times the stage."""
     from dataclasses import replace
 
-    from tests.vision.test_geometry import textured_panorama
+    from tests.vision.local.test_geometry import textured_panorama
 
     ids = {}
     for i, seed in enumerate((1, 2, 3)):
@@ -234,7 +234,7 @@ def _every_ranking_stage_on() -> dict:
     from dataclasses import fields
 
     from app.core.config import Settings
-    from app.vision.ranking import RankOptions
+    from app.vision.ranking.candidates import RankOptions
 
     switches = {f.name: True for f in fields(RankOptions)
                 if f.type in ("bool", bool) and f.name in Settings.model_fields}

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from app.eval.report import QueryOutcome, score_method, write_json
-from app.vision.confidence import FEATURES, ConfidenceModel, features, probability
+from app.vision.ranking.confidence import FEATURES, ConfidenceModel, features, probability
 
 SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "calibrate_confidence.py"
 

@@ -81,7 +81,7 @@ def assert_same(a, b):
 # --- the backends every backend-contract test runs on -------------------------------------------
 
 def faiss_exact_kind(directory):
-    from app.index.faiss_kinds import ExactKind
+    from app.index.faiss.kinds import ExactKind
 
     return ExactKind("SQfp16", nprobe=16)
 
@@ -89,8 +89,8 @@ def faiss_exact_kind(directory):
 def faiss_compact_kind(directory):
     """Small coarse codes, every window coarse, few candidates and no exact shortcut for a
     prior: the coarse stage (and its id selector) decides what the fine stage sees."""
-    from app.index.faiss_compact import CompactConfig
-    from app.index.faiss_kinds import CompactKind
+    from app.index.faiss.compact import CompactConfig
+    from app.index.faiss.kinds import CompactKind
 
     config = CompactConfig(factory="IVF{nlist},PQ8x4", window_step=1, candidates=8,
                            exact_max_panoramas=0)
@@ -111,8 +111,8 @@ class FakeCatalog:
 def milvus_lite_kind(directory, **config):
     """A Milvus kind on a milvus-lite file of its own in ``directory``."""
     pytest.importorskip("milvus_lite")
-    from app.index.milvus_backend import MilvusKind
-    from app.index.milvus_client import MilvusConfig
+    from app.index.milvus.backend import MilvusKind
+    from app.index.milvus.client import MilvusConfig
 
     return MilvusKind(MilvusConfig(uri=str(directory / "milvus.db"), **config), FakeCatalog())
 
@@ -146,8 +146,8 @@ def milvus_server_uri() -> str:
 
 def milvus_server_kind(directory):
     """A Milvus kind on the test server, exact (FLAT) so the contract's scores hold."""
-    from app.index.milvus_backend import MilvusKind
-    from app.index.milvus_client import MilvusConfig
+    from app.index.milvus.backend import MilvusKind
+    from app.index.milvus.client import MilvusConfig
 
     config = MilvusConfig(uri=milvus_server_uri(), collection=f"panoloc_test_{uuid.uuid4().hex[:12]}",
                           index_type="FLAT")

@@ -30,9 +30,9 @@ def milvus_server_unavailable_reason() -> str | None:
     (shown in the skip)."""
     from app.core.config import Settings
 
-    if (importlib.util.find_spec("app.index.milvus_backend") is None
+    if (importlib.util.find_spec("app.index.milvus.backend") is None
             or "index_uri" not in Settings.model_fields):
-        return ("the Milvus index backend is not merged yet (no app.index.milvus_backend or "
+        return ("the Milvus index backend is not merged yet (no app.index.milvus.backend or "
                 "Settings.index_uri / PANOLOC_INDEX_URI)")
     if importlib.util.find_spec("pymilvus") is None:
         return "pymilvus (the Milvus client) is not installed"

@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import update
 
 from app.core.db import make_engine, session_scope
-from app.index.maintenance import reindex
+from app.services.maintenance import reindex
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus, utcnow
 from app.services.model import VisionModel
