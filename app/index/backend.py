@@ -33,6 +33,31 @@ import numpy as np
 WindowItems = Iterable[tuple[int, np.ndarray, np.ndarray]]
 
 
+# --- what every backend keys windows by -----------------------------------------------------
+
+#: Low bits of a window's label (`labels_for`) hold the window index (up to ~1M per panorama).
+WINDOW_BITS = 20
+#: Sub-indices are keyed by the window FOV rounded to this many decimals (degrees).
+FOV_KEY_DECIMALS = 2
+
+
+def labels_for(panorama_id: int, n_windows: int) -> np.ndarray:
+    """The labels of a panorama's windows (the exact index's FAISS ids, Milvus's primary keys):
+    ``panorama_id << WINDOW_BITS | window_index`` (so removing a panorama is one id range)."""
+    return (np.int64(panorama_id) << WINDOW_BITS) + np.arange(n_windows, dtype=np.int64)
+
+
+def fov_key(fov_deg: float) -> float:
+    """The sub-index key of a window FOV (degrees, rounded to ``FOV_KEY_DECIMALS``)."""
+    return round(float(fov_deg), FOV_KEY_DECIMALS)
+
+
+def fov_groups(fov_deg: np.ndarray) -> dict[float, np.ndarray]:
+    """FOV key -> indices (ascending) of the windows of that FOV."""
+    keys = np.round(np.asarray(fov_deg, dtype=np.float64), FOV_KEY_DECIMALS)
+    return {float(k): np.flatnonzero(keys == k) for k in np.unique(keys)}
+
+
 class WindowHit(NamedTuple):
     """One panorama's best window for a query."""
 

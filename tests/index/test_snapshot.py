@@ -91,7 +91,7 @@ def test_an_old_single_file_snapshot_is_rebuilt_not_fatal(db_settings, db_engine
 
     import faiss
 
-    from app.index.faiss.common import labels_for
+    from app.index.backend import labels_for
 
     ids = [make_ready(db_settings, db_engine, seed, fovs=FOVS) for seed in range(3)]
     index_dir = db_settings.index_dir

@@ -1,9 +1,9 @@
-"""What both FAISS backends share: window FOV keys, FAISS labels, and FAISS index creation.
+"""What both FAISS backends share: FAISS index creation.
 
-Every panorama has windows at several FOVs (``WindowConfig.fovs_deg``); each FOV, rounded to
-``FOV_KEY_DECIMALS``, has its own FAISS sub-index in both backends, so a query of known FOV
-searches only the sub-index of the nearest FOV (`app.vision.windows.nearest_fov`, the rule the
-ranking uses to pick the windows it scores). Scores are inner products (cosine on
+Every panorama has windows at several FOVs (``WindowConfig.fovs_deg``); each FOV key
+(`app.index.backend.fov_key`) has its own FAISS sub-index in both backends, so a query of known
+FOV searches only the sub-index of the nearest FOV (`app.vision.windows.nearest_fov`, the rule
+the ranking uses to pick the windows it scores). Scores are inner products (cosine on
 L2-normalised vectors).
 """
 
@@ -16,29 +16,8 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-#: Low bits of an exact index's FAISS label hold the window index (up to ~1M per panorama).
-WINDOW_BITS = 20
-#: Sub-indices are keyed by the window FOV rounded to this many decimals (degrees).
-FOV_KEY_DECIMALS = 2
 #: An IVF index needs this many training vectors per list before it is worth training.
 _MIN_TRAIN_PER_LIST = 39
-
-
-def labels_for(panorama_id: int, n_windows: int) -> np.ndarray:
-    """The exact index's labels of a panorama's windows: ``panorama_id << WINDOW_BITS |
-    window_index`` (so removing a panorama is one id range)."""
-    return (np.int64(panorama_id) << WINDOW_BITS) + np.arange(n_windows, dtype=np.int64)
-
-
-def fov_key(fov_deg: float) -> float:
-    """The sub-index key of a window FOV (degrees, rounded to ``FOV_KEY_DECIMALS``)."""
-    return round(float(fov_deg), FOV_KEY_DECIMALS)
-
-
-def fov_groups(fov_deg: np.ndarray) -> dict[float, np.ndarray]:
-    """FOV key -> indices (ascending) of the windows of that FOV."""
-    keys = np.round(np.asarray(fov_deg, dtype=np.float64), FOV_KEY_DECIMALS)
-    return {float(k): np.flatnonzero(keys == k) for k in np.unique(keys)}
 
 
 def new_faiss_index(factory: str, dim: int, train: np.ndarray | None, nprobe: int) -> faiss.Index:

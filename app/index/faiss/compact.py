@@ -32,8 +32,7 @@ from dataclasses import dataclass
 import faiss
 import numpy as np
 
-from app.index.backend import WindowHit
-from app.index.faiss.common import fov_groups
+from app.index.backend import WindowHit, fov_groups
 from app.index.faiss.window_store import WindowStore
 from app.vision.windows import nearest_fov
 

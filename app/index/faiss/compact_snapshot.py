@@ -26,8 +26,7 @@ import faiss
 import numpy as np
 
 from app.core.files import sha256_file
-from app.index.backend import BackendSnapshot, StagedFile, part_path
-from app.index.faiss.common import FOV_KEY_DECIMALS, fov_key
+from app.index.backend import FOV_KEY_DECIMALS, BackendSnapshot, StagedFile, fov_key, part_path
 from app.index.faiss.compact import CompactConfig, CompactIndex
 from app.index.faiss.window_segments import remove_unlisted_segments
 from app.index.faiss.window_store import WindowStore

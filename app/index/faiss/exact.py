@@ -17,8 +17,8 @@ from collections.abc import Iterator
 import faiss
 import numpy as np
 
-from app.index.backend import WindowHit
-from app.index.faiss.common import WINDOW_BITS, fov_groups, labels_for, new_faiss_index
+from app.index.backend import WINDOW_BITS, WindowHit, fov_groups, labels_for
+from app.index.faiss.common import new_faiss_index
 from app.vision.windows import nearest_fov
 
 logger = logging.getLogger(__name__)

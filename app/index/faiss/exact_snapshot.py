@@ -20,8 +20,8 @@ from typing import Any
 import faiss
 import numpy as np
 
-from app.index.backend import BackendSnapshot, StagedFile
-from app.index.faiss.common import FOV_KEY_DECIMALS, fov_key, set_nprobe
+from app.index.backend import FOV_KEY_DECIMALS, BackendSnapshot, StagedFile, fov_key
+from app.index.faiss.common import set_nprobe
 from app.index.faiss.exact import WindowIndex
 
 

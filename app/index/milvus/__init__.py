@@ -1,3 +1,4 @@
-"""The Milvus backend (milvus-lite or a server): `backend` (`MilvusBackend`, `MilvusKind`),
-`client` (the only code that calls pymilvus), `rows` (the row layout), `snapshot` (the manifest
-entry checked against the collection). It imports no FAISS code."""
+"""The Milvus backend (milvus-lite or a server): `backend` (`MilvusBackend`: one collection row
+per window), `kind` (`MilvusKind`: the build, and the snapshot entry checked against the
+collection), `client` (the only code that calls pymilvus), `rows` (the row layout, write
+batches, the GPS prior's box). It imports no FAISS code."""

@@ -17,29 +17,24 @@ a Milvus standalone/cluster server that several API processes share.
   keep theirs). Rows of panoramas it does not hold (another process just added them, or
   leftovers) are dropped from its answers, so every answer is of the panoramas the facade
   synced; rows stay harmless until a rebuild deletes them.
-- **Rebuild** (`MilvusKind.prepare`): upsert in place, then delete the rows of panoramas that
+- **Rebuild** (`kind.MilvusKind.prepare`): upsert in place, then delete the rows of panoramas that
   were held before, were not rebuilt and are not ready in the DB now (another process's fresh
   additions are ready: kept). Other processes keep searching the same rows meanwhile: the
   collection is never emptied (only a new vector dimension, i.e. a new model, recreates it).
-- **Snapshot**: Milvus persists itself; the manifest names the URI and collection and holds
-  the per-FOV window layout. A restore checks the collection's dimension and that it holds
-  every usable panorama with its window count (the ``window == 0`` rows), else says why and
-  the facade rebuilds.
+- **Snapshot** (`kind`): Milvus persists itself; the manifest names the URI and collection and
+  holds the per-FOV window layout.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Iterator
-from pathlib import Path
+from collections.abc import Iterator
 from typing import Any, Protocol
 
 import numpy as np
 
-from app.index.milvus import snapshot as milvus_snapshot
-from app.index.backend import BackendSnapshot, WindowHit, WindowItems
-from app.index.faiss.common import labels_for
-from app.index.milvus.client import MAX_TOPK, MilvusCollection, MilvusConfig
+from app.index.backend import WindowHit, labels_for
+from app.index.milvus.client import MAX_TOPK, MilvusCollection
 from app.index.milvus.rows import Layout, box_expr, layout_of, panorama_rows, row_batches
 from app.vision.windows import nearest_fov
 
@@ -213,62 +208,3 @@ class MilvusBackend:
                        np.array([r["fov_cdeg"] / 100 for r in mine], dtype=np.float32))
             lo = hi
 
-
-class MilvusKind:
-    """Backends on one collection (`MilvusConfig`), positions and the ready set from
-    ``catalog``; one connection, made on first use and shared by its backends."""
-
-    name = MilvusBackend.name
-    #: a build upserts the windows as they stream, holding none
-    streamed = True
-
-    def __init__(self, config: MilvusConfig, catalog: Catalog):
-        self.config, self.catalog = config, catalog
-        self._collection: MilvusCollection | None = None
-
-    @property
-    def collection(self) -> MilvusCollection:
-        if self._collection is None:
-            self._collection = MilvusCollection(self.config)
-        return self._collection
-
-    @property
-    def snapshot_settings(self) -> dict[str, Any]:
-        return {"milvus_uri": self.config.uri, "milvus_collection": self.config.collection}
-
-    def empty(self) -> MilvusBackend:
-        return MilvusBackend(self.collection, self.catalog)
-
-    def prepare(self, items: WindowItems, n_items: int) -> Callable[[], MilvusBackend]:
-        """Phase 1 upserts the windows in batches of panoramas as they stream; phase 2 deletes
-        what the rebuild left behind (module docstring) and flushes milvus-lite."""
-        backend = self.empty()
-        before = milvus_snapshot.held_rows(backend.collection)
-        batch: list[tuple[int, np.ndarray, np.ndarray]] = []
-        for pid, x, fov in items:
-            batch.append((int(pid), np.array(x, dtype=np.float32), np.asarray(fov)))
-            if len(batch) >= 64:
-                backend.write(batch)
-                batch = []
-        backend.write(batch)
-
-        def finish() -> MilvusBackend:
-            for pid, (n_before, _) in before.items():
-                n = backend.windows.get(pid)
-                if n is not None and n_before > n:
-                    backend.collection.delete(f"pk in {labels_for(pid, n_before)[n:].tolist()}")
-            extras = set(before) - set(backend.windows)
-            ready = self.catalog.ready_ids() if extras else None
-            gone = sorted(extras - ready if ready is not None else extras)
-            for lo in range(0, len(gone), 1000):
-                backend.collection.delete(f"panorama_id in {gone[lo:lo + 1000]}")
-            backend.flush()
-            return backend
-
-        return finish
-
-    def stage_snapshot(self, backend: MilvusBackend, index_dir: Path, token: str) -> BackendSnapshot:
-        return milvus_snapshot.stage(backend)  # no files: Milvus persists itself
-
-    def restore(self, index_dir: Path, manifest: dict[str, Any], usable: list[int]) -> MilvusBackend | str:
-        return milvus_snapshot.restore(self.empty(), manifest, usable)

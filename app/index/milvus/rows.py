@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from app.index.faiss.common import fov_groups, labels_for
+from app.index.backend import FOV_KEY_DECIMALS, fov_groups, labels_for
 
 #: A panorama's windows per FOV: ``((fov_key_deg, n_windows), ...)``, FOV ascending.
 Layout = tuple[tuple[float, int], ...]
@@ -27,7 +27,7 @@ def panorama_rows(pid: int, x: np.ndarray, fov_deg: np.ndarray,
     """The rows of one panorama's windows ``x (N, dim)`` of FOVs ``fov_deg (N,)``; a panorama
     without a known position is stored at (0, 0) (its box is then never used: `box_expr`)."""
     lat, lon = position if position is not None else (0.0, 0.0)
-    keys = np.round(np.asarray(fov_deg, dtype=np.float64), 2)  # `faiss_common.fov_key`
+    keys = np.round(np.asarray(fov_deg, dtype=np.float64), FOV_KEY_DECIMALS)  # as `fov_key`
     cdeg = np.rint(keys * 100).astype(np.int64).tolist()
     pks = labels_for(pid, len(x)).tolist()
     n = len(x)
