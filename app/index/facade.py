@@ -6,10 +6,10 @@ the DB says which panoramas are ready (`ready_set`), so the index can always be 
 snapshotted to ``<data_dir>/index/`` (`snapshot`) so a restart need not re-read every file.
 The vectors and the search live in a backend (`backend.IndexBackend`) picked from the
 settings by `backend_choice` (the exact FAISS index, or in compact mode the coarse-to-fine one
-once the database is large); `serving.ServingIndex` holds it behind the lock with the PCA
-whitening, the search and the move to another backend as the database grows. This class adds
-the DB, the descriptor files (`vectors`: whitening fitted on rebuild) and the snapshots, and
-knows no backend by name. A rebuild builds the new backend while the old one serves.
+once the database is large); the index HOLDS a `serving.ServingIndex`, which keeps it behind
+the lock with the PCA whitening, the search and the move to another backend as the database
+grows, and forwards those to it. This class adds the DB, the descriptor files (`vectors`:
+whitening fitted on rebuild) and the snapshots, and knows no backend by name. A rebuild builds the new backend while the old one serves.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
 from sqlalchemy import Engine
 
 from app.core.config import Settings
@@ -34,7 +35,7 @@ logger = logging.getLogger(__name__)
 _LOAD_CHUNK = 256
 
 
-class PanoramaIndex(ServingIndex):
+class PanoramaIndex:
     """Thread-safe index of all windows of all ready panoramas of one model.
 
     ``fingerprint_hash`` is the `VisionModel.fingerprint_hash` of the model serving queries;
@@ -43,7 +44,8 @@ class PanoramaIndex(ServingIndex):
     """
 
     def __init__(self, settings: Settings, fingerprint_hash: str):
-        super().__init__(choose_backends(settings))
+        self._serving = ServingIndex(choose_backends(settings))
+        self._lock = self._serving.lock
         self.settings = settings
         self.fingerprint_hash = fingerprint_hash
         self.descriptors = DescriptorStore(settings)
@@ -56,26 +58,80 @@ class PanoramaIndex(ServingIndex):
         self._generation = 0
         self._tombstones: dict[int, int] = {}
 
+    # --- what the serving index answers ----------------------------------------------------
+    def __len__(self) -> int:
+        """Number of window vectors in the index."""
+        return len(self._serving)
+
+    def __contains__(self, panorama_id: object) -> bool:
+        return panorama_id in self._serving
+
+    @property
+    def n_panoramas(self) -> int:
+        return self._serving.n_panoramas
+
+    @property
+    def panorama_ids(self) -> set[int]:
+        return self._serving.panorama_ids
+
+    @property
+    def dim(self) -> int | None:
+        """Dimension of the vectors in the index (after whitening)."""
+        return self._serving.dim
+
+    @property
+    def is_compact(self) -> bool:
+        """True when the backend of a large database (compact mode's) serves the searches."""
+        return self._serving.is_compact
+
+    @property
+    def fovs_deg(self) -> list[float]:
+        """The window FOVs (sub-index keys, degrees) the index holds, ascending."""
+        return self._serving.fovs_deg
+
+    @property
+    def backend(self) -> IndexBackend:
+        """The backend serving now (read it under no assumption that it stays: a rebuild or an
+        upgrade replaces it)."""
+        return self._serving.backend
+
+    @property
+    def whitening(self) -> PCAWhitening | None:
+        return self._serving.whitening
+
+    def search(self, query_vec: np.ndarray, top_n: int,
+               allowed_ids: set[int] | list[int] | None = None,
+               fov_deg: float | None = None) -> list[tuple[int, float]]:
+        """`ServingIndex.search`: best-first ``(panorama_id, best_window_score)`` of up to
+        ``top_n`` distinct panoramas for the RAW query descriptor."""
+        return self._serving.search(query_vec, top_n, allowed_ids, fov_deg)
+
+    def to_search_space(self, X: np.ndarray) -> np.ndarray:
+        """Raw descriptors ``(N, D)`` -> the space the index compares in (`ServingIndex`)."""
+        return self._serving.to_search_space(X)
+
+    def upgrade_backend_if_due(self) -> bool:
+        """Move to the backend the size calls for (`ServingIndex.upgrade_backend_if_due`)."""
+        return self._serving.upgrade_backend_if_due()
+
     # --- building ------------------------------------------------------------------------
     def _add(self, pid: int, stored: StoredDescriptors) -> None:
         """Add (or replace) one panorama's windows (caller holds the lock)."""
         raw_dim = stored.windows.dim
-        if self._input_dim is not None and raw_dim != self._input_dim:
-            logger.warning(
-                "panorama %d has %d-dim descriptors, the index %d: left out", pid, raw_dim, self._input_dim
-            )
+        if not self._serving.admits_dim(raw_dim):
+            logger.warning("panorama %d has %d-dim descriptors, the index %d: left out", pid,
+                           raw_dim, self._serving.input_dim)
             self._skipped.add(pid)
             return
         # The backend's add replaces a panorama it holds (in place: a shared Milvus collection
         # never lacks it meanwhile); its cached descriptors may have changed (re-extraction).
         self.descriptor_cache.forget(pid)
-        if self._input_dim is None:
-            self._input_dim = raw_dim
-        self._add_vectors(pid, vectors.index_vectors(stored, self.whitening), stored.windows.fov_deg)
+        self._serving.add_vectors(pid, vectors.index_vectors(stored, self.whitening),
+                                  stored.windows.fov_deg)
 
     def _remove_locked(self, pid: int) -> bool:
         self.descriptor_cache.forget(pid)  # its descriptors may change (re-extraction)
-        return super()._remove_locked(pid)
+        return self._serving.remove(pid)
 
     def _usable(self, engine: Engine) -> tuple[dict[int, str | None], list[int], list[int]]:
         """The DB's ready panoramas (id -> fingerprint), and those ``(usable, stale)``."""
@@ -87,7 +143,7 @@ class PanoramaIndex(ServingIndex):
                         skipped: set[int]) -> None:
         """Serve a rebuild's or a snapshot's ``backend``, in step with the DB at ``summary``
         (caller holds the lock)."""
-        self._install(backend, input_dim, whitening)
+        self._serving.install(backend, input_dim, whitening)
         self.descriptor_cache.clear()
         self._summary, self._skipped = summary, skipped
         self._tombstones.clear()
@@ -102,7 +158,7 @@ class PanoramaIndex(ServingIndex):
                 "%d ready panorama(s) were described by another model (ids %s...): skipped; run "
                 "`panoloc reindex --re-extract`", len(stale), stale[:10],
             )
-        kind = self.backends.for_size(len(usable))
+        kind = self._serving.backends.for_size(len(usable))
         whitening_dim = self.settings.whitening_dim if self.settings.whitening else None
         built = vectors.build_backend(kind, self.descriptors, usable, whitening_dim)
         with self._lock:
@@ -172,16 +228,17 @@ class PanoramaIndex(ServingIndex):
         """Write the index to ``<data_dir>/index/`` atomically: staged under the lock, written
         without it (`app.index.snapshot`). `StorageError` when it cannot be written."""
         with self._lock:
-            state = snapshot.Snapshot(self.backend, self._input_dim, self.whitening)
+            backend = self.backend
+            state = snapshot.Snapshot(backend, self._serving.input_dim, self.whitening)
             staged = snapshot.stage(self.index_dir, self._snapshot_key, state,
-                                    self.backends.kinds[self.backend.name])
+                                    self._serving.backends.kinds[backend.name])
         snapshot.commit(self.index_dir, staged)
 
     def _try_load_snapshot(self, engine: Engine) -> str | None:
         """Load the snapshot if it is exactly right for the DB and model; else the reason."""
         summary = ready_set.summary(engine)
         _, usable, _ = self._usable(engine)
-        loaded = snapshot.load(self.index_dir, self._snapshot_key, usable, self.backends.kinds)
+        loaded = snapshot.load(self.index_dir, self._snapshot_key, usable, self._serving.backends.kinds)
         if isinstance(loaded, str):
             return loaded
         with self._lock:

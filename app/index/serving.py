@@ -1,5 +1,5 @@
-"""`ServingIndex`: the in-memory half of `facade.PanoramaIndex`, knowing neither the DB nor the
-descriptor files: the serving backend (`backend.IndexBackend`) behind one lock, the PCA
+"""`ServingIndex`: the in-memory part of `facade.PanoramaIndex` (which holds one), knowing
+neither the DB nor the descriptor files: the serving backend (`backend.IndexBackend`) behind one lock, the PCA
 whitening it compares in (applied to every query: `vectors.to_search_space`), the sizes, the
 search, and the move to another backend while searches go on (`upgrade_backend_if_due`).
 
@@ -25,8 +25,9 @@ logger = logging.getLogger(__name__)
 
 
 class ServingIndex:
-    """Thread-safe: every call takes the (re-entrant) lock. ``backends`` says which backend
-    kinds may serve; an index starts with an empty one of the base kind."""
+    """Thread-safe: every call takes the (re-entrant) lock, which a holder takes too (`lock`)
+    to make several calls one step. ``backends`` says which backend kinds may serve; an index
+    starts with an empty one of the base kind."""
 
     def __init__(self, backends: BackendChoice):
         self.backends = backends
@@ -36,6 +37,16 @@ class ServingIndex:
         self._lock = threading.RLock()
         #: While the backend is being upgraded: the adds and removes since.
         self._changes: list[tuple[int, np.ndarray | None, np.ndarray | None]] | None = None
+
+    @property
+    def lock(self) -> threading.RLock:
+        """The lock every call takes (re-entrant)."""
+        return self._lock
+
+    @property
+    def input_dim(self) -> int | None:
+        """Dimension of the raw descriptors (and queries) the index takes; None while empty."""
+        return self._input_dim
 
     # --- sizes -------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -71,23 +82,33 @@ class ServingIndex:
             return self.backend.fovs_deg
 
     # --- changing ------------------------------------------------------------------------
-    def _install(self, backend: IndexBackend, input_dim: int | None,
-                 whitening: PCAWhitening | None) -> None:
-        """Serve ``backend`` from now on (caller holds the lock); an upgrade under way is void."""
-        self._changes = None
-        self.backend, self._input_dim, self.whitening = backend, input_dim, whitening
+    def install(self, backend: IndexBackend, input_dim: int | None,
+                whitening: PCAWhitening | None) -> None:
+        """Serve ``backend`` from now on; an upgrade under way is void."""
+        with self._lock:
+            self._changes = None
+            self.backend, self._input_dim, self.whitening = backend, input_dim, whitening
 
-    def _add_vectors(self, pid: int, x: np.ndarray, fov_deg: np.ndarray) -> None:
-        """Add (or replace) one panorama's windows, already in the search space (caller holds
-        the lock)."""
-        self.backend.add(pid, x, fov_deg)
-        if self._changes is not None:
-            self._changes.append((pid, x, np.asarray(fov_deg)))
+    def admits_dim(self, raw_dim: int) -> bool:
+        """Whether raw descriptors of ``raw_dim`` fit the index (the first added sets it)."""
+        with self._lock:
+            if self._input_dim is None:
+                self._input_dim = raw_dim
+            return raw_dim == self._input_dim
 
-    def _remove_locked(self, pid: int) -> bool:
-        if self._changes is not None:
-            self._changes.append((pid, None, None))
-        return self.backend.remove(pid)
+    def add_vectors(self, pid: int, x: np.ndarray, fov_deg: np.ndarray) -> None:
+        """Add (or replace) one panorama's windows, already in the search space."""
+        with self._lock:
+            self.backend.add(pid, x, fov_deg)
+            if self._changes is not None:
+                self._changes.append((pid, x, np.asarray(fov_deg)))
+
+    def remove(self, pid: int) -> bool:
+        """Forget one panorama's windows; True when the index held it."""
+        with self._lock:
+            if self._changes is not None:
+                self._changes.append((pid, None, None))
+            return self.backend.remove(pid)
 
     def upgrade_backend_if_due(self) -> bool:
         """Move the index to the backend its size calls for (see the module docstring); True
