@@ -288,7 +288,7 @@ class PipelineRanker:
         from dataclasses import replace
 
         from app.core.config import Settings
-        from app.core.geo import median_nearest_neighbour_m
+        from app.common.geo import median_nearest_neighbour_m
         from app.services.model import VisionModel
         from app.storage import DescriptorStore
         from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m

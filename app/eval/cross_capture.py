@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from app.core.geo import haversine_m
+from app.common.geo import haversine_m
 from app.eval.dataset import (
     CROSS_CAPTURE_COMMENT,
     CROSS_CAPTURE_LABEL,

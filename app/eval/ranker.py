@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.core.geo import median_nearest_neighbour_m
+from app.common.geo import median_nearest_neighbour_m
 from app.eval.methods import LocalPass, MethodSpec, SlidingPass
 from app.services.model import VisionModel
 from app.vision.ranking import confidence

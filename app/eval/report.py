@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.geo import haversine_m
+from app.common.geo import haversine_m
 from app.eval.dataset import SANITY_LABEL, heading_error_deg
 
 logger = logging.getLogger(__name__)

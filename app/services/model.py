@@ -24,7 +24,7 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
-from app.vision.local.geometry import VerifyConfig
+from app.vision.local.verify_config import VerifyConfig
 from app.vision.local.detection import extract_panorama_local, extract_query_local
 from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
 from app.vision.ranking.localize import rank_candidates

@@ -34,7 +34,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.config import Settings
-from app.core.geo import EARTH_RADIUS_M, haversine_m
+from app.common.geo import EARTH_RADIUS_M, haversine_m
 from app.exceptions import InvalidInputError, StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus

@@ -15,7 +15,7 @@ import threading
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.core.geo import median_nearest_neighbour_m
+from app.common.geo import median_nearest_neighbour_m
 from app.models import Panorama, PanoramaStatus
 from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.core.geo import haversine_m
+from app.common.geo import haversine_m
 from app.eval.dataset import (
     SANITY_COMMENT,
     heading_error_deg,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from app.core.db import session_scope
-from app.core.geo import EARTH_RADIUS_M
+from app.common.geo import EARTH_RADIUS_M
 from app.models import Panorama, PanoramaStatus
 from app.services import spacing
 

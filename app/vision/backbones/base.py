@@ -142,26 +142,6 @@ def resolve_dtype(dtype: str, device: str = "cpu") -> str:
     return dtype
 
 
-def create_backbone(name: str, conf: dict[str, Any] | None = None, device: str = "cpu",
-                    dtype: str = "float32") -> Backbone:
-    """Instantiate the backbone registered as ``name`` (eval mode, on ``device``, its
-    weights and computation in ``dtype``: a `DTYPES` name or ``auto``, `resolve_dtype`).
-    bfloat16 keeps float32's range with an 8-bit mantissa: on a CPU with AVX512-BF16 or AMX,
-    oneDNN runs the convolutions ~1.7x faster (the bundled Lite0 on a panorama band: 261 vs
-    437 ms), its windows with a cosine of 0.9995 with float32's (median; bench/cnn_dtype.py);
-    elsewhere oneDNN emulates it (not timed here)."""
-    dtype = resolve_dtype(dtype, device)
-    from app.vision import backbones as _  # noqa: F401  (registers the built-in backbones)
-
-    try:
-        cls = BACKBONES[name]
-    except KeyError:
-        raise ValueError(
-            f"unknown backbone {name!r}; valid names: {', '.join(sorted(BACKBONES))}"
-        ) from None
-    return cls(conf).to(device=device, dtype=DTYPES[dtype]).eval()
-
-
 # --- weights files ---------------------------------------------------------------------------
 
 

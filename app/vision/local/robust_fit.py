@@ -22,13 +22,11 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-if TYPE_CHECKING:  # a type only: geometry imports this module
-    from app.vision.local.geometry import VerifyConfig
+from app.vision.local.verify_config import VerifyConfig
 
 logger = logging.getLogger(__name__)
 

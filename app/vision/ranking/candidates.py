@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from app.vision import heading
-from app.vision.local.geometry import VerifyConfig
+from app.vision.local.verify_config import VerifyConfig
 from app.vision.heading import HeadingEstimate
 from app.vision.local.features import PanoramaLocalFeatures
 from app.vision.query import QueryFeatures

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.core.geo import haversine_m
+from app.common.geo import haversine_m
 from app.vision.ranking.candidates import RankOptions
 
 #: Fusion compares with the query's top this many candidates (by CNN score): their median is

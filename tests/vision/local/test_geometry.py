@@ -9,8 +9,6 @@ import numpy as np
 import pytest
 
 from app.vision.local.geometry import (
-    MODELS,
-    VerifyConfig,
     Verification,
     decisive,
     gate,
@@ -20,6 +18,7 @@ from app.vision.local.geometry import (
     verify_candidate,
     verify_candidates,
 )
+from app.vision.local.verify_config import MODELS, VerifyConfig
 from app.vision.local.detection import extract_panorama_local, extract_query_local
 from app.vision.projection import render_perspective
 from tests.support.images import SPOILS, spoiled

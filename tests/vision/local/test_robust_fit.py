@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from app.vision.local.geometry import VerifyConfig
+from app.vision.local.verify_config import VerifyConfig
 from app.vision.local.features import lonlat_to_bearing
 from app.vision.local.robust_fit import axis_angles_deg, fit_rotation, fit_tangent
 

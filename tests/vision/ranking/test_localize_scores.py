@@ -7,7 +7,7 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from app.core.geo import EARTH_RADIUS_M
+from app.common.geo import EARTH_RADIUS_M
 from app.vision.backbones import create_backbone
 from app.vision.ranking.fusion import fusion_gains, neighbour_radius_m
 from app.vision.ranking.localize import final_order, fusion_stage, rank_candidates, score_windows

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from app.core.geo import EARTH_RADIUS_M, haversine_m
+from app.common.geo import EARTH_RADIUS_M, haversine_m
 
 
 def test_known_distances():
@@ -26,7 +26,7 @@ def test_broadcasts_over_arrays():
 
 
 def test_median_nearest_neighbour_spacing():
-    from app.core.geo import median_nearest_neighbour_m
+    from app.common.geo import median_nearest_neighbour_m
 
     step_deg = np.degrees(10.0 / EARTH_RADIUS_M)  # 10 m of latitude
     lat = 47.0 + step_deg * np.arange(7)  # a line, 10 m apart
