@@ -288,10 +288,9 @@ class PipelineRanker:
         from dataclasses import replace
 
         from app.core.config import Settings
-        from app.common.geo import median_nearest_neighbour_m
         from app.services.model import VisionModel
         from app.storage import DescriptorStore
-        from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
+        from app.vision.ranking.fusion import fusion_radius_from_positions
 
         self.settings = Settings(data_dir=real.descriptors_dir.parent)
         self.model = VisionModel.from_settings(self.settings)
@@ -305,15 +304,16 @@ class PipelineRanker:
         self.band_cols_per_shift = bands.shape[3] // min(len(b) for b in syn.blocks)
         self.sigma = sigma
         self.meta = self.stored[0].windows
-        spacing = median_nearest_neighbour_m(real.lat.tolist(), real.lon.tolist(),
-                                             cap_m=FUSION_RADIUS_MAX_M / 2)
         self.options = self.model.rank_options
         if self.options.neighbour_fusion:
-            self.options = replace(self.options, fusion_radius_m=neighbour_radius_m(spacing))
+            self.options = replace(self.options, fusion_radius_m=fusion_radius_from_positions(
+                real.lat.tolist(), real.lon.tolist()))
 
     def candidate(self, pid: int):
+        from dataclasses import replace
+
         from app.vision.local.features import PanoramaLocalFeatures
-        from app.vision.ranking.candidates import Candidate
+        from app.vision.ranking.candidates import candidate_from
         from app.vision.windows import WindowSet
 
         syn = self.syn
@@ -322,12 +322,11 @@ class PipelineRanker:
         w = self.meta
         windows = WindowSet(syn.windows(np.array([pid]))[0], w.yaw_deg, w.fov_deg, w.width_cells,
                             w.start_cell)
+        # The synthetic windows are the index's vectors already (no whitening here).
         if pid < syn.n_real:
-            return Candidate(key=pid, windows=windows, band=stored.band,
-                             band_top_cell=stored.band_top_cell,
-                             map_height_cells=stored.map_height_cells, pano_heading_deg=None,
-                             local_features=stored.local_features,
-                             lat=float(self.real.lat[pid]), lon=float(self.real.lon[pid]))
+            return candidate_from(pid, windows, None, band=stored,
+                                  local_features=stored.local_features,
+                                  position=(self.real.lat[pid], self.real.lon[pid]))
         rng = np.random.default_rng(pid)
         band = np.roll(stored.band, -shift * self.band_cols_per_shift, axis=2)
         band = band + self.sigma * self.band_spread * rng.standard_normal(band.shape, np.float32)
@@ -335,9 +334,8 @@ class PipelineRanker:
         if local is not None:
             local = PanoramaLocalFeatures(local.lonlat_deg[rng.permutation(len(local))],
                                           local.descriptors)
-        return Candidate(key=pid, windows=windows, band=band, band_top_cell=stored.band_top_cell,
-                         map_height_cells=stored.map_height_cells, pano_heading_deg=None,
-                         local_features=local)
+        return candidate_from(pid, windows, None, band=replace(stored, band=band),
+                              local_features=local)
 
     def top1(self, query, hits: list[int]) -> int | None:
         if not hits:

@@ -8,15 +8,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.common.geo import median_nearest_neighbour_m
 from app.eval.methods import LocalPass, MethodSpec, SlidingPass
+from app.index.vectors import to_search_space
 from app.services.model import VisionModel
-from app.vision.ranking import confidence
-from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 from app.vision.query import QueryFeatures
-from app.vision.ranking.candidates import Candidate, RankedCandidate
+from app.vision.ranking import confidence
+from app.vision.ranking.candidates import RankedCandidate, candidate_from
+from app.vision.ranking.fusion import fusion_radius_from_positions
 from app.vision.whitening import PCAWhitening
-from app.vision.windows import WindowSet
+from app.vision.windows import WindowSet, nearest_fov
 
 
 class WindowMatrix:
@@ -65,40 +65,35 @@ class Ranker:
         self.model = model
         self.spec = spec
         if pano_latlon is not None and spec.rank_options.neighbour_fusion:
-            spacing = median_nearest_neighbour_m(pano_latlon[:, 0], pano_latlon[:, 1],
-                                                 cap_m=FUSION_RADIUS_MAX_M / 2)
             self.spec = replace(spec, rank_options=replace(
-                spec.rank_options, fusion_radius_m=neighbour_radius_m(spacing)))
+                spec.rank_options,
+                fusion_radius_m=fusion_radius_from_positions(pano_latlon[:, 0], pano_latlon[:, 1])))
         self.whitening = whitening
-        self.sets = [replace(s, descriptors=self.to_search_space(s.descriptors)) for s in sets]
-        self.matrix = WindowMatrix(self.sets)
-        self.candidates = []
-        for i, ws in enumerate(self.sets):
-            feat = sliding.features[i] if sliding is not None else None
-            self.candidates.append(Candidate(
-                key=i, windows=ws,
-                band=None if feat is None else feat.band,
-                band_top_cell=0 if feat is None else feat.band_top_cell,
-                map_height_cells=0 if feat is None else feat.map_height_cells,
-                pano_heading_deg=pano_headings_deg[i],
-                load_image=(lambda im=images[i]: im),
+        self.candidates = [
+            candidate_from(
+                i, ws, self.to_search_space,
+                band=sliding.features[i] if sliding is not None else None,
                 local_features=None if local is None else local.features[i],
-                lat=None if pano_latlon is None else float(pano_latlon[i, 0]),
-                lon=None if pano_latlon is None else float(pano_latlon[i, 1]),
-            ))
+                position=None if pano_latlon is None else (pano_latlon[i, 0], pano_latlon[i, 1]),
+                pano_heading_deg=pano_headings_deg[i], load_image=(lambda im=images[i]: im),
+            )
+            for i, ws in enumerate(sets)
+        ]
+        self.sets = [c.windows for c in self.candidates]  # in the search space
+        self.matrix = WindowMatrix(self.sets)
         self._fovs = np.unique(np.concatenate([s.fov_deg for s in self.sets]))
 
     def to_search_space(self, X: np.ndarray) -> np.ndarray:
         """Raw descriptors -> the space this row's windows are compared in (its whitening's,
-        if any), as `PanoramaIndex.to_search_space` does for the service."""
-        return X if self.whitening is None else self.whitening.apply(X)
+        if any): the index's own mapping (`app.index.vectors.to_search_space`)."""
+        return to_search_space(X, self.whitening)
 
     def _window_mask(self, query: QueryFeatures) -> np.ndarray | None:
         """Only the windows that localize scores compete (`RankOptions.scoring_fov_deg`)."""
         fov_deg = self.spec.rank_options.scoring_fov_deg(query)
         if fov_deg is None or len(self._fovs) < 2:
             return None
-        nearest = self._fovs[int(np.argmin(np.abs(self._fovs - fov_deg)))]
+        nearest = nearest_fov(self._fovs, fov_deg)
         return np.concatenate([s.fov_deg == nearest for s in self.sets])
 
     def rank(self, query: QueryFeatures, max_n: int, exclude: frozenset[int] = frozenset()

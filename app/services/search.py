@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -43,7 +44,7 @@ from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image, probe_image
-from app.vision.ranking.candidates import Candidate, RankedCandidate
+from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
 from app.vision.query import choose_fov, query_size_px
 
 logger = logging.getLogger(__name__)
@@ -138,6 +139,38 @@ def group_positions(ranked: list[RankedCandidate], rows: dict[int, Panorama], me
     return positions
 
 
+class StageTimes:
+    """The timing ledger of one query: milliseconds per stage (``decode``, ``cnn``, ``search``,
+    ``load``, ``verify``, ``rank``; a stage met twice, e.g. by a widening, adds up) and the
+    ``total``. `lap` charges the time since the previous lap (or `restart`) to a stage."""
+
+    def __init__(self) -> None:
+        self.started = self._since = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.add(stage, (now - self._since) * 1000.0)
+        self._since = now
+
+    def restart(self) -> None:
+        """Charge nothing for the time since the last lap."""
+        self._since = time.perf_counter()
+
+    def add(self, stage: str, ms: float) -> None:
+        self.ms[stage] = self.ms.get(stage, 0.0) + ms
+
+    def move(self, ms: float, from_stage: str, to_stage: str) -> None:
+        """Re-book ``ms`` of ``from_stage`` as ``to_stage`` (a part timed inside another)."""
+        self.ms[from_stage] -= ms
+        self.add(to_stage, ms)
+
+    def public(self) -> QueryTimingsPublic:
+        self.ms.setdefault("search", 0.0)
+        self.ms["total"] = (time.perf_counter() - self.started) * 1000.0
+        return QueryTimingsPublic(**{k: round(v, 2) for k, v in self.ms.items()})
+
+
 def locate(
     session: Session,
     settings: Settings,
@@ -151,25 +184,17 @@ def locate(
     prior: GpsPrior | None = None,
 ) -> QueryResponsePublic:
     """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes)."""
-    started = time.perf_counter()
-    timings: dict[str, float] = {}
-
-    def lap(name: str, since: float) -> float:
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + (now - since) * 1000.0
-        return now
-
-    t = time.perf_counter()
+    times = StageTimes()
     check_query_shape(settings, *probe_image(photo).upright_size)  # from the header
     decoded = decode_image(photo, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
     fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
     check_query_shape(settings, decoded.width, decoded.height, fov, model.pano_width_px,
                       model.backbone.output_stride)
-    t = lap("decode", t)
+    times.lap("decode")
     query = model.describe_query(decoded.rgb, fov, fov_source, with_local=False)
     # The ranking compares the query with windows in the index's space (whitened or not).
     query = replace(query, search_descriptor=index.to_search_space(query.descriptor[None])[0])
-    t = lap("cnn", t)
+    times.lap("cnn")
     # The query's local features are extracted while the index is searched (another core).
     local_job = (model.submit_query_local(decoded.rgb, fov)
                  if model.rank_options.geometric_verification else None)
@@ -186,24 +211,21 @@ def locate(
         for _ in range(MAX_WIDENINGS + 1):
             hits = index.search(query.descriptor, n_candidates, allowed_ids=allowed,
                                 fov_deg=scoring_fov_deg)
-            t = lap("search", t)
+            times.lap("search")
             rows = _rows(session, [pid for pid, _ in hits])
-            candidates = [
-                _candidate(index, cache, rows[pid], model.pano_width_px)
-                for pid, _ in hits if pid in rows
-            ]
-            candidates = [c for c in candidates if c is not None]
-            t = lap("load", t)
+            candidates = _candidates(index, cache, [rows[pid] for pid, _ in hits if pid in rows],
+                                     model.pano_width_px)
+            times.lap("load")
             if local_job is not None and query.local is None:
-                local, timings["verify"] = local_job.result()
+                local, verify_ms = local_job.result()
+                times.ms["verify"] = verify_ms
                 query = replace(query, local=local)
-                t = time.perf_counter()  # its own time (overlapping the search) is "verify"
+                times.restart()  # its own time (overlapping the search) is "verify"
             stage_ms: dict[str, float] = {}
             ranked = model.rank(query, candidates, options, timings_ms=stage_ms)
-            t = lap("rank", t)
+            times.lap("rank")
             if "verify" in stage_ms:  # reported under "verify"; "rank" is the other stages
-                timings["rank"] -= stage_ms["verify"]
-                timings["verify"] = timings.get("verify", 0.0) + stage_ms["verify"]
+                times.move(stage_ms["verify"], "rank", "verify")
             positions = group_positions(ranked, rows, settings.position_merge_m)
             # Enough positions, or nothing more to fetch: done.
             if len(positions) >= top_n or len(hits) < n_candidates:
@@ -211,12 +233,9 @@ def locate(
             n_candidates *= 4
     if local_job is not None:
         local_job.cancel()  # not needed after all (nothing to rank) and not started yet
-    timings.setdefault("search", 0.0)
-    results = [_result(p, prior, fov) for p in positions[:top_n]]
-    timings["total"] = (time.perf_counter() - started) * 1000.0
     return QueryResponsePublic(
-        results=results,
-        timings_ms=QueryTimingsPublic(**{k: round(v, 2) for k, v in timings.items()}),
+        results=[_result(p, prior, fov) for p in positions[:top_n]],
+        timings_ms=times.public(),
         model=f"{model.name}+{settings.pooling}",
         fov_deg=fov,
         fov_source=fov_source,
@@ -230,34 +249,35 @@ def _rows(session: Session, ids: list[int]) -> dict[int, Panorama]:
     return {p.id: p for p in session.scalars(select(Panorama).where(Panorama.id.in_(ids)))}
 
 
-def _candidate(
-    index: PanoramaIndex, cache: PanoramaCache, row: Panorama, pano_width_px: int
-) -> Candidate | None:
-    try:
-        stored = index.descriptor_cache.load(row.id)
-    except StorageError as exc:  # deleted (or its file lost) between search and now
-        logger.warning("panorama %s left out of this answer: %s", row.id, exc.message)
-        return None
-    # In the index's space, like the query's search_descriptor (see `locate`).
-    windows = replace(stored.windows, descriptors=index.to_search_space(stored.windows.descriptors))
+def _candidates(index: PanoramaIndex, cache: PanoramaCache, rows: list[Panorama],
+                pano_width_px: int) -> list[Candidate]:
+    """The candidates of the panoramas of ``rows`` (in order) whose descriptors can be read."""
+    candidates = []
+    for row in rows:
+        try:
+            stored = index.descriptor_cache.load(row.id)
+        except StorageError as exc:  # deleted (or its file lost) between search and now
+            logger.warning("panorama %s left out of this answer: %s", row.id, exc.message)
+            continue
+        candidates.append(candidate_from(
+            # In the index's space, like the query's search_descriptor (see `locate`).
+            row.id, stored.windows, index.to_search_space,
+            band=stored, local_features=stored.local_features, position=(row.lat, row.lon),
+            pano_heading_deg=row.heading_deg, load_image=_image_loader(cache, row, pano_width_px),
+        ))
+    return candidates
+
+
+def _image_loader(cache: PanoramaCache, row: Panorama,
+                  pano_width_px: int) -> Callable[[], np.ndarray] | None:
+    """The panorama's image at the ranking's width, or None when its file is gone (the
+    rendering stages then skip the candidate)."""
     image_path = row.image_path
     try:
         has_image = cache.image_store.path(image_path).is_file()
     except StorageError:
         has_image = False
-    return Candidate(
-        key=row.id,
-        windows=windows,
-        band=stored.band,
-        band_top_cell=stored.band_top_cell,
-        map_height_cells=stored.map_height_cells,
-        pano_heading_deg=row.heading_deg,
-        # Rendering stages skip a candidate whose original image is gone.
-        load_image=(lambda: cache.get(image_path, pano_width_px)) if has_image else None,
-        local_features=stored.local_features,
-        lat=row.lat,
-        lon=row.lon,
-    )
+    return (lambda: cache.get(image_path, pano_width_px)) if has_image else None
 
 
 def _result(position: _Position, prior: GpsPrior | None, query_fov_deg: float) -> QueryResultPublic:

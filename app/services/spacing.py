@@ -1,8 +1,8 @@
 """The database's own panorama spacing, for the fusion stage's neighbour radius.
 
-``app.vision.ranking.fusion.neighbour_radius_m`` turns the median nearest-neighbour distance between
-ready panoramas into the radius within which two panoramas count as captures of one place.
-That median is a slow statistic of the database: it is computed from every ready panorama's
+``app.vision.ranking.fusion.fusion_radius_from_positions`` turns the positions of the ready
+panoramas (their median nearest-neighbour distance) into the radius within which two
+panoramas count as captures of one place. That median is a slow statistic of the database: it is computed from every ready panorama's
 position once, and again only when the number of ready panoramas has changed by more than
 ``RECOMPUTE_FRACTION`` (one ``count(*)`` per search otherwise; the computation itself takes
 some 20-50 ms at 10k panoramas).
@@ -15,9 +15,8 @@ import threading
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.common.geo import median_nearest_neighbour_m
 from app.models import Panorama, PanoramaStatus
-from app.vision.ranking.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
+from app.vision.ranking.fusion import fusion_radius_from_positions
 
 #: Recompute when the ready count has moved by more than this fraction (or from < 2).
 RECOMPUTE_FRACTION = 0.05
@@ -48,10 +47,7 @@ def fusion_radius_m(session: Session) -> float:
     rows = session.execute(
         select(Panorama.lat, Panorama.lon).where(Panorama.status == PanoramaStatus.READY.value)
     ).all()
-    # Distances above half the maximum radius all give the maximum: capped there (exact).
-    spacing = median_nearest_neighbour_m([r.lat for r in rows], [r.lon for r in rows],
-                                         cap_m=FUSION_RADIUS_MAX_M / 2)
-    radius = neighbour_radius_m(spacing)
+    radius = fusion_radius_from_positions([r.lat for r in rows], [r.lon for r in rows])
     with _lock:
         _cache[key] = (len(rows), radius)
     return radius

@@ -23,8 +23,8 @@ def _add(engine, n: int, start: int, step_m: float, status: str = PanoramaStatus
 def test_radius_is_twice_the_spacing_and_recomputed_only_on_real_change(db_engine, monkeypatch):
     monkeypatch.setattr(spacing, "_cache", {})
     calls = []
-    real = spacing.median_nearest_neighbour_m
-    monkeypatch.setattr(spacing, "median_nearest_neighbour_m",
+    real = spacing.fusion_radius_from_positions
+    monkeypatch.setattr(spacing, "fusion_radius_from_positions",
                         lambda *a, **k: calls.append(1) or real(*a, **k))
     with session_scope(db_engine) as session:
         assert spacing.fusion_radius_m(session) == 40.0  # empty: no spacing, the maximum

@@ -6,8 +6,8 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -36,6 +36,49 @@ class Candidate:
     local_features: PanoramaLocalFeatures | None = None
     lat: float | None = None
     lon: float | None = None
+
+
+class FeatureBand(Protocol):
+    """A panorama's stored feature band (`app.storage.StoredDescriptors`,
+    `app.vision.panorama.PanoramaFeatures`): what the spatial stage scores a query map on."""
+
+    band: np.ndarray
+    band_top_cell: int
+    map_height_cells: int
+
+
+def candidate_from(
+    key: Any,
+    windows: WindowSet,
+    to_search_space: Callable[[np.ndarray], np.ndarray] | None,
+    *,
+    band: FeatureBand | None = None,
+    local_features: PanoramaLocalFeatures | None = None,
+    position: tuple[float, float] | None = None,
+    pano_heading_deg: float | None = None,
+    load_image: Callable[[], np.ndarray] | None = None,
+) -> Candidate:
+    """THE way a panorama's stored windows and position become a `Candidate` (the service's
+    search, `panoloc eval`'s `Ranker`, bench/): ``windows`` mapped by ``to_search_space`` into
+    the space the query's ``search_descriptor`` is in (the index's,
+    `app.index.vectors.to_search_space`; None: they are in it already), the feature ``band``
+    for the spatial stage, ``local_features`` for the geometric one, ``position`` ``(lat, lon)``
+    (WGS84 degrees) for the fusion, ``load_image`` for the rendering stages; each stage skips
+    a candidate without what it needs."""
+    if to_search_space is not None:
+        windows = replace(windows, descriptors=to_search_space(windows.descriptors))
+    return Candidate(
+        key=key,
+        windows=windows,
+        band=None if band is None else band.band,
+        band_top_cell=0 if band is None else band.band_top_cell,
+        map_height_cells=0 if band is None else band.map_height_cells,
+        pano_heading_deg=pano_heading_deg,
+        load_image=load_image,
+        local_features=local_features,
+        lat=None if position is None else float(position[0]),
+        lon=None if position is None else float(position[1]),
+    )
 
 
 @dataclass(frozen=True)

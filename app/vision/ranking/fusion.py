@@ -26,7 +26,8 @@ best neighbour's score`` lowered the twin-free cross-capture R@1 at 640 px from 
   and never lifts a candidate that the CNN clearly ranked lower;
 - neighbours are other candidates ``fusion_min_m < d <= fusion_radius_m`` away: none
   within the service's position merge radius (those are merged into one position, the
-  same viewpoint twice), the radius from the database's spacing (``neighbour_radius_m``);
+  same viewpoint twice), the radius from the database's spacing
+  (``fusion_radius_from_positions``);
 - decisively verified candidates are not fused (their score is on the verified scale);
   a verified neighbour gives evidence with its CNN score; a fused score is capped at 1.
 
@@ -37,7 +38,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.common.geo import haversine_m
+from app.common.geo import haversine_m, median_nearest_neighbour_m
 from app.vision.ranking.candidates import RankOptions
 
 #: Fusion compares with the query's top this many candidates (by CNN score): their median is
@@ -56,6 +57,16 @@ def neighbour_radius_m(median_spacing_m: float | None) -> float:
     if median_spacing_m is None or not np.isfinite(median_spacing_m):
         return FUSION_RADIUS_MAX_M
     return float(np.clip(2.0 * median_spacing_m, FUSION_RADIUS_MIN_M, FUSION_RADIUS_MAX_M))
+
+
+def fusion_radius_from_positions(lat_deg, lon_deg) -> float:
+    """The fusion radius (metres) of a database whose panoramas stand at ``lat_deg`` /
+    ``lon_deg`` (WGS84 degrees, one entry per panorama): `neighbour_radius_m` of their median
+    nearest-neighbour spacing. The one rule of the service (`app.services.spacing`, cached
+    per database), `panoloc eval` (`app.eval.ranker`) and bench/."""
+    # Distances above half the maximum radius all give the maximum: capped there (exact).
+    return neighbour_radius_m(median_nearest_neighbour_m(lat_deg, lon_deg,
+                                                         cap_m=FUSION_RADIUS_MAX_M / 2))
 
 
 def fusion_gains(

@@ -9,7 +9,7 @@ import pytest
 
 from app.common.geo import EARTH_RADIUS_M
 from app.vision.backbones import create_backbone
-from app.vision.ranking.fusion import fusion_gains, neighbour_radius_m
+from app.vision.ranking.fusion import fusion_gains, fusion_radius_from_positions, neighbour_radius_m
 from app.vision.ranking.localize import final_order, fusion_stage, rank_candidates, score_windows
 from app.vision.panorama import PanoramaConfig, extract_panorama
 from app.vision.pooling import create_pooling
@@ -114,6 +114,13 @@ def test_the_radius_follows_the_database_spacing():
     assert neighbour_radius_m(12.0) == 24.0
     assert neighbour_radius_m(100.0) == 40.0
     assert neighbour_radius_m(None) == 40.0
+
+
+def test_the_radius_from_positions_is_twice_their_median_spacing():
+    # Five panoramas 10 m apart on one east-west line: the median nearest neighbour is 10 m.
+    lons = [_east(10.0 * k) for k in range(5)]
+    assert fusion_radius_from_positions([LAT0] * 5, lons) == pytest.approx(20.0, abs=0.01)
+    assert fusion_radius_from_positions([LAT0], [LON0]) == 40.0  # one panorama: the maximum
 
 
 # --- final order and the score scale, through the pipeline -------------------------------------
