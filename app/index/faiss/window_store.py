@@ -1,7 +1,7 @@
 """`WindowStore`: every window vector of every indexed panorama, memory-mapped from immutable
 segment files (`window_segments`: int8 codes with one scale per row where that holds the
 windows exactly -- the descriptor files' own values --, else float16), for the exact second
-stage of the compact index (`faiss_compact`).
+stage of the compact index (`faiss.compact`).
 
 The compact index keeps only a compressed coarse index in RAM; the exact window scores of its
 candidate panoramas are recomputed from these vectors. At 1M panoramas x 144 windows x 320
@@ -9,12 +9,8 @@ dims they are 47 GB in int8 (92 GB in float16): they stay on disk and the OS pag
 hundred panoramas a query reads (a panorama's windows are one contiguous run of rows, its
 FOVs in consecutive blocks).
 
-A query's scores are computed from the stored rows directly (`RowScorer`: each block of rows
-converted into a small float32 buffer that stays in the CPU cache -- FAISS's float16 decoder,
-numpy's int8 cast --, one matrix-vector product per buffer, the int8 rows' products times
-their scales), not through a float32 copy of every candidate row: converting 200 candidates
-x 144 windows x 320 dims with numpy took ~20 ms of CPU and wrote 37 MB, the scores
-themselves ~4 ms (docs/index-scale.md).
+A query's scores are computed from the stored rows directly, block by block
+(`row_scorer.RowScorer`).
 
 Panoramas added since the last `flush` are held in RAM (at most ``max_pending_bytes`` of
 them, then flushed to a new segment); a removed panorama's rows stay in their segment, dead,
@@ -27,11 +23,11 @@ import logging
 from collections.abc import Iterable
 from pathlib import Path
 
-import faiss
 import numpy as np
 
+from app.index.faiss.row_scorer import RowScorer
 from app.index.faiss.window_segments import (FLOAT16, Segment, StoreWriter, open_segment, prefetch,
-                                       segment_paths)
+                                             segment_paths)
 
 logger = logging.getLogger(__name__)
 
@@ -39,77 +35,11 @@ logger = logging.getLogger(__name__)
 COMPACT_LIVE_FRACTION = 0.5
 
 
-#: Rows decoded to float32 per matrix-vector product: 512 x 320 dims x 4 bytes = 640 KB,
-#: about a core's L2 cache (measured here: 5 ms CPU for 28,800 rows, 9-13 ms with 2048- or
-#: 8192-row buffers, 20 ms decoding all rows at once).
-SCORE_BUFFER_BYTES = 640 << 10
-
-
-#: One block of stored rows for `RowScorer`: ``(rows, None)``, float16 values; ``(rows,
-#: scale)``, int8 codes and their float32 scales (row ``r`` is ``rows[r] * scale[r]``).
-Part = tuple[np.ndarray, np.ndarray | None]
-
-
-class RowScorer:
-    """Inner products of one float32 query with stored rows given as contiguous blocks
-    (`Part`), converted block by block into a reused float32 buffer (exact: float16 and int8
-    -> float32 are lossless). The products are float32 as with a float32 copy; an int8 row's
-    is ``scale * (codes . q)``, which differs from ``(codes * scale) . q`` (the float16 copy
-    of the same values) only by float32 rounding."""
-
-    def __init__(self, dim: int, buffer_bytes: int = SCORE_BUFFER_BYTES):
-        self.dim = int(dim)
-        self._quantizer = faiss.ScalarQuantizer(self.dim, faiss.ScalarQuantizer.QT_fp16)
-        self._buffer = np.empty((max(1, buffer_bytes // (4 * self.dim)), self.dim), np.float32)
-
-    def scores(self, parts: list[Part], q: np.ndarray) -> np.ndarray:
-        """``(sum of len(rows),)`` float32: each part's rows' inner products with ``q``,
-        concatenated."""
-        # FAISS's decoder opens an OpenMP region per call: with its default 2 threads on this
-        # busy 2-core machine, waiting for the second thread took 5-200 ms per query where
-        # one thread decodes in ~4 ms. The setting is per calling thread (OpenMP's
-        # nthreads-var), so other threads keep theirs.
-        threads = faiss.omp_get_max_threads()
-        faiss.omp_set_num_threads(1)
-        try:
-            return self._scores(parts, np.ascontiguousarray(q, dtype=np.float32).reshape(-1))
-        finally:
-            faiss.omp_set_num_threads(threads)
-
-    def _scores(self, parts: list[Part], q: np.ndarray) -> np.ndarray:
-        buf, cap = self._buffer, len(self._buffer)
-        out = np.empty(sum(len(x) for x, _ in parts), dtype=np.float32)
-        filled = done = 0  # rows in the buffer; rows of ``out`` written
-        for x, scale in parts:
-            if scale is None:
-                x = np.ascontiguousarray(x, dtype="<f2").view(np.uint8)  # rows x (2 * dim)
-            lo = 0
-            while lo < len(x):
-                take = min(cap - filled, len(x) - lo)
-                if scale is None:
-                    self._quantizer.decode_c(faiss.swig_ptr(x[lo:lo + take]),
-                                             faiss.swig_ptr(buf[filled:filled + take]), take)
-                else:  # numpy's int8 -> float32 cast, no temporary
-                    buf[filled:filled + take] = x[lo:lo + take]
-                filled += take
-                lo += take
-                if filled == cap:
-                    np.matmul(buf, q, out=out[done:done + cap])
-                    done += cap
-                    filled = 0
-        if filled:
-            np.matmul(buf[:filled], q, out=out[done:done + filled])
-        if any(scale is not None for _, scale in parts):
-            out *= np.concatenate([np.ones(len(x), np.float32) if scale is None else scale
-                                   for x, scale in parts])
-        return out
-
-
 class WindowStore:
     """The windows of every panorama: ``locations`` maps a panorama id to ``(segment number,
     first row, row count)``; segment ``-1`` is the in-RAM pending list (float16).
 
-    Not thread-safe: the owner (`faiss_compact.CompactIndex`, under the facade's lock)
+    Not thread-safe: the owner (`faiss.compact.CompactIndex`, under the facade's lock)
     serialises every call.
     """
 
