@@ -151,7 +151,7 @@ class Settings(BaseSettings):
         "SQfp16", description="FAISS factory string: SQfp16 (exhaustive), Flat, IVF1024,PQ32, ..."
     )
     index_nprobe: int = Field(16, ge=1, description="IVF lists visited per search.")
-    # compact = coarse-to-fine (app/index/faiss_compact.py, docs/index-scale.md): ~1.2 KB of
+    # compact = coarse-to-fine (app/index/faiss/compact.py, docs/index-scale.md): ~1.2 KB of
     # RAM per panorama instead of 92 KB, windows memory-mapped from <data_dir>/index/.
     index_mode: Literal["exact", "compact"] = Field(
         "exact", description="exact: every window in RAM; compact: exact below "
@@ -176,7 +176,7 @@ class Settings(BaseSettings):
     index_compact_candidates: int = Field(
         200, ge=1, description="Panoramas re-scored exactly after the coarse search."
     )
-    # Milvus instead of in-process FAISS (app/index/milvus_backend.py): several API processes
+    # Milvus instead of in-process FAISS (app/index/milvus/backend.py): several API processes
     # share one collection; the GPS prior is a filter expression in the engine.
     index_uri: str = Field(
         "", description="Milvus index: a path ending in `.db` runs the embedded milvus-lite "

@@ -11,9 +11,9 @@ Two protocols, because a live index and the way one is made are different things
   runs while the old index keeps serving), written into a snapshot (`stage_snapshot`) and
   read back from one (`restore`). `BaseKind` adds `empty`: the kind an index starts with.
 
-Implementations: `faiss_kinds.ExactKind` (`faiss_exact.WindowIndex`, every window in RAM),
-`faiss_kinds.CompactKind` (`faiss_compact.CompactIndex`, coarse-to-fine) and
-`milvus_backend.MilvusKind` (`MilvusBackend`, a Milvus collection); `backend_choice` picks
+Implementations: `faiss.kinds.ExactKind` (`faiss.exact.WindowIndex`, every window in RAM),
+`faiss.kinds.CompactKind` (`faiss.compact.CompactIndex`, coarse-to-fine) and
+`milvus.kind.MilvusKind` (`MilvusBackend`, a Milvus collection); `backend_choice` picks
 them from the settings. A backend that persists itself (Milvus) stages a manifest entry naming
 what it holds and no files.
 """
@@ -111,7 +111,7 @@ class IndexBackend(Protocol):
 
     @property
     def fovs_deg(self) -> list[float]:
-        """The window FOVs held (degrees, rounded as `faiss_common.fov_key`), ascending."""
+        """The window FOVs held (degrees, rounded as `fov_key`), ascending."""
 
     def add(self, pid: int, x: np.ndarray, fov_deg: np.ndarray) -> None:
         """Add one panorama's windows ``x (N, dim)`` float32 of FOVs ``fov_deg (N,)``; a

@@ -1,8 +1,8 @@
 """Which backend serves the index, from the settings (``index_mode``) and the database's size.
 
-- ``exact``: the exact FAISS backend (`faiss_kinds.ExactKind`) at every size;
+- ``exact``: the exact FAISS backend (`faiss.kinds.ExactKind`) at every size;
 - ``compact``: exact below ``index_compact_min_panoramas``, the compact one
-  (`faiss_kinds.CompactKind`) from there on: a rebuild at that size builds it, and an exact
+  (`faiss.kinds.CompactKind`) from there on: a rebuild at that size builds it, and an exact
   index that grows to it is converted (`serving.ServingIndex.upgrade_backend_if_due`); a
   compact index is never converted back (a rebuild below the threshold builds exact).
 """

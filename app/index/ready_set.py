@@ -67,7 +67,7 @@ def positions(engine: Engine, ids: list[int]) -> dict[int, tuple[float, float]]:
 
 
 class DbCatalog:
-    """What a backend that stores positions asks the DB (`milvus_backend.Catalog`): the
+    """What a backend that stores positions asks the DB (`milvus.backend.Catalog`): the
     positions of panoramas being indexed and the ready set, through the process's engine of
     ``settings`` (`app.core.db.get_engine`)."""
 

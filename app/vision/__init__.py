@@ -1,6 +1,13 @@
 """The pure computer-vision core: arrays and images in, arrays out.
 
-No web, database or FAISS imports anywhere below this package. Conventions, written once:
+No web, database or FAISS imports anywhere below this package, and nothing from `app` but
+`app.exceptions` and `app.common`. The parts: `backbones/` and `pooling` (the CNN and its
+poolings), `sliding`, `windows`, `panorama` (a panorama's windows), `query` (a photo's
+descriptor), `imageio`, `projection`, `heading`, `verify`, `whitening`; `local/` (local
+features and geometric verification) and `ranking/` (the ranking pipeline,
+`ranking.localize.rank_candidates`).
+
+Conventions, written once:
 
 - Images are ``H x W x 3`` ``uint8`` RGB numpy arrays.
 - Equirectangular panorama: pixel column ``x`` (centre at ``x + 0.5``) of ``W`` looks at

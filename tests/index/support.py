@@ -98,7 +98,7 @@ def faiss_compact_kind(directory):
 
 
 class FakeCatalog:
-    """A `milvus_backend.Catalog` without a DB: panorama ``p`` stands at ``(p/1000, -p/500)``
+    """A `milvus.backend.Catalog` without a DB: panorama ``p`` stands at ``(p/1000, -p/500)``
     degrees; the ready set is unknown."""
 
     def positions(self, ids):

@@ -19,7 +19,7 @@ candidates (bench/index_scale.py measures how often: docs/index-scale.md).
 The coarse indices need training: one trained empty index (``template``, trained on a sample
 of the coarse vectors of every FOV, `compact_build`) is cloned per FOV, including FOVs first
 seen later. The facade keeps the exact index until the database reaches
-``index_compact_min_panoramas``. Made, snapshotted and restored by `faiss_kinds.CompactKind`
+``index_compact_min_panoramas``. Made, snapshotted and restored by `faiss.kinds.CompactKind`
 (`compact_build`, `compact_snapshot`).
 """
 
@@ -286,7 +286,7 @@ def _clear_stale_slots(index: faiss.Index, before: np.ndarray) -> None:
     before it). FAISS 1.16's fast-scan ``remove_ids`` leaves the moved codes behind there, and
     ``add`` packs new codes into a block by XOR, assuming free slots are zero: without this, the
     codes added after a removal are corrupted (measured: ~5% of them no longer found their own
-    vector; tests/index/test_compact.py)."""
+    vector; tests/index/faiss/test_compact.py)."""
     ivf = faiss.try_extract_index_ivf(index)
     lists = faiss.downcast_InvertedLists(ivf.invlists)
     per_block = int(lists.n_per_block)

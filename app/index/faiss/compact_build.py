@@ -1,4 +1,4 @@
-"""Building a `faiss_compact.CompactIndex` in two phases: `write_windows` streams every
+"""Building a `faiss.compact.CompactIndex` in two phases: `write_windows` streams every
 panorama's windows to new window-store segments once (one per encoding: int8 where it holds
 the windows exactly, `window_segments`; drawing the training sample as it goes), then `from_store` trains the coarse template and fills the coarse indices from the
 store. The second phase reads only the store, so it runs while the old index still serves

@@ -1,4 +1,4 @@
-"""The compact backend's part of a snapshot (`faiss_compact.CompactIndex`; see `snapshot` for
+"""The compact backend's part of a snapshot (`faiss.compact.CompactIndex`; see `snapshot` for
 the manifest and how it is written and loaded). Its files are named with a token fresh for
 every snapshot (``compact-<token>-...``), so a new snapshot never overwrites a file the
 current manifest lists:

@@ -1,12 +1,12 @@
 """`WindowIndex`, the exact backend (``faiss-exact``): every window of every panorama in RAM,
-in one FAISS sub-index per window FOV (`faiss_common`).
+in one FAISS sub-index per window FOV (`common`).
 
-FAISS labels encode both keys (`faiss_common.labels_for`: ``panorama_id << WINDOW_BITS |
+FAISS labels encode both keys (`app.index.backend.labels_for`: ``panorama_id << WINDOW_BITS |
 window_index``, the index of the window in the panorama's whole `WindowSet`, whatever its
 FOV), so removing a panorama is one id range and a panorama can never be in the index twice.
 A query of known FOV searches only the nearest FOV's sub-index (a third of the work at the
 default three FOVs); a query of unknown FOV searches them all and keeps each panorama's best
-window. Made, snapshotted and restored by `faiss_kinds.ExactKind` (`exact_snapshot`).
+window. Made, snapshotted and restored by `kinds.ExactKind` (`exact_snapshot`).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The exact backend's part of a snapshot (`faiss_exact.WindowIndex`, see `snapshot` for the
+"""The exact backend's part of a snapshot (`faiss.exact.WindowIndex`, see `snapshot` for the
 manifest and how it is written and loaded):
 
 - ``faiss-fov<fov>.index``: one serialised FAISS sub-index per window FOV (e.g.

@@ -1,5 +1,5 @@
 """The two FAISS backend kinds (`app.index.backend.BackendKind`): how an exact
-`faiss_exact.WindowIndex` and a compact `faiss_compact.CompactIndex` are built, snapshotted
+`faiss.exact.WindowIndex` and a compact `faiss.compact.CompactIndex` are built, snapshotted
 and restored. `backend_choice` picks which serves, from the settings."""
 
 from __future__ import annotations

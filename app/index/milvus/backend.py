@@ -1,4 +1,4 @@
-"""`MilvusBackend` (``milvus``): the window vectors in a Milvus collection (`milvus_client`:
+"""`MilvusBackend` (``milvus``): the window vectors in a Milvus collection (`milvus.client`:
 the schema, one row per window), reached through pymilvus: milvus-lite for a ``.db`` file, or
 a Milvus standalone/cluster server that several API processes share.
 
@@ -6,9 +6,9 @@ a Milvus standalone/cluster server that several API processes share.
   consistency, so a search right after an upsert or a delete sees it, from any client (Milvus's
   default, Bounded, may miss a row written a moment ago). Deletes are by ``panorama_id``.
 - **Top n distinct panoramas**: with ``group_by_field="panorama_id"`` where the engine has it
-  (milvus-lite 3, Milvus >= 2.4: `milvus_client.supports_group_by`); on a 2.3 server, which
+  (milvus-lite 3, Milvus >= 2.4: `milvus.client.supports_group_by`); on a 2.3 server, which
   ignores it, from plain searches. Either way the limit grows (x4, up to `MAX_TOPK`) until
-  ``top_n`` distinct held panoramas (or every one in scope) are found, as `faiss_exact` does:
+  ``top_n`` distinct held panoramas (or every one in scope) are found, as `faiss.exact` does:
   milvus-lite groups only its 10 x limit best windows, and rows not held are dropped.
 - **GPS prior**: pushed into the engine's filter: ``panorama_id in [...]`` for up to
   ``in_list_max`` panoramas, else the lat/lon box of their positions as indexed (it holds

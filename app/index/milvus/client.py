@@ -1,16 +1,16 @@
-"""The pymilvus side of the Milvus backend (`milvus_backend`): the connection, the collection's
+"""The pymilvus side of the Milvus backend (`milvus.backend`): the connection, the collection's
 schema and vector index, paged scans, the search call, and the errors. Every call to the engine
 goes through `MilvusCollection`, which turns pymilvus's errors into
 `IndexBackendUnavailableError` (503: what failed, and what to do).
 
 The collection holds one row per window (`SCHEMA_FIELDS`):
 
-- ``pk`` INT64, primary: ``panorama_id << WINDOW_BITS | window`` (`faiss_common.labels_for`),
+- ``pk`` INT64, primary: ``panorama_id << WINDOW_BITS | window`` (`app.index.backend.labels_for`),
   so writing a panorama again is an idempotent upsert and it is never held twice;
 - ``panorama_id`` INT64, ``window`` INT32 (index in the panorama's `WindowSet`), ``n_windows``
   INT32 (the panorama's window count, on every row: a scan of the ``window == 0`` rows lists
   the panoramas held), ``fov_cdeg`` INT32 (the window FOV in hundredths of a degree, the FOV
-  key of `faiss_common.fov_key`: exact in a filter, where a float would not be);
+  key of `app.index.backend.fov_key`: exact in a filter, where a float would not be);
 - ``lat``, ``lon`` DOUBLE: the panorama's position when it was indexed (the GPS prior's box);
 - ``vector`` FLOAT_VECTOR(dim), inner product (cosine on unit vectors). milvus-lite indexes it
   FLAT (exact); a server with ``Settings.index_milvus_index_type`` (HNSW by default).

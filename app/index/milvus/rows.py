@@ -1,5 +1,5 @@
 """Pure helpers of the Milvus backend: a panorama's windows as collection rows (the schema is
-`milvus_client`'s), their FOV layout, write batches, and the lat/lon box of a GPS prior."""
+`milvus.client`'s), their FOV layout, write batches, and the lat/lon box of a GPS prior."""
 
 from __future__ import annotations
 
