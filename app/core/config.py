@@ -144,6 +144,56 @@ class Settings(BaseSettings):
     whitening_dim: int = Field(
         DEFAULT_WHITENING_DIM, ge=8, description="Dimension kept by PCA-whitening."
     )
+    default_query_fov_deg: float = Field(
+        DEFAULT_QUERY_FOV_DEG, gt=0, lt=180,
+        description="Query FOV when neither the request nor EXIF gives one.",
+    )
+    # Defaults chosen by `panoloc eval run` (docs/eval-sanity.md): spatial re-scoring gave
+    # the best R@1 and heading for ~5 ms; rendered verification cost ~230 ms for no gain there.
+    # So these two differ from RankOptions' own defaults on purpose; the others are its.
+    spatial_rescoring: bool = Field(
+        True, description="Re-score every candidate by feature-map correlation (and heading)."
+    )
+    heading_verify: bool = Field(False, description="Verify top headings by rendered views.")
+    heading_verify_results: int = Field(
+        _RANK.heading_verify_results, ge=0, description="How many top results to verify."
+    )
+    rerank_k: int = Field(
+        _RANK.rerank_k, ge=1, description="Candidates considered by re-ranking stages."
+    )
+    rerank_blend: float = Field(
+        _RANK.rerank_blend, ge=0, le=1,
+        description="0 = window score only, 1 = rendered-view score only.",
+    )
+    # Measured (issue 10): never lowered R@1 on any benchmark, heading error 0.9 -> 0.02 deg
+    # where a candidate verifies; ~8-17 ms CPU per query, ~120 ms and 63 KB per panorama.
+    geometric_verification: bool = Field(
+        _RANK.geometric_verification,
+        description="Verify the top verify_k by local features (SIFT) and a robust geometric "
+        "fit: decisively verified ones move first, with the fitted heading. Panoramas are "
+        "ingested with local features while it is on.",
+    )
+    verify_k: int = Field(_RANK.verify_k, ge=1, description="Candidates geometrically verified.")
+    verify_min_inliers: int = Field(
+        _VERIFY.min_inliers, ge=0,
+        description="Geometric verification: a candidate is verified with at least this many "
+        "inliers ...",
+    )
+    verify_z_min: float = Field(
+        _VERIFY.z_min, ge=0,
+        description="... and at least this many robust deviations above the median inliers of the "
+        "other verified candidates (their chance level).",
+    )
+    position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
+    neighbour_fusion: bool = Field(
+        True, description="Break near-ties by evidence from neighbouring panoramas."
+    )
+    fusion_correlation: float = Field(
+        _RANK.fusion_correlation, ge=0, le=1,
+        description="Share of a neighbour's evidence that repeats a candidate's own (0-1).",
+    )
+
+    # --- index -------------------------------------------------------------------------
     # SQfp16: every window is compared (exhaustive, exact inner products) with the vectors
     # stored at float16: scores within 4e-5 of float32, half the memory, ~1.9x faster at 10k
     # panoramas (measured: bench/speed.py). "Flat" = float32; IVF/PQ strings = approximate.
@@ -195,56 +245,9 @@ class Settings(BaseSettings):
         "collection is created (milvus-lite: always FLAT, exact).",
     )
     index_timeout_s: float = Field(10.0, gt=0, description="Milvus connection and call timeout.")
-    default_query_fov_deg: float = Field(
-        DEFAULT_QUERY_FOV_DEG, gt=0, lt=180,
-        description="Query FOV when neither the request nor EXIF gives one.",
-    )
-    # Defaults chosen by `panoloc eval run` (docs/eval-sanity.md): spatial re-scoring gave
-    # the best R@1 and heading for ~5 ms; rendered verification cost ~230 ms for no gain there.
-    # So these two differ from RankOptions' own defaults on purpose; the others are its.
-    spatial_rescoring: bool = Field(
-        True, description="Re-score every candidate by feature-map correlation (and heading)."
-    )
-    heading_verify: bool = Field(False, description="Verify top headings by rendered views.")
-    heading_verify_results: int = Field(
-        _RANK.heading_verify_results, ge=0, description="How many top results to verify."
-    )
-    rerank_k: int = Field(
-        _RANK.rerank_k, ge=1, description="Candidates considered by re-ranking stages."
-    )
-    rerank_blend: float = Field(
-        _RANK.rerank_blend, ge=0, le=1,
-        description="0 = window score only, 1 = rendered-view score only.",
-    )
-    # Measured (issue 10): never lowered R@1 on any benchmark, heading error 0.9 -> 0.02 deg
-    # where a candidate verifies; ~8-17 ms CPU per query, ~120 ms and 63 KB per panorama.
-    geometric_verification: bool = Field(
-        _RANK.geometric_verification,
-        description="Verify the top verify_k by local features (SIFT) and a robust geometric "
-        "fit: decisively verified ones move first, with the fitted heading. Panoramas are "
-        "ingested with local features while it is on.",
-    )
-    verify_k: int = Field(_RANK.verify_k, ge=1, description="Candidates geometrically verified.")
-    verify_min_inliers: int = Field(
-        _VERIFY.min_inliers, ge=0,
-        description="Geometric verification: a candidate is verified with at least this many "
-        "inliers ...",
-    )
-    verify_z_min: float = Field(
-        _VERIFY.z_min, ge=0,
-        description="... and at least this many robust deviations above the median inliers of the "
-        "other verified candidates (their chance level).",
-    )
-    position_merge_m: float = Field(3.0, ge=0, description="Panoramas closer are one position.")
-    neighbour_fusion: bool = Field(
-        True, description="Break near-ties by evidence from neighbouring panoramas."
-    )
-    fusion_correlation: float = Field(
-        _RANK.fusion_correlation, ge=0, le=1,
-        description="Share of a neighbour's evidence that repeats a candidate's own (0-1).",
-    )
+    index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
 
-    # --- worker and index freshness -------------------------------------------------------
+    # --- worker and background loops -------------------------------------------------------
     worker_lease_s: float = Field(60.0, gt=0, description="A job not renewed this long is re-claimed.")
     worker_poll_s: float = Field(0.5, gt=0, description="Idle worker polls the queue this often.")
     worker_max_attempts: int = Field(3, ge=1, description="Tries before a panorama is failed.")
@@ -268,7 +271,6 @@ class Settings(BaseSettings):
     worker_retry_backoff_max_s: float = Field(
         60.0, gt=0, description="Longest pause between retries after storage errors."
     )
-    index_refresh_s: float = Field(1.0, gt=0, description="API polls the DB for changes.")
     reconcile_interval_s: float = Field(
         600.0, gt=0,
         description="API checks files against the DB this often (and at start): orphans "
