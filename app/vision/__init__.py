@@ -3,7 +3,7 @@
 No web, database or FAISS imports anywhere below this package, and nothing from `app` but
 `app.exceptions` and `app.common`. The parts: `backbones/` and `pooling` (the CNN and its
 poolings), `sliding`, `windows`, `panorama` (a panorama's windows), `query` (a photo's
-descriptor), `imageio`, `projection`, `heading`, `verify`, `whitening`; `local/` (local
+descriptor), `imageio`, `projection`, `heading`, `rendered_views`, `whitening`; `local/` (local
 features and geometric verification) and `ranking/` (the ranking pipeline,
 `ranking.localize.rank_candidates`).
 

@@ -1,4 +1,5 @@
-"""Heading from window scores: the best window, refined below the stride, with a confidence.
+"""Heading from window scores: the best window, refined below the stride, with its margin
+over the other headings.
 
 All yaws are panorama-relative (degrees in ``[-180, 180)``, 0 = the panorama's centre column,
 positive = clockwise); :func:`compass_heading` adds the panorama's own heading.
@@ -15,7 +16,7 @@ from app.vision.windows import WindowSet
 
 logger = logging.getLogger(__name__)
 
-#: Two windows closer than this (degrees) count as the same heading for confidence/candidates.
+#: Two windows closer than this (degrees) count as the same heading for margins and candidates.
 DEFAULT_MIN_SEP_DEG = 30.0
 
 
@@ -31,7 +32,7 @@ class HeadingEstimate:
     score: float
     #: ``score`` minus the best score of the windows at least ``min_sep_deg`` away (yaw);
     #: about 0..1, negative for a candidate that is not the best heading.
-    confidence: float
+    margin: float
     #: Index of the window in the WindowSet.
     window_index: int
 
@@ -135,7 +136,7 @@ def _estimate_at(index: int, scores: np.ndarray, windows: WindowSet, min_sep_deg
         yaw_deg=_refine_yaw(index, scores, windows),
         fov_deg=float(windows.fov_deg[index]),
         score=score,
-        confidence=score - rival,
+        margin=score - rival,
         window_index=int(index),
     )
 
@@ -144,7 +145,7 @@ def estimate_heading(
     scores: np.ndarray, windows: WindowSet, min_sep_deg: float = DEFAULT_MIN_SEP_DEG
 ) -> HeadingEstimate:
     """The best window's heading, parabola-refined among its same-FOV neighbours, with the
-    margin over the best window at least ``min_sep_deg`` away as confidence."""
+    score margin over the best window at least ``min_sep_deg`` away (``margin``)."""
     scores = _check(scores, windows)
     return _estimate_at(int(np.argmax(scores)), scores, windows, min_sep_deg)
 

@@ -44,7 +44,7 @@ def test_sub_cell_peak_recovered(stride):
         est = estimate_heading(_bump(ws.yaw_deg, peak), ws)
         err_cells = angular_distance_deg(est.yaw_deg, peak) / CELL_DEG
         assert err_cells < 0.1, (peak, est)
-        assert est.fov_deg == 90.0 and 0 < est.confidence <= 1
+        assert est.fov_deg == 90.0 and 0 < est.margin <= 1
 
 
 @pytest.mark.parametrize("peak", [179.3, -179.6, 180 - CELL_DEG / 4])
@@ -92,7 +92,7 @@ def test_confidence_is_margin_over_far_windows():
     far = angular_distance_deg(ws.yaw_deg, 90.0) < 5
     scores[far] = 0.7  # a second peak 90° away
     est = estimate_heading(scores, ws)
-    assert est.confidence == pytest.approx(scores.max() - 0.7)
+    assert est.margin == pytest.approx(scores.max() - 0.7)
 
 
 def test_candidate_yaws_distinct_best_first():
@@ -111,7 +111,7 @@ def test_candidate_yaws_distinct_best_first():
         for j in range(i):
             assert angular_distance_deg(ws.yaw_deg[cands[i].window_index], ws.yaw_deg[cands[j].window_index]) >= 30
     assert cands[0] == estimate_heading(scores, ws)
-    assert cands[1].confidence < 0  # the best heading is far from it and higher
+    assert cands[1].margin < 0  # the best heading is far from it and higher
     # Fewer distinct headings than asked for.
     assert len(candidate_yaws(scores, ws, n=50, min_sep_deg=100)) <= 4
 

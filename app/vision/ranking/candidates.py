@@ -103,7 +103,7 @@ class RankOptions:
     #: 0 = window score only; 0.5 = mean with the rendered-view score; 1 = rendered only.
     rerank_blend: float = 0.0
     #: Distinct headings compared by the heading verification.
-    verify_candidates: int = 3
+    heading_verify_candidates: int = 3
     #: Headings closer than this (degrees) count as one, for candidates and confidence.
     min_sep_deg: float = heading.DEFAULT_MIN_SEP_DEG
     #: When the query's FOV is known (source "request" or "exif"), score only the windows of
@@ -145,12 +145,12 @@ class RankOptions:
             )
         if not 0.0 <= self.fusion_correlation <= 1.0:
             raise ValueError(f"fusion_correlation must be in [0, 1], got {self.fusion_correlation}")
-        if (self.rerank_k < 1 or self.heading_verify_results < 0 or self.verify_candidates < 1
+        if (self.rerank_k < 1 or self.heading_verify_results < 0 or self.heading_verify_candidates < 1
                 or self.verify_k < 1):
             raise ValueError(
-                f"rerank_k >= 1, heading_verify_results >= 0, verify_candidates >= 1 and "
+                f"rerank_k >= 1, heading_verify_results >= 0, heading_verify_candidates >= 1 and "
                 f"verify_k >= 1 needed, got {self.rerank_k}, {self.heading_verify_results}, "
-                f"{self.verify_candidates}, {self.verify_k}"
+                f"{self.heading_verify_candidates}, {self.verify_k}"
             )
 
 

@@ -38,7 +38,7 @@ d. ``fusion_stage`` (``neighbour_fusion``): evidence from neighbouring panoramas
    its own (see ``fusion_stage``).
 e. The final order: every candidate by ``score``, highest first (the score rule below).
 f. ``heading_verify_stage`` (``heading_verify``): for the top ``heading_verify_results``
-   results, choose the heading among up to ``verify_candidates`` distinct window headings
+   results, choose the heading among up to ``heading_verify_candidates`` distinct window headings
    (``heading.candidate_yaws``, at least ``min_sep_deg`` apart) by rendered views, then refine
    it by rendering at ± half the window spacing around the winner, walking by half-strides
    while a side scores higher (``refine_max_steps``), and taking the vertex of the parabola
@@ -125,7 +125,7 @@ def score_windows(
                 score=est.score,
                 yaw_deg=est.yaw_deg,
                 fov_deg=est.fov_deg,
-                heading_margin=est.confidence,
+                heading_margin=est.margin,
                 stages={"window": est.score},
                 cnn_score=est.score,
             )

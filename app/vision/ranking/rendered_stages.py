@@ -2,7 +2,7 @@
 rendered view's score (stage c) and the heading verification by rendered views (stage f).
 
 A view is rendered from the panorama at the resolution of its feature band and described
-exactly like the query (`app.vision.verify`), then compared with the RAW query descriptor.
+exactly like the query (`app.vision.rendered_views`), then compared with the RAW query descriptor.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from app.vision import heading
 from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
 from app.vision.ranking.candidates import RankOptions, WorkingCandidate
-from app.vision.verify import cosine_to, describe_views, render_views
+from app.vision.rendered_views import cosine_to, describe_views, render_views
 from app.vision.windows import WindowSet
 
 if TYPE_CHECKING:  # a type only: the backbones load torch
@@ -71,13 +71,13 @@ def _window_spacing_deg(windows: WindowSet, fov_deg: float) -> float:
 
 
 def heading_candidates(w: WorkingCandidate, options: RankOptions) -> list[float]:
-    """Current yaw first, then other distinct window headings, at most ``verify_candidates``."""
+    """Current yaw first, then other distinct window headings, at most ``heading_verify_candidates``."""
     yaws = [w.yaw_deg]
     others = heading.candidate_yaws(
-        w.scores, w.candidate.windows, n=options.verify_candidates + 1, min_sep_deg=options.min_sep_deg
+        w.scores, w.candidate.windows, n=options.heading_verify_candidates + 1, min_sep_deg=options.min_sep_deg
     )
     for est in others:
-        if len(yaws) >= options.verify_candidates:
+        if len(yaws) >= options.heading_verify_candidates:
             break
         if np.all(heading.angular_distance_deg(est.yaw_deg, yaws) >= options.min_sep_deg):
             yaws.append(est.yaw_deg)
@@ -142,16 +142,16 @@ def verify_heading(w: WorkingCandidate, renderer: Renderer, options: RankOptions
     best = int(np.argmax(scores))
     winner, s0 = yaws[best], float(scores[best])
     others = np.delete(scores, best)
-    w.stages["verify"] = s0
-    w.stages["verify_margin"] = s0 - float(others.max()) if len(others) else 0.0
-    w.stages["verify_choice"] = float(best)
+    w.stages["heading_verify"] = s0
+    w.stages["heading_verify_margin"] = s0 - float(others.max()) if len(others) else 0.0
+    w.stages["heading_verify_choice"] = float(best)
     half = 0.5 * _window_spacing_deg(w.candidate.windows, w.fov_deg)
     yaw = winner
     if half > 0:
         yaw, _ = refine_by_rendering(image, winner, s0, half, w.fov_deg, renderer, options)
     w.stages["refine_offset_deg"] = float(heading.wrap_deg(yaw - winner))
     w.yaw_deg = yaw
-    w.heading_margin = w.stages["verify_margin"]
+    w.heading_margin = w.stages["heading_verify_margin"]
 
 
 def heading_verify_stage(

@@ -19,7 +19,7 @@ offsets' scores. (With ``D = 2`` this costs about what the centred rows alone di
 band was normalised first: 0.23-0.38 ms per panorama for a 6-9 row query map, 1 thread.) Offset ``o`` looks at yaw ``(o + w / 2) / W' * 360 - 180`` (the centre of the query
 span).
 
-The rendered-view verification of the same stage lives in ``app/vision/verify.py``.
+The rendered-view verification of the same stage lives in ``app/vision/rendered_views.py``.
 """
 
 from __future__ import annotations

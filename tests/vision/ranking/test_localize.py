@@ -15,7 +15,7 @@ from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import QueryFeatures, describe_query
 from app.vision.ranking.candidates import Candidate, RankOptions
-from app.vision.verify import cosine_to, describe_views, render_views
+from app.vision.rendered_views import cosine_to, describe_views, render_views
 from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowConfig, WindowSet
 from tests.support.images import SPOILS, spoiled
@@ -59,26 +59,26 @@ def test_heading_verification_refines_the_heading(db):
     q = _query(db, 1, 37.0)
     ranked = rank_candidates(q, cands[1:2], RankOptions(), backbone, pooling, WIDTH)
     top = ranked[0]
-    assert {"verify", "verify_margin", "refine_offset_deg"} <= set(top.stages)
+    assert {"heading_verify", "heading_verify_margin", "refine_offset_deg"} <= set(top.stages)
     # (Accuracy is the acceptance test's, with the real backbone.) The refinement climbs:
     # the rendered score at the final yaw is at least the verified window heading's.
     view = render_views(images[1], [top.yaw_deg], top.fov_deg, WIDTH, q.size_px)
     final = cosine_to(q.descriptor, describe_views(view, backbone, pooling))[0]
-    assert final >= top.stages["verify"] - 1e-4
+    assert final >= top.stages["heading_verify"] - 1e-4
     half_stride_deg = 360.0 / 16 / 2
     assert abs(top.stages["refine_offset_deg"]) <= 4.5 * half_stride_deg
     assert top.heading_deg == pytest.approx((10.0 + top.yaw_deg) % 360.0)
-    assert top.heading_margin == top.stages["verify_margin"]
+    assert top.heading_margin == top.stages["heading_verify_margin"]
 
 
 def test_only_the_top_results_are_verified(db):
     backbone, pooling, _, cands = db
     q = _query(db, 0, -100.0)
     ranked = rank_candidates(q, cands, RankOptions(heading_verify_results=2), backbone, pooling, WIDTH)
-    assert ["verify" in r.stages for r in ranked] == [True, True, False]
+    assert ["heading_verify" in r.stages for r in ranked] == [True, True, False]
     no_image = [Candidate(c.key, c.windows) for c in cands]
     ranked = rank_candidates(q, no_image, RankOptions(), backbone, pooling, WIDTH)
-    assert all("verify" not in r.stages for r in ranked)
+    assert all("heading_verify" not in r.stages for r in ranked)
 
 
 def test_spatial_stage_rescores_every_candidate_blend_the_top_k(db):
@@ -254,6 +254,6 @@ def test_rendering_stages_leave_a_decisive_candidate_alone(db, textured):
     opts = RankOptions(heading_verify=True, rerank_blend=0.5)
     ranked = rank_candidates(query, cands, opts, backbone, pooling, WIDTH)
     top = ranked[0]
-    assert top.key == 0 and "verify" not in top.stages and "rendered" not in top.stages
+    assert top.key == 0 and "heading_verify" not in top.stages and "rendered" not in top.stages
     assert top.yaw_deg == pytest.approx(top.stages["verified_yaw_deg"])
     assert all("rendered" in r.stages for r in ranked[1:])

@@ -11,7 +11,7 @@ from app.vision.backbones import create_backbone
 from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import describe_query
-from app.vision.verify import cosine_to, describe_views, render_views
+from app.vision.rendered_views import cosine_to, describe_views, render_views
 from tests.vision.test_acceptance import synthetic_panorama
 
 
