@@ -74,8 +74,8 @@ def _data_missing(settings) -> str | None:
 def cmd_reindex(args: argparse.Namespace) -> int:
     from app.core.config import get_settings
     from app.core.logs import configure_logging
-    from app.services.maintenance import reindex
     from app.jobs import default_worker_id
+    from app.services.maintenance import reindex
     from workers.ingest import Worker
 
     settings = get_settings()

@@ -38,12 +38,12 @@ from app.api.routes import api_router
 from app.core.config import Settings, get_settings
 from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
-from app.services.index_refresher import IndexRefresher
 from app.services.admission import QueryGate
+from app.services.index_refresher import IndexRefresher
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel
-from app.services.reconcile import Reconciler
 from app.services.readiness import ReadinessMonitor
+from app.services.reconcile import Reconciler
 from app.services.storage_check import storage_status
 from app.services.views import PanoramaCache
 from app.storage import DescriptorStore, ImageStore

@@ -20,10 +20,10 @@ from typing import Annotated, Literal
 from pydantic import AliasChoices, Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from app.vision.ranking.candidates import RankOptions
 from app.vision.panorama import ASPECT_TOLERANCE, PanoramaConfig
 from app.vision.pooling import GeM
 from app.vision.query import DEFAULT_QUERY_FOV_DEG
+from app.vision.ranking.candidates import RankOptions
 from app.vision.whitening import DEFAULT_DIM as DEFAULT_WHITENING_DIM
 from app.vision.windows import WindowConfig
 

@@ -59,8 +59,8 @@ def milvus_kind(settings: Settings) -> BaseKind:
     """The Milvus kind of ``settings.index_uri``. A server is shared by several processes,
     each of which would fit its own PCA whitening and write vectors in its own space: refused
     with whitening (milvus-lite serves one process)."""
-    from app.index.milvus.kind import MilvusKind
     from app.index.milvus.client import MilvusConfig
+    from app.index.milvus.kind import MilvusKind
     from app.index.ready_set import DbCatalog
 
     config = MilvusConfig(

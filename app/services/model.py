@@ -24,10 +24,9 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
-from app.vision.local.verify_config import VerifyConfig
 from app.vision.local.detection import extract_panorama_local, extract_query_local
 from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
-from app.vision.ranking.localize import rank_candidates
+from app.vision.local.verify_config import VerifyConfig
 from app.vision.panorama import (
     ASPECT_TOLERANCE,
     PanoramaConfig,
@@ -38,6 +37,7 @@ from app.vision.panorama import (
 from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query
 from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOptions
+from app.vision.ranking.localize import rank_candidates
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)

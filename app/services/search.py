@@ -34,8 +34,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.core.config import Settings
 from app.common.geo import EARTH_RADIUS_M, haversine_m
+from app.core.config import Settings
 from app.exceptions import InvalidInputError, StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
@@ -44,8 +44,8 @@ from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image, probe_image
-from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
 from app.vision.query import choose_fov, query_size_px
+from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
 
 logger = logging.getLogger(__name__)
 

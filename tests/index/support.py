@@ -111,8 +111,8 @@ class FakeCatalog:
 def milvus_lite_kind(directory, **config):
     """A Milvus kind on a milvus-lite file of its own in ``directory``."""
     pytest.importorskip("milvus_lite")
-    from app.index.milvus.kind import MilvusKind
     from app.index.milvus.client import MilvusConfig
+    from app.index.milvus.kind import MilvusKind
 
     return MilvusKind(MilvusConfig(uri=str(directory / "milvus.db"), **config), FakeCatalog())
 
@@ -146,8 +146,8 @@ def milvus_server_uri() -> str:
 
 def milvus_server_kind(directory):
     """A Milvus kind on the test server, exact (FLAT) so the contract's scores hold."""
-    from app.index.milvus.kind import MilvusKind
     from app.index.milvus.client import MilvusConfig
+    from app.index.milvus.kind import MilvusKind
 
     config = MilvusConfig(uri=milvus_server_uri(), collection=f"panoloc_test_{uuid.uuid4().hex[:12]}",
                           index_type="FLAT")

@@ -9,9 +9,9 @@ import torch
 
 from app.core.config import Settings
 from app.services.model import VisionModel
-from app.vision.ranking.localize import rank_candidates
 from app.vision.panorama import extract_panorama
 from app.vision.ranking.candidates import Candidate, RankOptions
+from app.vision.ranking.localize import rank_candidates
 from tests.vision.test_acceptance import synthetic_panorama
 from tests.vision.test_backbones import cirtorch_checkpoint, torchvision_vgg16_state
 

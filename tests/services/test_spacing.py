@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core.db import session_scope
 from app.common.geo import EARTH_RADIUS_M
+from app.core.db import session_scope
 from app.models import Panorama, PanoramaStatus
 from app.services import spacing
 

@@ -22,12 +22,12 @@ from app.core.config import Settings
 from app.services.model import rank_options_from_settings
 from app.vision.backbones import create_backbone
 from app.vision.heading import angular_distance_deg
-from app.vision.ranking.localize import rank_candidates
 from app.vision.panorama import PanoramaConfig, extract_panorama
 from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import describe_query
 from app.vision.ranking.candidates import Candidate, RankOptions
+from app.vision.ranking.localize import rank_candidates
 from app.vision.windows import WindowConfig
 
 DATA_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cc0-panoramas"

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from app.index.faiss import compact_build, compact_snapshot, exact_snapshot
 from app.index.backend import BackendSnapshot, WindowItems
+from app.index.faiss import compact_build, compact_snapshot, exact_snapshot
 from app.index.faiss.compact import CompactConfig, CompactIndex
 from app.index.faiss.exact import WindowIndex
 

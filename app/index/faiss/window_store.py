@@ -26,8 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from app.index.faiss.row_scorer import RowScorer
-from app.index.faiss.window_segments import (FLOAT16, Segment, StoreWriter, open_segment, prefetch,
-                                             segment_paths)
+from app.index.faiss.window_segments import (
+    FLOAT16,
+    Segment,
+    StoreWriter,
+    open_segment,
+    prefetch,
+    segment_paths,
+)
 
 logger = logging.getLogger(__name__)
 

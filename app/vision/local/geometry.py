@@ -39,6 +39,7 @@ from app.vision.local.features import (
 from app.vision.local.robust_fit import axis_angles_deg, fit_rotation, fit_tangent
 from app.vision.local.verify_config import VerifyConfig
 
+
 @dataclass(frozen=True)
 class Verification:
     """One candidate's outcome: ``inliers`` of the fitted model among ``matches`` tentative

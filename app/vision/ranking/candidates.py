@@ -12,9 +12,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.vision import heading
-from app.vision.local.verify_config import VerifyConfig
 from app.vision.heading import HeadingEstimate
 from app.vision.local.features import PanoramaLocalFeatures
+from app.vision.local.verify_config import VerifyConfig
 from app.vision.query import QueryFeatures
 from app.vision.windows import WindowSet
 

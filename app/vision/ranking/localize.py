@@ -73,12 +73,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.vision import heading
-from app.vision.ranking import confidence, rerank
-from app.vision.ranking.fusion import fusion_gains
-from app.vision.ranking.geometric_stage import geometric_verify_stage
 from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
+from app.vision.ranking import confidence, rerank
 from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOptions, WorkingCandidate
+from app.vision.ranking.fusion import fusion_gains
+from app.vision.ranking.geometric_stage import geometric_verify_stage
 from app.vision.ranking.rendered_stages import Renderer, blend_stage, heading_verify_stage
 from app.vision.windows import WindowSet, nearest_fov
 

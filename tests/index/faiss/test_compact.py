@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from app.index import PanoramaIndex
-from app.index.faiss.compact_build import auto_nlist, build
 from app.index.faiss.compact import CompactConfig, auto_nprobe, coarse_rows
+from app.index.faiss.compact_build import auto_nlist, build
 from app.index.faiss.window_segments import FLOAT16, INT8, SegmentWriter, open_segment
 from app.storage import DescriptorStore
 from tests.index.support import DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, brute_force, make_ready

@@ -9,9 +9,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.index.faiss.window_segments import (FLOAT16, INT8, SegmentWriter, open_segment,
-                                       remove_unlisted_segments)
 from app.index.faiss.row_scorer import RowScorer
+from app.index.faiss.window_segments import (
+    FLOAT16,
+    INT8,
+    SegmentWriter,
+    open_segment,
+    remove_unlisted_segments,
+)
 from app.index.faiss.window_store import WindowStore
 from app.storage.quantize import dequantize_windows, quantize_windows
 from tests.index.support import DIM, FOVS

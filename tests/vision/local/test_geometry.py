@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from app.vision.local.detection import extract_panorama_local, extract_query_local
 from app.vision.local.geometry import (
     Verification,
     decisive,
@@ -19,7 +20,6 @@ from app.vision.local.geometry import (
     verify_candidates,
 )
 from app.vision.local.verify_config import MODELS, VerifyConfig
-from app.vision.local.detection import extract_panorama_local, extract_query_local
 from app.vision.projection import render_perspective
 from tests.support.images import SPOILS, spoiled
 from tests.vision.test_acceptance import synthetic_panorama

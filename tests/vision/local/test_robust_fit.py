@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from app.vision.local.verify_config import VerifyConfig
 from app.vision.local.features import lonlat_to_bearing
 from app.vision.local.robust_fit import axis_angles_deg, fit_rotation, fit_tangent
+from app.vision.local.verify_config import VerifyConfig
 
 
 def _rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:

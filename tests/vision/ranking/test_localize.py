@@ -9,12 +9,12 @@ import pytest
 
 from app.vision.backbones import create_backbone
 from app.vision.local.detection import extract_panorama_local, extract_query_local
-from app.vision.ranking.localize import nearest_fov_windows, rank_candidates
 from app.vision.panorama import PanoramaConfig, extract_panorama
 from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import QueryFeatures, describe_query
 from app.vision.ranking.candidates import Candidate, RankOptions
+from app.vision.ranking.localize import nearest_fov_windows, rank_candidates
 from app.vision.rendered_views import cosine_to, describe_views, render_views
 from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowConfig, WindowSet

@@ -9,13 +9,13 @@ import pytest
 
 from app.common.geo import EARTH_RADIUS_M
 from app.vision.backbones import create_backbone
-from app.vision.ranking.fusion import fusion_gains, fusion_radius_from_positions, neighbour_radius_m
-from app.vision.ranking.localize import final_order, fusion_stage, rank_candidates, score_windows
 from app.vision.panorama import PanoramaConfig, extract_panorama
 from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import describe_query
 from app.vision.ranking.candidates import Candidate, RankOptions
+from app.vision.ranking.fusion import fusion_gains, fusion_radius_from_positions, neighbour_radius_m
+from app.vision.ranking.localize import final_order, fusion_stage, rank_candidates, score_windows
 from app.vision.windows import WindowConfig
 from tests.vision.test_acceptance import synthetic_panorama
 
