@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Refit `confidence` (app/vision/confidence.py) on the cross-capture and sanity benchmarks
+# Refit `confidence` (app/vision/ranking/confidence.py) on the cross-capture and sanity benchmarks
 # (issue 10): builds eight datasets from the shared data, runs the default pipeline of
 # `panoloc eval run` on each and fits the logistic on all of their results.
 #

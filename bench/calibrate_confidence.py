@@ -15,7 +15,7 @@ top-1 results (one per query) and for all results: first with the module's curre
 coefficients (do they still hold on these files?), then with the refit, in-sample and out-of-fold
 (``--folds`` contiguous blocks of queries per file: the evaluation's queries come in runs
 from one panorama, so a block holds whole panoramas' queries). ``--write`` puts the new
-coefficients into ``app/vision/confidence.py``; ``--heldout FILES`` prints the refit's tables on
+coefficients into ``app/vision/ranking/confidence.py``; ``--heldout FILES`` prints the refit's tables on
 files it was not fitted on.
 
 ``bench/calibrate.sh`` builds the datasets, evaluates them and runs this on all of them.
@@ -45,7 +45,7 @@ from app.vision.ranking.confidence import (  # noqa: E402
     probability,
 )
 
-MODULE = ROOT / "app" / "vision" / "confidence.py"
+MODULE = ROOT / "app" / "vision" / "ranking" / "confidence.py"
 
 
 def load_rows(paths: list[Path], method: str | None, top_k: int) -> dict[str, np.ndarray]:
@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(y)} results of {n_queries} queries from {len(args.results)} files; "
           f"{y.mean() * 100:.1f}% right (top-1: {y[rows['rank'] == 0].mean() * 100:.1f}%); "
           f"verified {int(rows['verified'].sum())}, with a fusion gain {int((rows['fusion'] > 0).sum())}")
-    print(f"current (app/vision/confidence.py): {DEFAULT_MODEL}")
+    print(f"current (app/vision/ranking/confidence.py): {DEFAULT_MODEL}")
     worst_now = report("current coefficients", predict(DEFAULT_MODEL, rows), rows)
     model = to_model(fit(design(rows), y))
     print(f"fit: {model}")
