@@ -296,7 +296,7 @@ class PipelineRanker:
         self.model = VisionModel.from_settings(self.settings)
         self.real = real
         self.syn = syn
-        store = DescriptorStore(self.settings)
+        store = DescriptorStore(self.settings.data_dir)
         self.stored = [store.load(i) for i in range(len(real.names))]
         bands = np.stack([s.band for s in self.stored])
         self.band_spread = bands.std(axis=(0, 2, 3)).astype(np.float32)[:, None, None]

@@ -104,7 +104,7 @@ def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
 
     settings = Settings(data_dir=cache / "data")
     model = VisionModel.from_settings(settings)
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     records = load_manifest(SHARED / "cc0-panoramas") + load_manifest(SHARED / "cc0-series")
     series_of = {}
     import csv

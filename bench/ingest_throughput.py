@@ -78,7 +78,7 @@ def queue_panoramas(settings, paths: list[Path]) -> None:
     from app.storage import ImageStore
 
     run_migrations(settings)
-    store = ImageStore(settings)
+    store = ImageStore(settings.data_dir)
     with session_scope(get_engine(settings)) as session:
         for i, path in enumerate(paths):
             sha256, relative = store.save_stream(path, "jpg")

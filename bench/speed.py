@@ -106,7 +106,7 @@ def local_feature_bytes(n_panos: int) -> dict:
     model = VisionModel.from_settings(settings)
     added, counts = [], []
     with tempfile.TemporaryDirectory(prefix="panoloc-bytes-") as tmp:
-        store = DescriptorStore(settings.model_copy(update={"data_dir": Path(tmp)}))
+        store = DescriptorStore(Path(tmp))
         for r in load_manifest(SHARED)[:n_panos]:
             rgb = read_rgb(r.path)
             features, local = model.extract_panorama(rgb), model.extract_panorama_local(rgb)

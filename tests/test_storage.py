@@ -43,7 +43,7 @@ def settings(tmp_path):
 
 
 def test_images_are_content_addressed_and_deduplicated(settings):
-    store = ImageStore(settings)
+    store = ImageStore(settings.data_dir)
     data = b"\x89PNG fake image bytes" * 1000
     sha, rel = store.save_stream(io.BytesIO(data), ".PNG")
     assert sha == hashlib.sha256(data).hexdigest()
@@ -60,7 +60,7 @@ def test_images_are_content_addressed_and_deduplicated(settings):
 
 
 def test_adopt_renames_the_staged_file_into_place(settings):
-    store = ImageStore(settings)
+    store = ImageStore(settings.data_dir)
     data = b"\xff\xd8 staged jpeg bytes" * 1000
     sha = hashlib.sha256(data).hexdigest()
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -78,7 +78,7 @@ def test_adopt_renames_the_staged_file_into_place(settings):
 
 
 def test_adopt_failure_is_a_storage_error_and_consumes_the_staged_file(settings):
-    store = ImageStore(settings)
+    store = ImageStore(settings.data_dir)
     settings.images_dir.parent.mkdir(parents=True, exist_ok=True)
     settings.images_dir.write_bytes(b"a file where the images directory should be")
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -91,11 +91,11 @@ def test_adopt_failure_is_a_storage_error_and_consumes_the_staged_file(settings)
 
 def test_image_paths_cannot_escape_the_data_dir(settings):
     with pytest.raises(StorageError):
-        ImageStore(settings).path("../../etc/passwd")
+        ImageStore(settings.data_dir).path("../../etc/passwd")
 
 
 def test_descriptors_round_trip(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     features = fake_features()
     fingerprint = {"backbone": "tiny-test", "pooling": "gem", "pooling_conf": {"p": 3.0}}
     rel = store.save(7, features, fingerprint)
@@ -120,7 +120,7 @@ def test_descriptors_round_trip(settings):
 
 
 def test_corrupt_descriptor_file_is_a_storage_error(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     store.save(3, fake_features(), {})
     store.path(3).write_bytes(b"not a zip")
     with pytest.raises(StorageError, match="corrupt"):
@@ -128,7 +128,7 @@ def test_corrupt_descriptor_file_is_a_storage_error(settings):
 
 
 def test_unwritable_data_dir_is_a_clear_storage_error_and_leaves_nothing(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     store.save(1, fake_features(), {})
     before = store.path(1).read_bytes()
     # A file where the tmp directory should be: fails even for root (unlike chmod).
@@ -140,7 +140,7 @@ def test_unwritable_data_dir_is_a_clear_storage_error_and_leaves_nothing(setting
 
 
 def test_disk_full_is_a_storage_error(settings, monkeypatch):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
 
     def full(*_args, **_kwargs):
         raise OSError(28, "No space left on device")
@@ -153,7 +153,7 @@ def test_disk_full_is_a_storage_error(settings, monkeypatch):
 
 
 def test_descriptor_cache_serves_from_memory_until_forgotten(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     store.save(1, fake_features(seed=1), {})
     store.save(2, fake_features(seed=2), {})
     cache = DescriptorCache(store, max_items=1)
@@ -183,7 +183,7 @@ def fake_local(n: int = 40, seed: int = 0) -> PanoramaLocalFeatures:
 
 
 def test_local_features_round_trip_in_the_descriptor_file(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     local = fake_local()
     store.save(1, fake_features(), {"m": 1}, local)
     stored = store.load(1)
@@ -197,10 +197,10 @@ def test_local_features_round_trip_in_the_descriptor_file(settings):
 
 
 def test_absent_or_stale_local_features_load_as_none(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     store.save(1, fake_features(), {})  # none (e.g. stored before they existed)
     assert store.load(1).local_features is None and not store.has_current_local_features(1)
-    other = DescriptorStore(settings, LocalFeatureConfig(max_keypoints=100))
+    other = DescriptorStore(settings.data_dir, LocalFeatureConfig(max_keypoints=100))
     other.save(2, fake_features(), {}, fake_local())  # another detection config: stale
     assert other.load(2).local_features is not None
     assert store.load(2).local_features is None and not store.has_current_local_features(2)
@@ -208,7 +208,7 @@ def test_absent_or_stale_local_features_load_as_none(settings):
 
 
 def test_local_features_are_added_in_place_keeping_the_descriptors(settings):
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     store.save(1, fake_features(seed=4), {"m": 1})
     before = store.load(1)
     store.add_local_features(1, fake_local(seed=2))

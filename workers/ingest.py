@@ -85,8 +85,8 @@ class Worker:
         self.engine = engine or get_engine(settings)
         self.jobs = JobQueue(self.engine, self.worker_id, settings.worker_lease_s,
                              settings.worker_max_attempts)
-        self.images = ImageStore(settings)
-        self.descriptors = DescriptorStore(settings)
+        self.images = ImageStore(settings.data_dir)
+        self.descriptors = DescriptorStore(settings.data_dir)
         self._model = model
         self._model_lock = threading.Lock()
         #: After a storage failure: no claim before this ``time.monotonic()``.

@@ -48,7 +48,7 @@ class PanoramaIndex:
         self._lock = self._serving.lock
         self.settings = settings
         self.fingerprint_hash = fingerprint_hash
-        self.descriptors = DescriptorStore(settings)
+        self.descriptors = DescriptorStore(settings.data_dir)
         self.descriptor_cache = DescriptorCache(self.descriptors)
         self.index_dir = Path(settings.index_dir)
         self._summary: ready_set.ReadySummary | None = None

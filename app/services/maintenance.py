@@ -70,7 +70,7 @@ def backfill_local_features(
     """
     from app.vision.imageio import decode_image
 
-    store, images = DescriptorStore(settings), ImageStore(settings)
+    store, images = DescriptorStore(settings.data_dir), ImageStore(settings.data_dir)
     with session_scope(engine) as session:
         rows = session.execute(
             select(Panorama.id, Panorama.image_path).where(
@@ -99,7 +99,7 @@ def upgrade_descriptor_formats(settings: Settings, engine: Engine,
     model ``fingerprint_hash`` that is in an older one (`DescriptorStore.upgrade_format`;
     format 1 -> 2 takes a file from ~740 KB to ~236 KB). Returns ``(upgraded, failed)``;
     failures are logged, not fatal: such a file stays as it was, still readable."""
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     with session_scope(engine) as session:
         ids = session.scalars(select(Panorama.id).where(
             Panorama.status == PanoramaStatus.READY.value,
@@ -134,7 +134,7 @@ def reindex(settings: Settings, fingerprint_hash: str, engine: Engine | None = N
     requeued = requeued_failed = processed = local_added = local_failed = 0
     upgraded = upgrade_failed = 0
     if re_extract:
-        requeued = requeue_stale(engine, DescriptorStore(settings), fingerprint_hash)
+        requeued = requeue_stale(engine, DescriptorStore(settings.data_dir), fingerprint_hash)
         requeued_failed = requeue_failed(engine)
         if process_queue is not None:
             processed = process_queue()

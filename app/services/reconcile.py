@@ -151,7 +151,7 @@ def reconcile(settings: Settings, engine: Engine, *, now: float | None = None) -
             if _unlink(image_files[rel]):
                 report.images_removed.append(rel)
 
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     missing = [pid for pid in ready_ids if not store.exists(pid)]
     if missing:
         with engine.begin() as conn:

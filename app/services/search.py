@@ -218,7 +218,7 @@ def locate(
             times.lap("load")
             if local_job is not None and query.local is None:
                 local, verify_ms = local_job.result()
-                times.ms["verify"] = verify_ms
+                times.add("verify", verify_ms)
                 query = replace(query, local=local)
                 times.restart()  # its own time (overlapping the search) is "verify"
             stage_ms: dict[str, float] = {}

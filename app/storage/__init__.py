@@ -3,7 +3,8 @@ per-panorama descriptor files (`descriptors.DescriptorStore`, with the `Descript
 front of it for the ranking). Every write goes through ``<data_dir>/tmp`` and lands with a
 rename, so a reader never sees a half-written file; an ``OSError`` becomes a `StorageError`.
 
-Callers import the stores from here (``from app.storage import DescriptorStore``).
+Callers import the stores from here (``from app.storage import DescriptorStore``) and give
+them the data directory, not the settings: ``DescriptorStore(settings.data_dir)``.
 """
 
 from app.storage.descriptors import DescriptorCache, DescriptorStore, StoredDescriptors

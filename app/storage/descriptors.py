@@ -41,7 +41,6 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.core.config import Settings
 from app.core.files import atomic_write, is_transient_os_error
 from app.exceptions import StorageError
 from app.storage.quantize import dequantize_band, dequantize_windows, quantize_band, quantize_windows
@@ -138,10 +137,10 @@ class DescriptorStore:
     with another ``local_config``) stay searchable; only their verification is skipped until
     ``panoloc reindex --re-extract`` adds current ones (`add_local_features`)."""
 
-    def __init__(self, settings: Settings, local_config: LocalFeatureConfig | None = None):
-        self.data_dir = Path(settings.data_dir)
-        self.descriptors_dir = Path(settings.descriptors_dir)
-        self.tmp_dir = Path(settings.uploads_tmp_dir)
+    def __init__(self, data_dir: Path | str, local_config: LocalFeatureConfig | None = None):
+        self.data_dir = Path(data_dir)
+        self.descriptors_dir = self.data_dir / "descriptors"  # as `Settings.descriptors_dir`
+        self.tmp_dir = self.data_dir / "tmp"  # as `Settings.uploads_tmp_dir`: same file system
         #: Local features stored with another config than this one load as None.
         self.local_config = local_config or LocalFeatureConfig()
         self._local_config_json = local_config_json(self.local_config)

@@ -16,7 +16,6 @@ import tempfile
 from pathlib import Path
 from typing import IO
 
-from app.core.config import Settings
 from app.core.files import fsync_file, is_transient_os_error
 from app.exceptions import StorageError
 
@@ -26,10 +25,10 @@ _CHUNK_BYTES = 1 << 20
 class ImageStore:
     """Original uploads, content addressed by SHA-256."""
 
-    def __init__(self, settings: Settings):
-        self.data_dir = Path(settings.data_dir)
-        self.images_dir = Path(settings.images_dir)
-        self.tmp_dir = Path(settings.uploads_tmp_dir)
+    def __init__(self, data_dir: Path | str):
+        self.data_dir = Path(data_dir)
+        self.images_dir = self.data_dir / "images"  # as `Settings.images_dir`
+        self.tmp_dir = self.data_dir / "tmp"  # as `Settings.uploads_tmp_dir`: same file system
 
     @staticmethod
     def relative_path(sha256: str, ext: str) -> str:

@@ -234,7 +234,7 @@ def test_two_apis_two_workers_one_database_agree(index_backend, database_url, tm
         from app.core.config import Settings
         from app.storage import DescriptorStore
 
-        store = DescriptorStore(Settings(**settings_kwargs(data_dir, **overrides)))
+        store = DescriptorStore(Settings(**settings_kwargs(data_dir, **overrides)).data_dir)
         windows = {pid: len(store.load(pid).windows) for pid in ids}
 
         # --- both APIs index the same panoramas, each once ------------------------------------

@@ -44,7 +44,7 @@ def make_ready(settings, engine, seed: int, fingerprint_hash: str = FP, n_window
         session.add(row)
         session.flush()
         pid = row.id
-    rel = DescriptorStore(settings).save(
+    rel = DescriptorStore(settings.data_dir).save(
         pid, fov_features(seed, fovs, n_windows), {"fp": fingerprint_hash}
     )
     with session_scope(engine) as session:
@@ -54,7 +54,7 @@ def make_ready(settings, engine, seed: int, fingerprint_hash: str = FP, n_window
 
 def brute_force(settings, ids, q, top_n, fov_deg=None):
     """Best window per panorama over all its windows, or only those of FOV ``fov_deg``."""
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     best = {}
     for pid in ids:
         windows = store.load(pid).windows

@@ -84,7 +84,7 @@ def test_other_models_descriptors_are_skipped(db_settings, db_engine):
 def test_missing_descriptor_file_is_left_out_not_fatal(db_settings, db_engine):
     good = make_ready(db_settings, db_engine, 1)
     bad = make_ready(db_settings, db_engine, 2)
-    DescriptorStore(db_settings).delete(bad)
+    DescriptorStore(db_settings.data_dir).delete(bad)
     index = PanoramaIndex(db_settings, FP)
     index.rebuild(db_engine)
     assert index.panorama_ids == {good}
@@ -117,7 +117,7 @@ def test_whitening_is_learned_applied_to_queries_and_snapshotted(db_settings, db
     assert index.whitening is not None and index.whitening.dim == 8 and index.dim == 8
     assert (settings.index_dir / "whitening.npz").is_file()
     q = queries(1)[0]
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     wq = index.whitening.apply(q[None])[0]
     best = {p: float((index.whitening.apply(store.load(p).windows.descriptors) @ wq).max()) for p in ids}
     expected = sorted(best.items(), key=lambda kv: -kv[1])[:3]

@@ -98,7 +98,7 @@ def test_an_old_single_file_snapshot_is_rebuilt_not_fatal(db_settings, db_engine
     index_dir.mkdir(parents=True, exist_ok=True)
     # What version 1 wrote: every FOV's windows in one faiss.index, and a manifest that matches it.
     flat = faiss.IndexIDMap2(faiss.IndexFlatIP(DIM))
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     for pid in ids:
         flat.add_with_ids(store.load(pid).windows.descriptors, labels_for(pid, N_WINDOWS))
     data = faiss.serialize_index(flat).tobytes()

@@ -103,7 +103,7 @@ def test_worker_sigkilled_mid_job_is_reclaimed_and_ready_once(make_settings, dat
     index, _ = _fresh_index(settings)
     from app.storage import DescriptorStore
 
-    n_windows = len(DescriptorStore(settings).load(pid).windows)
+    n_windows = len(DescriptorStore(settings.data_dir).load(pid).windows)
     assert index.n_panoramas == 1 and len(index) == n_windows, "duplicate vectors in the index"
     with open_client(settings) as client:
         assert len(client.app.state.index) == n_windows
@@ -184,7 +184,7 @@ def test_snapshot_writer_killed_at_random_moments(make_settings, data_dir, tmp_p
     ids = seed_synthetic_panoramas(settings, 300, seed=5)
     from app.storage import DescriptorStore
 
-    n_windows = len(DescriptorStore(settings).load(ids[0]).windows)
+    n_windows = len(DescriptorStore(settings.data_dir).load(ids[0]).windows)
     env = settings_env(data_dir)
     rng = random.Random(1234)
     outcomes = []
@@ -214,7 +214,7 @@ def test_damaged_snapshot_is_rebuilt_on_start(make_settings, data_dir, damage: s
     ids = seed_synthetic_panoramas(settings, 40, seed=6)
     from app.storage import DescriptorStore
 
-    n_windows = len(DescriptorStore(settings).load(ids[0]).windows)
+    n_windows = len(DescriptorStore(settings.data_dir).load(ids[0]).windows)
     index, _ = _fresh_index(settings)
     index.snapshot()
     index_file = data_dir / "index" / "faiss-fov90.00.index"  # one file per window FOV

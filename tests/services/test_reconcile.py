@@ -40,7 +40,7 @@ def test_orphans_are_removed_and_ready_rows_without_descriptors_requeued(
     settings = db_settings.model_copy(update={"orphan_grace_s": 60.0})
     data = settings.data_dir
     keep, lose = two_ready
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     # A panorama deleted while a worker extracted it: its row is gone, its file is not.
     orphan_descriptor = store.path(9999)
     shutil.copy(store.path(keep), orphan_descriptor)
@@ -89,7 +89,7 @@ def test_orphans_are_removed_and_ready_rows_without_descriptors_requeued(
 
 def test_a_database_that_does_not_match_the_files_is_never_wiped(db_settings, db_engine,
                                                                  two_ready):
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     for pid in range(1000, 1000 + MASS_DELETE_MIN_FILES + 1):
         shutil.copy(store.path(two_ready[0]), store.path(pid))
     before = sorted(os.listdir(db_settings.descriptors_dir))
@@ -102,7 +102,7 @@ def test_a_database_that_does_not_match_the_files_is_never_wiped(db_settings, db
 def test_requeue_is_guarded_by_the_ready_state(db_settings, db_engine, two_ready):
     """A row that stopped being ready meanwhile (deleted, re-extracted) is left alone."""
     pid = two_ready[0]
-    DescriptorStore(db_settings).path(pid).unlink()
+    DescriptorStore(db_settings.data_dir).path(pid).unlink()
     with session_scope(db_engine) as session:
         session.execute(update(Panorama).where(Panorama.id == pid).values(
             status=PanoramaStatus.FAILED.value, error="kept"))

@@ -73,7 +73,7 @@ def cell_cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @pytest.fixture
 def store(tmp_path):
-    return DescriptorStore(make_test_settings(tmp_path / "data"))
+    return DescriptorStore(make_test_settings(tmp_path / "data").data_dir)
 
 
 def test_format_2_round_trip_within_tolerance(store):

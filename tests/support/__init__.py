@@ -145,7 +145,7 @@ def insert_panorama(settings: Settings, engine: Engine, image: bytes, lat: float
     from app.models import Panorama, PanoramaStatus
     from app.storage import ImageStore
 
-    sha256, relative = ImageStore(settings).save_stream(image, ext)
+    sha256, relative = ImageStore(settings.data_dir).save_stream(image, ext)
     with session_scope(engine) as session:
         row = Panorama(
             sha256=sha256, status=PanoramaStatus.QUEUED.value, lat=lat, lon=lon,
@@ -179,9 +179,9 @@ def seed_synthetic_panoramas(settings, n: int, seed: int = 0, lat0: float = 47.0
     run_migrations(settings, engine)
     model = VisionModel.from_settings(settings)
     template_bytes = pano_jpeg(seed=seed + 12345)
-    _, image_rel = ImageStore(settings).save_stream(template_bytes, "jpg")
+    _, image_rel = ImageStore(settings.data_dir).save_stream(template_bytes, "jpg")
     template = model.extract_panorama(decode_image(template_bytes, 1 << 26).rgb)
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     rng = np.random.default_rng(seed)
     side = max(1, int(np.ceil(np.sqrt(n))))
     rows = []

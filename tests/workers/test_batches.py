@@ -66,7 +66,7 @@ def test_a_batch_runs_the_cnn_once_and_stores_what_one_at_a_time_stores(
     assert statuses(db_engine, ids) == [PanoramaStatus.READY.value] * 3
     assert worker.stage_times.panoramas == 3 and set(STAGES) <= set(worker.stage_times.seconds)
     assert all(worker.stage_times.seconds[s] > 0 for s in ("decode", "cnn", "local", "write"))
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     for pid in ids:  # the same as describing each alone
         rgb = decode_panorama((db_settings.data_dir / _image_path(db_engine, pid)).read_bytes(),
                               model, db_settings.max_panorama_pixels, with_local=True)

@@ -46,7 +46,7 @@ def test_run_once_makes_a_panorama_ready(db_settings, db_engine, queue_panorama,
     assert row.attempts == 1 and row.lease_owner is None and row.lease_expires_at is None
     assert row.model_fingerprint == model.fingerprint_hash
     assert row.descriptor_path == f"descriptors/{pid}.npz"
-    stored = DescriptorStore(db_settings).load(pid)
+    stored = DescriptorStore(db_settings.data_dir).load(pid)
     assert len(stored.windows) > 0 and stored.fingerprint == json.loads(json.dumps(model.fingerprint, default=str))
     assert worker.run_once() is False  # nothing left
 
@@ -80,7 +80,7 @@ def test_two_racing_workers_process_each_panorama_exactly_once(db_settings, db_e
         assert (row.status, row.attempts) == (PanoramaStatus.READY.value, 1)
     index = PanoramaIndex(db_settings, model.fingerprint_hash)
     index.rebuild(db_engine)
-    assert index.n_panoramas == 8 and len(index) == 8 * len(DescriptorStore(db_settings).load(ids[0]).windows)
+    assert index.n_panoramas == 8 and len(index) == 8 * len(DescriptorStore(db_settings.data_dir).load(ids[0]).windows)
 
 
 def test_expired_lease_is_reclaimed_and_a_live_one_is_not(db_settings, db_engine, queue_panorama, model):
@@ -203,15 +203,15 @@ def test_the_worker_stores_local_features_while_geometric_verification_is_on(
     on, off = queue_panorama(11), queue_panorama(12)
     assert db_settings.geometric_verification  # the default
     assert Worker(db_settings, engine=db_engine, model=model).run_once()
-    stored = DescriptorStore(db_settings).load(on)
+    stored = DescriptorStore(db_settings.data_dir).load(on)
     assert stored.local_features is not None and len(stored.local_features) > 20
     expected = model.extract_panorama_local(decode_image(
-        ImageStore(db_settings).read_bytes(row_of(db_engine, on).image_path), 1 << 26).rgb)
+        ImageStore(db_settings.data_dir).read_bytes(row_of(db_engine, on).image_path), 1 << 26).rgb)
     np.testing.assert_array_equal(stored.local_features.descriptors, expected.descriptors)
     without = db_settings.model_copy(update={"geometric_verification": False})
     assert Worker(without, engine=db_engine, model=model).run_once()
     assert row_of(db_engine, off).status == PanoramaStatus.READY.value
-    assert DescriptorStore(db_settings).load(off).local_features is None
+    assert DescriptorStore(db_settings.data_dir).load(off).local_features is None
 
 
 def test_reindex_re_extract_adds_missing_local_features_in_place(
@@ -220,7 +220,7 @@ def test_reindex_re_extract_adds_missing_local_features_in_place(
     ids = [queue_panorama(seed) for seed in (21, 22)]
     without = db_settings.model_copy(update={"geometric_verification": False})
     Worker(without, engine=db_engine, model=model).run_until_empty()
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     before = store.load(ids[0])
     summary = reindex(db_settings, model.fingerprint_hash, engine=db_engine, re_extract=True,
                       extract_local=model.extract_panorama_local)
@@ -240,7 +240,7 @@ def test_reindex_re_extract_upgrades_format_1_descriptor_files(
 ):
     ids = [queue_panorama(seed) for seed in (41, 42)]
     Worker(db_settings, engine=db_engine, model=model).run_until_empty()
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     stored = store.load(ids[0])
     with np.load(store.path(ids[0])) as data:  # rewrite it as format 1 wrote it
         arrays = {k: data[k] for k in data.files
@@ -303,7 +303,7 @@ def test_sigkilled_worker_mid_job_ends_ready_exactly_once(db_settings, db_url, d
     index = PanoramaIndex(db_settings, model.fingerprint_hash)
     index.rebuild(db_engine)
     assert index.panorama_ids == {pid}
-    assert len(index) == len(DescriptorStore(db_settings).load(pid).windows)  # no duplicates
+    assert len(index) == len(DescriptorStore(db_settings.data_dir).load(pid).windows)  # no duplicates
     assert sorted(os.listdir(db_settings.descriptors_dir)) == [f"{pid}.npz"]
 
 
@@ -412,8 +412,8 @@ def test_panorama_deleted_during_extraction_leaves_no_descriptor_file(
     def extract_then_delete(images, timings_ms=None, cpu_timings_ms=None):
         features = type(model).extract_panoramas(model, images, timings_ms, cpu_timings_ms)
         with Session(db_engine) as session:
-            panoramas.delete_panorama(session, pid, index, ImageStore(db_settings),
-                                      DescriptorStore(db_settings))
+            panoramas.delete_panorama(session, pid, index, ImageStore(db_settings.data_dir),
+                                      DescriptorStore(db_settings.data_dir))
         return features
 
     worker = Worker(db_settings, worker_id="w", engine=db_engine, model=model)
@@ -422,7 +422,7 @@ def test_panorama_deleted_during_extraction_leaves_no_descriptor_file(
     assert worker.process(pid) == "lost"
     monkeypatch.undo()
     assert row_of(db_engine, pid) is None
-    assert not DescriptorStore(db_settings).path(pid).exists(), "orphaned descriptor file"
+    assert not DescriptorStore(db_settings.data_dir).path(pid).exists(), "orphaned descriptor file"
     assert worker.run_once() and row_of(db_engine, other).status == PanoramaStatus.READY.value
     assert sorted(os.listdir(db_settings.descriptors_dir)) == [f"{other}.npz"]
 def _sample(registry, name: str, outcome: str) -> float:

@@ -34,7 +34,7 @@ def window_queries(settings, ids, n: int, seed: int = 5, noise: float = 0.05, wi
     """``(source panorama, query[, FOV of its window])``: a stored window of a random
     panorama, slightly perturbed."""
     rng = np.random.default_rng(seed)
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     out = []
     for _ in range(n):
         pid = int(rng.choice(ids))
@@ -141,7 +141,7 @@ def test_exact_index_converts_to_compact_when_it_reaches_the_threshold(db_settin
         assert got[0][0] == before[0][0] == source
         assert_exact_scores(settings, got, q)
     # The windows read back from the exact index are the ones the descriptor files hold.
-    store = DescriptorStore(settings)
+    store = DescriptorStore(settings.data_dir)
     x, fov = index.backend.store.windows(ids[3])
     np.testing.assert_allclose(np.asarray(x, np.float32), store.load(ids[3]).windows.descriptors,
                                atol=1e-3)

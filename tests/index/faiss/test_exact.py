@@ -75,7 +75,7 @@ def test_top_n_distinct_even_when_one_panorama_owns_all_best_windows(db_settings
     # Panorama A's 200 windows all equal the query; B and C are worse but must still come back.
     q = queries(1)[0]
     a = make_ready(db_settings, db_engine, 1, n_windows=200)
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     feats = fake_features(n_windows=200, dim=DIM, seed=1)
     feats.windows.descriptors[:] = q
     store.save(a, feats, {})
@@ -134,7 +134,7 @@ def test_the_query_fov_decides_which_panorama_wins(db_settings, db_engine):
     q = queries(1)[0]
     a = make_ready(db_settings, db_engine, 1, fovs=FOVS)
     b = make_ready(db_settings, db_engine, 2, fovs=FOVS)
-    store = DescriptorStore(db_settings)
+    store = DescriptorStore(db_settings.data_dir)
     feats = fov_features(1)
     feats.windows.descriptors[feats.windows.fov_deg == 120.0] = q
     store.save(a, feats, {})
