@@ -170,8 +170,13 @@ class JobQueue:
         undone), recording ``error``: for failures of the storage (disk full), not of the
         panorama, which must not fail it however long they last. False when the lease was
         no longer ours."""
-        return self.finish(panorama_id, status=PanoramaStatus.QUEUED.value, error=error,
-                           attempts=Panorama.attempts - 1)
+        return self.finish(panorama_id, **self.retry_values(error))
+
+    @staticmethod
+    def retry_values(error: str) -> dict[str, Any]:
+        """The `finish` values of `release_for_retry`."""
+        return dict(status=PanoramaStatus.QUEUED.value, error=error,
+                    attempts=Panorama.attempts - 1)
 
     def attempts(self, panorama_id: int) -> int:
         """How many times the panorama was claimed (0 when it was deleted)."""

@@ -17,7 +17,12 @@ leases, guarded state changes) is `app.jobs`; this module is its consumer, and
   a `StorageError` marked ``transient``) is not the panorama's fault: it goes back to
   ``queued`` WITHOUT using up an attempt, and the worker pauses before its next claim
   (``worker_retry_backoff_s``, doubling up to ``worker_retry_backoff_max_s``, reset by a
-  success), so a full disk delays the queue instead of failing it.
+  success), so a full disk delays the queue instead of failing it. The same holds when the
+  DATABASE cannot be written (its disk is full too: `app.core.db.is_storage_failure`),
+  whichever write fails (the claim, the descriptor file, the commit of the result): a result
+  or a requeue the database refused is kept by the worker and written before its next claim,
+  so the panorama's ``error`` says why it waits once the database takes writes again, and a
+  storage failure is logged as one warning per pause, never a traceback per poll.
 - A panorama deleted while it was being extracted leaves no descriptor file behind: when the
   final update finds the row gone, the worker removes the file it wrote.
 - ``PANOLOC_WORKER_THREADS``: torch's and OpenCV's threads in a standalone worker process
@@ -38,7 +43,7 @@ from collections.abc import Callable
 from sqlalchemy import Engine
 
 from app.core.config import Settings
-from app.core.db import get_engine
+from app.core.db import get_engine, is_storage_failure
 from app.core.files import is_transient_os_error
 from app.exceptions import (
     InvalidInputError,
@@ -66,10 +71,21 @@ PERMANENT_ERRORS = (UnsupportedMediaError, PayloadTooLargeError, InvalidInputErr
 
 
 def is_transient(exc: BaseException) -> bool:
-    """A failure of the storage, not of the panorama (see the module docstring)."""
+    """A failure of the storage (files or database), not of the panorama (see the module
+    docstring)."""
     if isinstance(exc, StorageError):
         return exc.transient
-    return is_transient_os_error(exc)
+    return is_transient_os_error(exc) or is_storage_failure(exc)
+
+
+def describe_failure(exc: BaseException) -> str:
+    """An error in words for the panorama's ``error`` and the log (a database error by its
+    driver's message, without SQLAlchemy's statement and parameters)."""
+    if isinstance(exc, PanolocError):
+        return exc.message
+    if is_storage_failure(exc):
+        return f"the database refused the write: {getattr(exc, 'orig', None) or exc}"
+    return f"{type(exc).__name__}: {exc}"
 
 
 class Worker:
@@ -93,6 +109,9 @@ class Worker:
         self.backoff_until = 0.0
         self._backoff_s = 0.0
         self._storage_failed = False
+        #: Outcomes the database refused to record (its storage failed), by panorama id: the
+        #: values of `JobQueue.finish`, written before the next claim (`_record_deferred`).
+        self.deferred: dict[int, dict] = {}
         #: Seconds per stage over every panorama this worker processed.
         self.stage_times = StageTimes()
 
@@ -195,7 +214,7 @@ class Worker:
         return "lost"
 
     def _record_failure(self, panorama_id: int, exc: Exception) -> str:
-        message = exc.message if isinstance(exc, PanolocError) else f"{type(exc).__name__}: {exc}"
+        message = describe_failure(exc)
         if is_transient(exc):
             return self._retry_later(panorama_id, message)
         attempts = self.jobs.attempts(panorama_id)
@@ -211,10 +230,43 @@ class Worker:
         else:
             logger.error("panorama %d attempt %d failed: %s", panorama_id, attempts, message,
                          exc_info=exc)
-        if not self.jobs.finish(panorama_id, status=status, error=message[:4000]):
+        if not self._finish_or_defer(panorama_id, status=status, error=message[:4000]):
             logger.warning("panorama %d: lease lost before recording the failure", panorama_id)
             return "lost"
         return status
+
+    def _finish_or_defer(self, panorama_id: int, **values) -> bool:
+        """`JobQueue.finish`; when the database's storage refuses the commit, the values are
+        kept in `deferred` (written before the next claim) and the worker backs off. False
+        when the lease was no longer ours."""
+        try:
+            return self.jobs.finish(panorama_id, **values)
+        except Exception as exc:
+            if not is_storage_failure(exc):
+                raise
+            self._storage_failed = True
+            self.deferred[panorama_id] = values
+            logger.warning("panorama %d: %s; its outcome is written once the database takes "
+                           "writes again", panorama_id, describe_failure(exc))
+            return True
+
+    def _record_deferred(self) -> bool:
+        """Write the outcomes the database refused earlier (`deferred`); False when it still
+        refuses (the worker backs off again, claiming nothing)."""
+        for panorama_id, values in list(self.deferred.items()):
+            try:
+                recorded = self.jobs.finish(panorama_id, **values)
+            except Exception as exc:
+                if not is_transient(exc):
+                    raise
+                logger.warning("%d outcome(s) still not written: %s", len(self.deferred),
+                               describe_failure(exc))
+                return False
+            del self.deferred[panorama_id]
+            if not recorded:
+                logger.warning("panorama %d: lease lost before its outcome was written",
+                               panorama_id)
+        return True
 
     def _retry_later(self, panorama_id: int, message: str) -> str:
         """A storage failure: requeue without using an attempt; the worker then backs off
@@ -222,29 +274,39 @@ class Worker:
         self._storage_failed = True
         logger.warning("panorama %d: storage failed (%s); requeued", panorama_id, message)
         error = f"waiting to retry after a storage error: {message}"[:4000]
-        if not self.jobs.release_for_retry(panorama_id, error):
+        if not self._finish_or_defer(panorama_id, **self.jobs.retry_values(error)):
             logger.warning("panorama %d: lease lost before requeueing it", panorama_id)
             return "lost"
         return PanoramaStatus.QUEUED.value
 
-    def _back_off(self) -> None:
+    def _back_off(self, reason: str | None = None) -> None:
         """No claim for a while after a storage failure (doubling, module docstring)."""
         s = self.settings
         self._backoff_s = min(s.worker_retry_backoff_max_s,
                               max(s.worker_retry_backoff_s, 2 * self._backoff_s))
         self.backoff_until = time.monotonic() + self._backoff_s
-        logger.warning("worker %s pauses %.1f s after a storage error", self.worker_id,
-                       self._backoff_s)
+        logger.warning("worker %s pauses %.1f s after a storage error%s", self.worker_id,
+                       self._backoff_s, f" ({reason})" if reason else "")
 
     # --- loops ---------------------------------------------------------------------------
     def run_once(self) -> bool:
         """Claim up to `batch_size` panoramas and process them; False when there was nothing
-        to do, or while backing off after a storage failure (nothing is claimed then)."""
-        return self._run_batch() > 0
+        to do, or while backing off after a storage failure (nothing is claimed then). A
+        storage failure outside a job (the claim's own commit) backs off too."""
+        try:
+            return self._run_batch() > 0
+        except Exception as exc:
+            if not is_transient(exc):
+                raise
+            self._back_off(describe_failure(exc))
+            return False
 
     def _run_batch(self) -> int:
         """`run_once`; returns how many panoramas it processed."""
         if time.monotonic() < self.backoff_until:
+            return 0
+        if self.deferred and not self._record_deferred():
+            self._back_off()
             return 0
         ids = []
         while len(ids) < self.batch_size and (pid := self.claim()) is not None:

@@ -101,6 +101,33 @@ def session_scope(engine: Engine) -> Iterator[Session]:
         session.close()
 
 
+#: SQLite result codes (the low byte of an extended code) that say the database's STORAGE
+#: failed: SQLITE_READONLY, SQLITE_IOERR, SQLITE_FULL, SQLITE_CANTOPEN.
+_SQLITE_STORAGE_CODES = frozenset({8, 10, 13, 14})
+#: The same in SQLite's words, for a driver error that carries no code.
+_SQLITE_STORAGE_MESSAGES = ("database or disk is full", "disk i/o error", "readonly database",
+                            "unable to open database file")
+#: PostgreSQL SQLSTATEs of the same kind: class 53 (insufficient resources: disk full, out of
+#: memory), 58030 (I/O error), 25006 (read-only transaction: a standby, a read-only volume).
+_PG_STORAGE_STATES = ("53", "58030", "25006")
+
+
+def is_storage_failure(exc: BaseException) -> bool:
+    """True when a database error says its storage failed (disk full, read-only, I/O
+    error), not the statement: the same write can succeed once there is space again. Checks
+    the driver's error under SQLAlchemy's wrapper (``exc.orig``)."""
+    orig = getattr(exc, "orig", None) or exc
+    code = getattr(orig, "sqlite_errorcode", None)
+    if isinstance(code, int):
+        return code & 0xFF in _SQLITE_STORAGE_CODES
+    state = getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)
+    if isinstance(state, str):
+        return state.startswith(_PG_STORAGE_STATES)
+    if type(orig).__module__ == "sqlite3" or type(orig).__module__.startswith("sqlite3."):
+        return any(m in str(orig).lower() for m in _SQLITE_STORAGE_MESSAGES)
+    return False
+
+
 def ping(engine: Engine) -> bool:
     """True when the database answers ``SELECT 1``."""
     try:

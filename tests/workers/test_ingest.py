@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import errno
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from sqlalchemy import event as sqlalchemy_event
 from sqlalchemy import update
 
 from app.core.db import make_engine, session_scope
@@ -367,6 +369,125 @@ def test_disk_full_is_retried_with_backoff_and_never_fails_the_panoramas(
     assert os.listdir(db_settings.uploads_tmp_dir) == [], "half-written files left behind"
     # A success resets the backoff: the next storage failure pauses briefly again.
     assert worker._backoff_s == 0.0
+
+
+class _FullDisk:
+    """One disk holding the descriptor files AND the database, filling up: while ``full``,
+    ``np.savez`` fails with ENOSPC (half a file written) and every write statement of the
+    database fails as its driver does on a full disk (SQLite's "database or disk is full",
+    PostgreSQL's DiskFull). ``fills_at`` = ``"savez"``: the next descriptor file fills the
+    disk (it fails, and so does every write after it); ``"commit"``: the next descriptor
+    file takes the last free space (it is written; the commit after it fails)."""
+
+    def __init__(self, engine, real_savez):
+        self.full = False
+        self.fills_at: str | None = None
+        self.real_savez = real_savez
+        self.dialect = engine.dialect.name
+        self.engine = engine
+        sqlalchemy_event.listen(engine, "before_cursor_execute", self._execute)
+
+    def savez(self, fh, **arrays):
+        if self.fills_at == "savez":
+            self.fills_at, self.full = None, True
+        if self.full:
+            fh.write(b"\0" * 100)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        out = self.real_savez(fh, **arrays)
+        if self.fills_at == "commit":
+            self.fills_at, self.full = None, True
+        return out
+
+    def _execute(self, conn, cursor, statement, parameters, context, executemany):
+        if self.full and statement.lstrip().upper().startswith(("UPDATE", "INSERT", "DELETE")):
+            if self.dialect == "sqlite":
+                import sqlite3
+
+                raise sqlite3.OperationalError("database or disk is full")
+            import psycopg
+
+            raise psycopg.errors.DiskFull("could not extend file: No space left on device")
+
+    def close(self):
+        sqlalchemy_event.remove(self.engine, "before_cursor_execute", self._execute)
+
+
+def test_disk_full_with_the_database_on_it_backs_off_and_records_the_reason(
+    db_settings, db_engine, queue_panorama, model, monkeypatch, caplog
+):
+    """Issue 21, item 4: whichever write fails (the claim, the descriptor file, the commit
+    of the result), the worker backs off (doubling, capped), logs no traceback, uses no
+    attempt, and the panorama's error says why it waited once the database takes writes."""
+    import app.storage.descriptors as storage
+
+    settings = db_settings.model_copy(update={
+        "worker_max_attempts": 1, "worker_retry_backoff_s": 0.05,
+        "worker_retry_backoff_max_s": 0.2,
+    })
+    first = queue_panorama(5)
+    disk = _FullDisk(db_engine, storage.np.savez)
+    monkeypatch.setattr(storage.np, "savez", disk.savez)
+    worker = Worker(settings, worker_id="w", engine=db_engine, model=model)
+    recorded = []  # every outcome the database took, in order
+    real_finish = worker.jobs.finish
+
+    def spy_finish(panorama_id, **values):
+        applied = real_finish(panorama_id, **values)
+        recorded.append((panorama_id, values.get("status"), values.get("error")))
+        return applied
+
+    monkeypatch.setattr(worker.jobs, "finish", spy_finish)
+
+    def run_after_pause() -> bool:
+        time.sleep(max(0.0, worker.backoff_until - time.monotonic()))
+        return worker.run_once()
+
+    caplog.set_level(logging.INFO)
+    try:
+        # 1. The claim's own commit fails: no exception, pauses doubling up to the cap.
+        disk.full = True
+        pauses = []
+        for _ in range(4):
+            assert run_after_pause() is False
+            pauses.append(round(worker._backoff_s, 3))
+        assert pauses == [0.05, 0.1, 0.2, 0.2]
+        row = row_of(db_engine, first)
+        assert (row.status, row.attempts) == (PanoramaStatus.QUEUED.value, 0)
+
+        # 2. Room for the claim; the descriptor file fills the disk, so the commit of the
+        #    requeue fails too: the worker keeps it, and claims nothing while it is refused.
+        disk.full, disk.fills_at = False, "savez"
+        assert run_after_pause() is True
+        assert first in worker.deferred
+        assert row_of(db_engine, first).status == PanoramaStatus.PROCESSING.value
+        assert run_after_pause() is False
+
+        # 3. Space again: the requeue is written first (with its reason), then the panorama
+        #    is extracted.
+        disk.full = False
+        assert run_after_pause() is True
+        assert worker.deferred == {}
+
+        # 4. The descriptor file takes the last space: the commit of the result fails.
+        second = queue_panorama(6)
+        disk.fills_at = "commit"
+        assert run_after_pause() is True
+        assert row_of(db_engine, second).status == PanoramaStatus.PROCESSING.value
+        disk.full = False
+        while row_of(db_engine, second).status != PanoramaStatus.READY.value:
+            assert run_after_pause() is True
+    finally:
+        disk.close()
+
+    for pid in (first, second):
+        row = row_of(db_engine, pid)
+        assert (row.status, row.attempts, row.error) == (PanoramaStatus.READY.value, 1, None)
+    waited = {pid: error for pid, status, error in recorded
+              if status == PanoramaStatus.QUEUED.value}
+    assert "No space left on device" in waited[first] and "retry" in waited[first], recorded
+    assert "the database refused the write" in waited[second], recorded
+    assert not [r for r in caplog.records if r.exc_info], "a storage failure logs no traceback"
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
 def test_permanent_storage_errors_still_fail_at_once(db_settings, db_engine, queue_panorama, model):
