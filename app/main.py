@@ -64,13 +64,17 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
                        "upload (see the README)")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
+    settings.spool_dir.mkdir(parents=True, exist_ok=True)
     state.engine = engine = make_engine(settings)
     run_migrations(settings, engine)
-    state.readiness = ReadinessMonitor({
+    checks = {
         "database": lambda: "ok" if ping(engine) else "not reachable (see the server log)",
         # Uploads and extraction need it (queries do not, but a probe is about the instance).
         "storage": lambda: storage_status(settings.uploads_tmp_dir),
-    })
+    }
+    if settings.spool_dir != settings.uploads_tmp_dir:  # else "storage" probes it already
+        checks["upload_spool"] = lambda: storage_status(settings.spool_dir)
+    state.readiness = ReadinessMonitor(checks)
     state.readiness.check_now()
     state.readiness.start()
     state.image_store = ImageStore(settings)

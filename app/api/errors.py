@@ -13,11 +13,14 @@ outermost ``ServerErrorMiddleware``: that one sends the 500 and then RE-RAISES t
 (so that the server logs it), and uvicorn answers an exception that follows a sent response by
 closing the connection, so a keep-alive client's next request on it met a connection reset.
 The middleware logs the exception once and ends the request normally instead.
+
+A 5xx body never shows an absolute server path (`redact_paths`; the log line keeps it).
 """
 
 from __future__ import annotations
 
 import logging
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -67,9 +70,26 @@ def _validation_detail(errors: list[dict]) -> str:
     return "; ".join(parts) or "the request is invalid"
 
 
+#: An absolute POSIX path (two components at least) that is not part of a URL.
+_ABSOLUTE_PATH = re.compile(r"(?<![\w:/.~-])/(?:[^\s/:()'\"`,;]+/)+([^\s/:()'\"`,;]*)")
+
+
+def redact_paths(text: str) -> str:
+    """``text`` with each absolute server path shortened to ``…/<its last part>``: answers
+    and ``/readyz`` tell a client what failed, not where the server keeps its files (the log
+    keeps the whole path)."""
+    return _ABSOLUTE_PATH.sub(lambda m: f"…/{m.group(1)}", text)
+
+
 async def handle_error(request: Request, error: Exception) -> JSONResponse:
     """The one exception handler (see the module docstring)."""
     where = f"{request.method} {request.url.path}"
+    if (isinstance(error, StarletteHTTPException) and error.status_code == 400
+            and isinstance(error.__cause__, exc.PanolocError)):
+        # FastAPI answers any error met while reading a form with a 400 "There was an error
+        # parsing the body", the error as its cause: ours (the upload spool's disk is full,
+        # `app.api.spool`) is answered as itself.
+        error = error.__cause__
     if isinstance(error, exc.PanolocError):
         status = http_status_for(error)
         headers = None
@@ -80,7 +100,8 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
             logger.warning("503 on %s: %s", where, error.message)
         elif status >= 500:
             logger.error("%s on %s: %s", type(error).__name__, where, error.message)
-        return JSONResponse({"detail": error.message}, status_code=status, headers=headers)
+        detail = redact_paths(error.message) if status >= 500 else error.message
+        return JSONResponse({"detail": detail}, status_code=status, headers=headers)
     if isinstance(error, RequestValidationError):
         errors = [
             {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}

@@ -1,5 +1,6 @@
 """The app's ASGI middleware: request ids, security headers, CORS (only when configured),
-request metrics and the request body-size limit.
+request metrics, the request body-size limit and the upload spool directory
+(`app.api.spool`).
 
 All pure ASGI (no ``BaseHTTPMiddleware``: it would buffer streamed bodies and responses).
 """
@@ -20,6 +21,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.routing import Mount
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.api.spool import SpoolDirMiddleware
 from app.core.config import Settings
 from app.core.logs import request_id_var
 from app.services.metrics import Metrics
@@ -29,7 +31,9 @@ MULTIPART_OVERHEAD_BYTES = 64 * 1024
 
 
 def install_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
-    """Outermost last: request id, then security headers, CORS, metrics, the size limit."""
+    """Outermost last: request id, then security headers, CORS, metrics, the size limit,
+    the upload spool directory."""
+    app.add_middleware(SpoolDirMiddleware, spool_dir=settings.spool_dir)
     app.add_middleware(
         BodySizeLimitMiddleware,
         max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,

@@ -46,6 +46,11 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL; default: SQLite file `<data_dir>/panoloc.db`.",
     )
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="SQLite waits this long for a lock.")
+    upload_spool_dir: Path | None = Field(
+        None,
+        description="Where a request's uploaded file is spooled while the form is parsed (those "
+        "over 1 MB go to disk); default `<data_dir>/tmp`, never the system temp dir.",
+    )
 
     # --- security and limits --------------------------------------------------------------
     api_key: SecretStr | None = Field(
@@ -355,6 +360,11 @@ class Settings(BaseSettings):
     @property
     def uploads_tmp_dir(self) -> Path:
         return self.data_dir / "tmp"
+
+    @property
+    def spool_dir(self) -> Path:
+        """Where the form parser spools uploaded files (`app.api.spool`)."""
+        return self.upload_spool_dir or self.uploads_tmp_dir
 
 
 @lru_cache

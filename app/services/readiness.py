@@ -39,6 +39,10 @@ class ReadinessMonitor:
             except Exception as exc:  # a failing check is an answer, never a dead thread
                 logger.warning("readiness check %s failed", name, exc_info=True)
                 answer = f"failed: {type(exc).__name__}"
+            previous = self._answers.get(name, ("ok", 0.0))[0]
+            if answer != previous:  # once per change, with the paths /readyz leaves out
+                log = logger.info if answer == "ok" else logger.warning
+                log("readiness check %s: %s", name, answer)
             self._answers[name] = (answer, time.monotonic())
 
     def results(self) -> dict[str, str]:

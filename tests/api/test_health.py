@@ -75,7 +75,9 @@ def test_readyz_reports_storage_not_writable(client, monkeypatch):
     client.app.state.readiness.check_now()
     r = client.get("/readyz")
     assert r.status_code == 503
-    assert r.json()["checks"]["storage"] == f"storage not writable: no free space left ({tmp_dir})"
+    # The reason without the server's path (issue 21, item 7): the log line has it.
+    assert r.json()["checks"]["storage"] == "storage not writable: no free space left (…/tmp)"
+    assert str(tmp_dir) not in r.text
     assert os.listdir(tmp_dir) == [], "the probe file is removed"
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
+from app.api.errors import redact_paths
 from app.schemas import HealthPublic, ReadinessPublic
 from app.services.metrics import CONTENT_TYPE_LATEST
 
@@ -40,7 +41,8 @@ async def readyz(request: Request) -> JSONResponse:
     if getattr(state, "engine", None) is None or monitor is None:
         checks["database"] = "no engine (the app has not started)"
     else:
-        checks.update(monitor.results())
+        # The reasons without the server's paths (the log has them: ReadinessMonitor).
+        checks.update({name: redact_paths(answer) for name, answer in monitor.results().items()})
     checks["model"] = "ok" if getattr(state, "model", None) is not None else "not loaded"
     checks["index"] = "ok" if getattr(state, "index", None) is not None else "not loaded"
     ready = all(v == "ok" for v in checks.values())
