@@ -1,10 +1,14 @@
 """``panoloc ingest DIR``: bulk-upload a folder of panoramas to a running service over HTTP.
 
-Resumable: what was sent is kept in a state file in the working directory, and a re-run skips
-it. Each failure is reported with its reason; the first upload refused for its API key (401,
-403) or one that cannot reach the service stops the run, since every other file would fail
-the same way. ``--wait`` then follows the uploads until each is ready or failed, with one
-listing request per poll and a progress bar.
+Resumable: what was sent is kept in a state file in the working directory, one per data set
+(the folder) and service (``--api``), and a re-run skips it: a second service is sent every
+file, whatever the first one holds. Each failure is reported with its reason; the first
+upload refused for its API key (401, 403) or one that cannot reach the service stops the run,
+since every other file would fail the same way. ``--wait`` then follows the panoramas of this
+data set on this service (sent by this run, or by an earlier one against the same service)
+until each is ready or failed, with one listing request per poll and a progress bar; a
+panorama whose image on the service is not the one sent (its database was reset and the id
+reused) is not counted, and is sent again by the next run.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import os
 import sys
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 logger = logging.getLogger(__name__)
 
@@ -55,27 +60,54 @@ def read_manifest(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def default_state_path(directory: Path) -> Path:
-    """The resume state of ``ingest DIR``: a file in the working directory named after DIR
-    (the data set's own folder is left untouched; it may be shared or read-only)."""
+#: The state file's format: {"format", "directory", "api", "files": {name: {key, id,
+#: status_url, sha256}}}. Files of format 1 (one flat map, for whichever service) are not used.
+STATE_FORMAT = 2
+
+
+def service_key(api_url: str) -> str:
+    """The service an ``--api`` URL names, as the state keys it: scheme and host in lower
+    case, no trailing slash (``HTTP://Host:8000/`` and ``http://host:8000`` are one)."""
+    parts = urlsplit(api_url.strip())
+    path = parts.path.rstrip("/")
+    return f"{parts.scheme.lower()}://{parts.netloc.lower()}{path}"
+
+
+def default_state_path(directory: Path, api_url: str) -> Path:
+    """The resume state of ``ingest DIR --api URL``: a file in the working directory named
+    after DIR and keyed by DIR and the service (the data set's own folder is left untouched;
+    it may be shared or read-only)."""
     resolved = directory.resolve()
-    tag = hashlib.sha256(str(resolved).encode()).hexdigest()[:8]
+    tag = hashlib.sha256(f"{resolved}\n{service_key(api_url)}".encode()).hexdigest()[:8]
     return Path.cwd() / f".panoloc-ingest-{resolved.name}-{tag}.json"
 
 
-def _load_state(path: Path) -> dict[str, Any]:
+def _load_state(path: Path, directory: Path, api_url: str) -> dict[str, Any]:
+    """The files already sent from ``directory`` to the service at ``api_url`` (a state file
+    of another data set or service, or of the old format, counts for nothing)."""
     try:
-        return json.loads(path.read_text())
+        stored = json.loads(path.read_text())
     except FileNotFoundError:
         return {}
     except (OSError, ValueError):
         logger.warning("ingest state file %s is unreadable: starting afresh", path)
         return {}
+    mine = (STATE_FORMAT, str(directory.resolve()), service_key(api_url))
+    theirs = (stored.get("format"), stored.get("directory"), stored.get("api")) \
+        if isinstance(stored, dict) else None
+    if theirs != mine:
+        logger.warning("ingest state file %s is not of this data set and service (%s): "
+                       "every file is sent again (the service answers 200 for an image it "
+                       "already holds)", path, mine[2])
+        return {}
+    return dict(stored.get("files") or {})
 
 
-def _save_state(path: Path, state: dict[str, Any]) -> None:
+def _save_state(path: Path, directory: Path, api_url: str, files: dict[str, Any]) -> None:
     from app.core.files import atomic_write_bytes
 
+    state = {"format": STATE_FORMAT, "directory": str(directory.resolve()),
+             "api": service_key(api_url), "files": files}
     atomic_write_bytes(path, json.dumps(state, indent=1, sort_keys=True).encode())
 
 
@@ -89,7 +121,9 @@ class _Stop(Exception):
 
 
 def _upload_all(client, rows, directory: Path, state, state_path: Path, args, failures,
-                counts) -> None:
+                counts, sent: set[str]) -> None:
+    """Upload every row not done before (``state``); the names this run sent (202, or 200
+    for an image the service holds already) are added to ``sent``."""
     import httpx
     from tqdm import tqdm
 
@@ -117,8 +151,10 @@ def _upload_all(client, rows, directory: Path, state, state_path: Path, args, fa
         if response.status_code in (200, 202):
             body = response.json()
             counts["existing" if response.status_code == 200 else "uploaded"] += 1
-            state[name] = {"key": key, "id": body["id"], "status_url": body["status_url"]}
-            _save_state(state_path, state)
+            state[name] = {"key": key, "id": body["id"], "status_url": body["status_url"],
+                           "sha256": body.get("sha256")}
+            sent.add(name)
+            _save_state(state_path, directory, args.api, state)
             continue
         failures.append((name, f"HTTP {response.status_code}: {error_detail(response)}"))
         if response.status_code in (401, 403):
@@ -135,14 +171,16 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         return 2
     manifest = args.manifest or directory / "manifest.csv"
     rows = read_manifest(manifest)
-    state_path = args.state or default_state_path(directory)
-    state = _load_state(state_path)
+    state_path = args.state or default_state_path(directory, args.api)
+    state = _load_state(state_path, directory, args.api)
     failures: list[tuple[str, str]] = []
     counts = {"uploaded": 0, "existing": 0, "skipped": 0}
+    sent: set[str] = set()
     stopped = None
     with connect(args.api, args.api_key, args.timeout) as client:
         try:
-            _upload_all(client, rows, directory, state, state_path, args, failures, counts)
+            _upload_all(client, rows, directory, state, state_path, args, failures, counts,
+                        sent)
         except _Stop as stop:
             stopped = str(stop)
         if args.wait and stopped is None:
@@ -150,6 +188,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
                 failures += _wait_ready(client, state, [r["file"] for r in rows], args)
             except ServiceUnavailableError as exc:
                 failures.append(("(--wait)", exc.message))
+            _save_state(state_path, directory, args.api, state)
     print(
         f"ingest: {counts['uploaded']} uploaded, {counts['existing']} already in the "
         f"database, {counts['skipped']} skipped (done in an earlier run; state {state_path}), "
@@ -168,8 +207,9 @@ def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
     with a progress bar of the settled ones; prints the final count."""
     from tqdm import tqdm
 
-    from app.client import wait_until_settled
+    from app.client import PanoramaOutcome, wait_until_settled
 
+    # Only this data set's panoramas on this service (the state is per service).
     waiting = {n: state[n]["id"] for n in names if n in state}
     with tqdm(total=len(waiting), desc="processing", unit="pano",
               disable=args.no_progress) as bar:
@@ -185,7 +225,15 @@ def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
     failures: list[tuple[str, str]] = []
     for name, pano_id in waiting.items():
         outcome = outcomes[pano_id]
-        if outcome.status == "deleted":
+        sent_sha256 = state[name].get("sha256")
+        if outcome.sha256 and sent_sha256 and outcome.sha256 != sent_sha256:
+            # Not the image we sent (the service's database was reset, the id reused): not
+            # ours to count; the next run sends the file again.
+            outcomes[pano_id] = PanoramaOutcome("other")
+            failures.append((name, f"panorama {pano_id} on the service is another image "
+                             "(its database was reset?); run ingest again to send the file"))
+            state.pop(name, None)
+        elif outcome.status == "deleted":
             failures.append((name, f"panorama {pano_id} was deleted"))
             state.pop(name, None)
         elif outcome.status == "failed":
@@ -193,9 +241,10 @@ def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
         elif outcome.status == "pending":
             failures.append((name, f"panorama {pano_id} not ready after {args.wait_timeout:.0f} s"))
     by_status = {s: sum(o.status == s for o in outcomes.values())
-                 for s in ("ready", "failed", "deleted", "pending")}
+                 for s in ("ready", "failed", "deleted", "pending", "other")}
+    other = f", {by_status['other']} another image" if by_status["other"] else ""
     print(f"wait: {by_status['ready']} ready, {by_status['failed']} failed, "
-          f"{by_status['deleted']} deleted, {by_status['pending']} still processing "
+          f"{by_status['deleted']} deleted{other}, {by_status['pending']} still processing "
           f"(of {len(outcomes)})", file=sys.stderr)
     return failures
 
@@ -204,9 +253,10 @@ def add_parser(sub, default_api: str, api_help: str) -> None:
     ingest = sub.add_parser(
         "ingest", help="bulk-upload a folder of panoramas over HTTP",
         description="Upload every file of a manifest CSV to the service at --api. Resumable "
-        "(a state file in the working directory); stops at the first upload refused for its "
-        "API key or one that cannot reach the service; --wait then follows the uploads "
-        "until each is ready or failed.",
+        "(a state file in the working directory, one per data set and service); stops at the "
+        "first upload refused for its API key or one that cannot reach the service; --wait "
+        "then follows this data set's panoramas on that service until each is ready or "
+        "failed.",
     )
     ingest.add_argument("directory", type=Path, help="folder holding the panorama files")
     ingest.add_argument("--manifest", type=Path, default=None,
@@ -216,7 +266,8 @@ def add_parser(sub, default_api: str, api_help: str) -> None:
     ingest.add_argument("--api-key", default=os.environ.get("PANOLOC_API_KEY"),
                         help="X-API-Key (default: $PANOLOC_API_KEY)")
     ingest.add_argument("--state", type=Path, default=None,
-                        help="resume state file (default ./.panoloc-ingest-<DIR name>-<hash>.json)")
+                        help="resume state file (default ./.panoloc-ingest-<DIR name>-<hash of "
+                        "DIR and --api>.json: one per data set and service)")
     ingest.add_argument("--force", action="store_true", help="re-send files done before")
     ingest.add_argument("--wait", action="store_true",
                         help="then wait until every panorama is ready or failed")

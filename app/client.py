@@ -60,6 +60,8 @@ class PanoramaOutcome:
     status: str
     #: The service's reason for a failure.
     error: str | None = None
+    #: The SHA-256 of the image the service holds under this id (when listed).
+    sha256: str | None = None
 
 
 def _statuses(client: httpx.Client, ids: list[int]) -> dict[int, dict]:
@@ -98,7 +100,8 @@ def wait_until_settled(
                 if item is None:
                     outcomes[keys[pid]] = PanoramaOutcome("deleted")
                 elif item.get("status") in ("ready", "failed"):
-                    outcomes[keys[pid]] = PanoramaOutcome(item["status"], item.get("error"))
+                    outcomes[keys[pid]] = PanoramaOutcome(item["status"], item.get("error"),
+                                                          item.get("sha256"))
                 else:
                     still.append(pid)
         pending = still

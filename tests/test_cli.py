@@ -64,10 +64,10 @@ def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys
     err = capsys.readouterr().err
     assert "3 uploaded" in err and "2 failed" in err
     assert "FAILED broken.jpg: HTTP 415" in err and "FAILED missing.jpg" in err
-    state_path = default_state_path(data)
+    state_path = default_state_path(data, api)
     assert state_path.parent == Path.cwd()  # the data set's folder is never written to
     state = json.loads(state_path.read_text())
-    assert sorted(state) == ["pano_0.jpg", "pano_1.jpg", "pano_2.jpg"]
+    assert sorted(state["files"]) == ["pano_0.jpg", "pano_1.jpg", "pano_2.jpg"]
 
     # Resumable: a second run skips what was done and re-reports only the failures.
     assert main(argv) == 1
@@ -94,6 +94,61 @@ def test_ingest_reports_failures_resumes_and_waits(live_server, tmp_path, capsys
     assert main(["query", str(query_path), "--api", api, "--fov", "90", "--top-n", "2"]) == 0
     answer = json.loads(capsys.readouterr().out)
     assert len(answer["results"]) == 2 and "timings_ms" in answer
+
+
+def test_ingest_state_is_per_service_and_wait_counts_only_this_data_set(
+    live_server, tmp_path, capsys, monkeypatch
+):
+    """Issue 21, item 6: against a second service from the same working directory every
+    file is sent (nothing "skipped" for what the first one holds), and --wait counts this
+    data set's panoramas only, never the second service's own under the same ids."""
+    import httpx
+
+    monkeypatch.chdir(tmp_path)
+    first = live_server(with_worker=True, pano_height_px=PANO_H)
+    second = live_server(with_worker=True, pano_height_px=PANO_H, data_dir=tmp_path / "data2")
+    # The second service holds panoramas of its own first: ids 1-3 there are not ours.
+    with httpx.Client(base_url=second) as other:
+        for seed in (7, 8, 9):
+            response = other.post("/panoramas", data={"lat": "10", "lon": "10"}, files={
+                "image": ("other.jpg", encode(synthetic_panorama(seed, PANO_H)))})
+            assert response.status_code == 202, response.text
+    data = tmp_path / "set"
+    _write_dataset(data, broken=False)
+    argv = ["ingest", str(data), "--no-progress", "--wait", "--wait-timeout", "60"]
+    assert main(argv + ["--api", first]) == 0
+    err = capsys.readouterr().err
+    assert "3 uploaded" in err and "wait: 3 ready, 0 failed, 0 deleted" in err
+
+    assert main(argv + ["--api", second + "/"]) == 0
+    err = capsys.readouterr().err
+    assert "3 uploaded" in err and "0 skipped" in err, err
+    assert "wait: 3 ready, 0 failed, 0 deleted, 0 still processing (of 3)" in err, err
+    listing = httpx.get(f"{second}/panoramas", params={"limit": 100}).json()
+    assert listing["total"] == 6
+    assert {p["external_id"] for p in listing["items"]} >= {"P0", "P1", "P2"}
+
+    # Each service's state resumes on its own.
+    assert default_state_path(data, first) != default_state_path(data, second)
+    assert main(argv + ["--api", first]) == 0
+    err = capsys.readouterr().err
+    assert "0 uploaded" in err and "3 skipped" in err and "wait: 3 ready" in err
+
+    # The first service's database reset (a fresh one on the same URL is not reachable in a
+    # test: its state is pointed at the second service's ids of other images instead).
+    state_path = default_state_path(data, first)
+    state = json.loads(state_path.read_text())
+    for entry, pid in zip(state["files"].values(), (1, 2, 3)):
+        entry["id"] = pid  # the second service's own panoramas
+    state["api"] = second.rstrip("/")
+    state_path_second = default_state_path(data, second)
+    state_path_second.write_text(json.dumps(state))
+    assert main(argv + ["--api", second]) == 1
+    err = capsys.readouterr().err
+    assert "wait: 0 ready" in err and "3 another image" in err, err
+    assert err.count("is another image") == 3
+    assert main(argv + ["--api", second]) == 0  # sent again: the service knows the images
+    assert "3 already in the database" in capsys.readouterr().err
 
 
 def test_ingest_unreachable_api_fails_once_naming_the_url(tmp_path, capsys, monkeypatch):

@@ -70,13 +70,15 @@ def process_queue(client: TestClient) -> Callable[[], int]:
 @pytest.fixture
 def live_server(tmp_path: Path) -> Iterator[Callable[..., str]]:
     """``live_server(with_worker=False, **setting_overrides)`` -> base URL of a real uvicorn
-    server on 127.0.0.1 (a free port), in a thread, stopped at teardown."""
+    server on 127.0.0.1 (a free port), in a thread, stopped at teardown (on ``tmp_path /
+    "data"`` unless ``data_dir`` is among the overrides)."""
     from app.main import create_app
 
     servers: list[ThreadedServer] = []
 
     def start(with_worker: bool = False, **overrides) -> str:
-        app = create_app(make_api_settings(tmp_path / "data", **overrides), with_worker=with_worker)
+        data_dir = overrides.pop("data_dir", tmp_path / "data")
+        app = create_app(make_api_settings(data_dir, **overrides), with_worker=with_worker)
         servers.append(ThreadedServer(app))
         return servers[-1].base_url
 
