@@ -46,18 +46,15 @@ def _version() -> str:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from app.core.config import get_settings
     from app.core.logs import configure_logging
     from app.main import create_app
+    from app.server import serve
 
     settings = get_settings()
     configure_logging(settings.log_level, settings.log_json)
     app = create_app(settings, with_worker=args.with_worker)
-    # log_config=None: uvicorn's loggers go through the one handler configured above.
-    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level.lower(),
-                log_config=None)
+    serve(app, settings, args.host, args.port)  # timeouts and limits: app.server
     return 0
 
 

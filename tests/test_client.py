@@ -25,7 +25,9 @@ def test_upload_then_wait_until_ready_or_gone(live_server, tmp_path):
         pid = first.json()["id"]
         assert again.json()["id"] == pid
         outcomes = wait_until_settled(client, [pid, pid, 999_999], timeout_s=60, poll_s=0.1)
-    assert outcomes == {pid: PanoramaOutcome("ready"), 999_999: PanoramaOutcome("deleted")}
+    sha256 = first.json()["sha256"]
+    assert outcomes == {pid: PanoramaOutcome("ready", sha256=sha256),
+                        999_999: PanoramaOutcome("deleted")}
     assert client.is_closed
 
 

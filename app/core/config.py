@@ -290,6 +290,26 @@ class Settings(BaseSettings):
     )
     worker_metrics_host: str = Field("127.0.0.1", description="Address of the worker's metrics.")
 
+    # --- HTTP server (`panoloc serve`, app.server) -------------------------------------------
+    http_header_timeout_s: float = Field(
+        10.0, gt=0, le=3600,
+        description="A connection whose request head is not complete this long after it opened "
+        "(or after its previous response) is closed.",
+    )
+    http_body_timeout_s: float = Field(
+        30.0, gt=0, le=3600,
+        description="A request body that sends nothing for this long is cut (the connection "
+        "closed).",
+    )
+    http_keep_alive_s: float = Field(
+        5.0, gt=0, le=3600, description="An idle keep-alive connection is closed after this."
+    )
+    http_max_connections: int = Field(
+        2048, ge=16, le=1_000_000,
+        description="Open client connections at most; beyond, a new one closes the one that "
+        "has waited longest for its request head (capped by the open-files limit).",
+    )
+
     map_tile_url: str | None = Field(
         None,
         description="Base-map tile URL of the web page, e.g. "

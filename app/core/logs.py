@@ -4,7 +4,8 @@ the CLI): text by default, one JSON object per line with ``PANOLOC_LOG_JSON=true
 Every line carries the id of the HTTP request it was logged for (``-`` outside a request):
 `app.api.middleware.RequestIdMiddleware` sets `request_id_var` for the request's task, and the
 `RequestIdFilter` of the handler copies it into each record. Uvicorn's access lines are logged
-inside that task (when the response starts), so they carry it too.
+inside that task (when the response starts), so they carry it too. `RepeatFilter` throttles
+the same line repeated (a flood of one error).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import datetime as dt
 import json
 import logging
 import sys
+import threading
+import time
 
 #: The id of the HTTP request being served in this context, or None.
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar(
@@ -32,6 +35,52 @@ class RequestIdFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         if not hasattr(record, "request_id"):
             record.request_id = request_id_var.get() or "-"
+        return True
+
+
+class RepeatFilter(logging.Filter):
+    """Throttles repeated identical warnings and errors: of the records with the same
+    logger, level, message template and exception type, the first ``burst`` of each
+    ``window_s`` pass; the rest are dropped and counted, and the first one that passes afterwards says how many were
+    (``[N like it not logged in the last W s]``). A flood (an accept error per try when file
+    descriptors run out, the same failing request over and over) stays a few lines a minute
+    instead of megabytes a second."""
+
+    #: Keys tracked at most; beyond, the table starts afresh (bounded memory).
+    MAX_KEYS = 1000
+
+    def __init__(self, burst: int = 5, window_s: float = 60.0, clock=time.monotonic):
+        super().__init__()
+        self.burst = burst
+        self.window_s = window_s
+        self.clock = clock
+        self._lock = threading.Lock()
+        #: key -> [window start, records passed in it, records dropped since the last pass]
+        self._seen: dict[tuple, list] = {}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.WARNING:  # access and progress lines are all wanted
+            return True
+        exc_type = record.exc_info[0].__name__ if record.exc_info and record.exc_info[0] else None
+        # The template's first line: asyncio's accept errors add the socket's repr below it.
+        key = (record.name, record.levelno, str(record.msg).split("\n", 1)[0][:200], exc_type)
+        now = self.clock()
+        with self._lock:
+            entry = self._seen.get(key)
+            if entry is None:
+                if len(self._seen) >= self.MAX_KEYS:
+                    self._seen.clear()
+                entry = self._seen[key] = [now, 0, 0]
+            if now - entry[0] >= self.window_s:
+                entry[0], entry[1] = now, 0
+            if entry[1] >= self.burst:
+                entry[2] += 1
+                return False
+            entry[1] += 1
+            dropped, entry[2] = entry[2], 0
+        if dropped:
+            record.msg = f"{record.msg} [{dropped} like it not logged in the last " \
+                         f"{self.window_s:.0f} s]"
         return True
 
 
@@ -55,6 +104,7 @@ class JsonFormatter(logging.Formatter):
 
 def make_handler(json_lines: bool = False, stream=None) -> logging.Handler:
     handler = logging.StreamHandler(stream or sys.stderr)
+    handler.addFilter(RepeatFilter())
     handler.addFilter(RequestIdFilter())
     handler.setFormatter(JsonFormatter() if json_lines else logging.Formatter(TEXT_FORMAT))
     handler.set_name("panoloc")

@@ -78,8 +78,10 @@ def live_server(tmp_path: Path) -> Iterator[Callable[..., str]]:
 
     def start(with_worker: bool = False, **overrides) -> str:
         data_dir = overrides.pop("data_dir", tmp_path / "data")
-        app = create_app(make_api_settings(data_dir, **overrides), with_worker=with_worker)
-        servers.append(ThreadedServer(app))
+        settings = make_api_settings(data_dir, **overrides)
+        app = create_app(settings, with_worker=with_worker)
+        # Served as `panoloc serve` serves it (app.server: timeouts, connection limit).
+        servers.append(ThreadedServer(app, settings=settings))
         return servers[-1].base_url
 
     yield start

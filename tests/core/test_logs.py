@@ -63,3 +63,47 @@ def test_a_served_app_logs_uvicorns_lines_and_its_own_in_one_json_format(tmp_pat
     access = [r for r in records if r["logger"] == "uvicorn.access" and "/panoramas/4242" in r["message"]]
     assert access and access[0]["request_id"] == "probe-77", access
     assert all(r["request_id"] == "-" for r in records if r["logger"] == "app.main")
+
+
+def test_repeated_identical_errors_are_throttled_and_counted():
+    """Issue 21, item 2: a flood of one error (an accept error per try, each with its
+    traceback) is a few lines per window, the next one saying how many were left out;
+    other lines and INFO lines pass."""
+    from app.core.logs import RepeatFilter
+
+    now = [0.0]
+    stream = io.StringIO()
+    handler = make_handler(stream=stream)
+    handler.filters = [f for f in handler.filters if not isinstance(f, RepeatFilter)]
+    handler.addFilter(RepeatFilter(burst=3, window_s=60.0, clock=lambda: now[0]))
+    logger = logging.getLogger("app.test_logs.flood")
+    logger.addHandler(handler)
+    logger.propagate = False
+    logger.setLevel(logging.INFO)
+    try:
+        for i in range(1000):
+            try:
+                raise OSError(24, "Too many open files")
+            except OSError:
+                # asyncio's accept error: the socket's repr on the lines below the first
+                logger.error("socket.accept() out of system resource\nsocket: <fd=%d>", i,
+                             exc_info=True)
+        logger.error("another error")
+        for _ in range(10):
+            logger.info("an access line")
+        now[0] = 61.0
+        try:
+            raise OSError(24, "Too many open files")
+        except OSError:
+            logger.error("socket.accept() out of system resource\nsocket: <fd=%d>", 0,
+                         exc_info=True)
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = True
+        logger.setLevel(logging.NOTSET)
+    text = stream.getvalue()
+    assert text.count("out of system resource") == 4
+    assert text.count("Traceback") == 4
+    assert "another error" in text and text.count("an access line") == 10
+    assert "[997 like it not logged in the last 60 s]" in text
+    assert len(text) < 10_000

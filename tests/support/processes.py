@@ -31,13 +31,20 @@ def _proc_status_kib(pid: int, field: str) -> int:
 class ThreadedServer:
     """An ASGI app served by uvicorn in a daemon thread of this process."""
 
-    def __init__(self, app, start_timeout_s: float = 30.0):
+    def __init__(self, app, start_timeout_s: float = 30.0, settings=None):
+        """``settings``: served as ``panoloc serve`` does, with the connection guard of
+        `app.server` (else plain uvicorn)."""
         import uvicorn
 
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port,
-                                                    log_level="warning"))
+        if settings is not None:
+            from app.server import uvicorn_config
+
+            config = uvicorn_config(app, settings, "127.0.0.1", self.port, log_level="warning")
+        else:
+            config = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning")
+        self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
         deadline = time.monotonic() + start_timeout_s
@@ -55,7 +62,7 @@ class ServerProcess:
     """``panoloc serve`` on 127.0.0.1:<free port> in a subprocess, stopped on exit."""
 
     def __init__(self, env: dict[str, str], with_worker: bool = False, log_path: Path | None = None,
-                 cwd: Path | None = None):
+                 cwd: Path | None = None, open_files_soft_limit: int | None = None):
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         # The console script of the package (installed next to this interpreter).
@@ -69,8 +76,28 @@ class ServerProcess:
         cwd = cwd or Path(env["PANOLOC_DATA_DIR"]).parent
         # importable_env: this checkout's code, even when the console script was installed
         # (editable) from another checkout.
+        preexec_fn = None
+        if open_files_soft_limit is not None:  # as a system whose default `ulimit -n` is low
+
+            def preexec_fn() -> None:
+                import resource
+
+                _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+                resource.setrlimit(resource.RLIMIT_NOFILE, (open_files_soft_limit, hard))
+
         self.proc = subprocess.Popen(cmd, cwd=cwd, env=importable_env(env), stdout=self._log,
-                                     stderr=subprocess.STDOUT)
+                                     stderr=subprocess.STDOUT, preexec_fn=preexec_fn)
+
+    def open_files_soft_limit(self) -> int:
+        """The server process's soft RLIMIT_NOFILE now."""
+        for line in Path(f"/proc/{self.proc.pid}/limits").read_text().splitlines():
+            if line.startswith("Max open files"):
+                return int(line.split()[3])
+        raise KeyError("Max open files")
+
+    def open_files(self) -> int:
+        """File descriptors the server process holds now."""
+        return len(os.listdir(f"/proc/{self.proc.pid}/fd"))
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         import httpx
