@@ -208,7 +208,23 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command not in ("serve", "worker", "reindex"):
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:
+        if type(exc).__name__ != "ValidationError":  # pydantic's: a bad setting
+            raise
+        print(f"error: invalid settings: {_settings_errors(exc)}", file=sys.stderr)
+        return 2
+
+
+def _settings_errors(exc) -> str:
+    """A pydantic ValidationError of `Settings` as one line per bad setting."""
+    lines = []
+    for error in exc.errors():
+        name = ".".join(str(part) for part in error.get("loc", ())) or "settings"
+        message = str(error.get("msg", "")).removeprefix("Value error, ")
+        lines.append(message if message.startswith("PANOLOC_") else f"{name}: {message}")
+    return "; ".join(lines)
 
 
 if __name__ == "__main__":

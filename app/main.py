@@ -32,6 +32,7 @@ from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 
+from app.api.docs import install_redoc
 from app.api.errors import install_exception_handlers
 from app.api.middleware import install_middleware
 from app.api.routes import api_router
@@ -160,7 +161,9 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
         ),
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
+        redoc_url=None,  # app.api.docs: its script without the CDN logo
     )
+    install_redoc(app)
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.query_gate = QueryGate(settings.max_pending_queries)

@@ -1,6 +1,6 @@
 """The app's ASGI middleware: request ids, security headers, CORS (only when configured),
-request metrics, the request body-size limit and the upload spool directory
-(`app.api.spool`).
+request metrics, the request body-size limit, the upload spool directory
+(`app.api.spool`) and HEAD answered as GET without the body.
 
 All pure ASGI (no ``BaseHTTPMiddleware``: it would buffer streamed bodies and responses).
 """
@@ -32,7 +32,8 @@ MULTIPART_OVERHEAD_BYTES = 64 * 1024
 
 def install_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
     """Outermost last: request id, then security headers, CORS, metrics, the size limit,
-    the upload spool directory."""
+    the upload spool directory, HEAD answered as GET."""
+    app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(SpoolDirMiddleware, spool_dir=settings.spool_dir)
     app.add_middleware(
         BodySizeLimitMiddleware,
@@ -56,6 +57,38 @@ def install_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> No
     app.add_middleware(SecurityHeadersMiddleware,
                        tile_url=lambda: app.state.settings.map_tile_url)
     app.add_middleware(RequestIdMiddleware)
+
+
+# --- HEAD --------------------------------------------------------------------------------
+
+
+class HeadAsGetMiddleware:
+    """A HEAD request is answered as its GET, without the body (RFC 9110 §9.3.2: the same
+    status and headers, Content-Length included). FastAPI routes a HEAD only to routes that
+    declare it, so ``HEAD /panoramas`` used to answer 404. Innermost: the metrics and the
+    log still see HEAD."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") != "HEAD":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_without_body(message: Message) -> None:
+            if message["type"] == "http.response.body":
+                if message.get("more_body", False):
+                    return  # the rest of a streamed body: nothing of it is sent
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        as_get = {**scope, "method": "GET"}
+        try:
+            await self.app(as_get, receive, send_without_body)
+        finally:
+            # What routing put in the scope (the route: the metrics' label), the method kept.
+            scope.update({k: v for k, v in as_get.items() if k != "method"})
 
 
 # --- request id --------------------------------------------------------------------------

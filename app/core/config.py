@@ -332,6 +332,15 @@ class Settings(BaseSettings):
             logger.warning("PANOLOC_%s is set but empty: treated as unset (no key required)",
                            info.field_name.upper())
             return None
+        if text is not None and text != text.strip():
+            # A trailing newline (`echo key > file`, a compose or .env quirk) used to lock
+            # out every client: no HTTP header can carry it. Refused rather than stripped, so
+            # the key in force is exactly the one written.
+            raise ValueError(
+                f"PANOLOC_{info.field_name.upper()} starts or ends with whitespace (a space, "
+                "tab or newline); a client cannot send that in X-API-Key: remove it from the "
+                "value"
+            )
         return value
 
     @field_validator("cors_allow_origins", mode="before")

@@ -62,12 +62,14 @@ def test_swagger_ui_lists_the_endpoints(live_server, browser):
     # The X-API-Key security scheme gives the page its Authorize button.
     assert browser.find_elements(By.CSS_SELECTOR, ".auth-wrapper .authorize")
     # Its Content-Security-Policy lets Swagger UI and ReDoc run: nothing of theirs is refused
-    # (only ReDoc's "powered by" logo from its CDN, which the page must not fetch anyway).
+    # (ReDoc's "powered by" logo no longer comes from its CDN: app.api.docs).
     browser.get(f"{base_url}/redoc")
     WebDriverWait(browser, 30).until(
         ec.presence_of_all_elements_located((By.CSS_SELECTOR, ".api-content h2"))
     )
     refused = [e["message"] for e in browser.get_log("browser")
-               if ("Content Security Policy" in e["message"] or "Refused to" in e["message"])
-               and "https://cdn.redoc.ly/" not in e["message"]]
+               if "Content Security Policy" in e["message"] or "Refused to" in e["message"]]
     assert refused == []
+    sources = browser.execute_script(
+        "return Array.from(document.querySelectorAll('script[src],img[src]')).map(e => e.src)")
+    assert all(s.startswith((base_url, "data:")) for s in sources), sources

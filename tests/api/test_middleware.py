@@ -132,3 +132,24 @@ def test_static_files_and_docs_assets_are_one_label_each(client):
     assert routes == {"/{path}", "/static-offline-docs/{path}", "/panoramas"}, routes
     assert 'panoloc_http_requests_total{method="GET",route="/{path}",status="200"} 4.0' in text
     assert 'panoloc_http_requests_total{method="GET",route="/{path}",status="404"} 1.0' in text
+
+
+# --- HEAD ------------------------------------------------------------------------------------
+
+
+def test_head_answers_like_get_without_the_body(client):
+    """Issue 21, item 7: HEAD on a GET route is its GET's status and headers, no body (it
+    was 404 on every route that did not declare HEAD)."""
+    pid = upload(client, synthetic_panorama(4)).json()["id"]
+    for path in ("/panoramas", f"/panoramas/{pid}", f"/panoramas/{pid}/view?heading_deg=30",
+                 "/metrics", "/page-config", "/docs", "/redoc", "/openapi.json", "/",
+                 "/panoramas/999999"):
+        got, head = client.get(path), client.head(path)
+        assert head.status_code == got.status_code, (path, head.status_code, got.status_code)
+        assert head.content == b"", path
+        assert head.headers["content-type"] == got.headers["content-type"], path
+        if path != "/metrics":  # the metrics change between two requests
+            assert head.headers.get("content-length") == got.headers.get("content-length"), path
+    assert client.head("/query").status_code == client.get("/query").status_code  # POST only
+    metrics = client.get("/metrics").text
+    assert 'method="HEAD",route="/panoramas"' in metrics, "the metrics still see HEAD"

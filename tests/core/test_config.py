@@ -55,3 +55,31 @@ def test_cors_origins_from_a_comma_separated_or_json_list(monkeypatch):
     monkeypatch.setenv("PANOLOC_CORS_ALLOW_ORIGINS", "c.example")
     with pytest.raises(ValidationError, match="not an origin"):
         Settings(_env_file=None)
+
+
+@pytest.mark.parametrize("value", ["secret\n", "secret ", " secret", "sec ret\t"])
+def test_an_api_key_with_surrounding_whitespace_is_refused(monkeypatch, value):
+    """Issue 21, item 7: a trailing newline or space locked out every client (no header can
+    carry it); it is refused at start-up, naming the setting (an inner space is fine)."""
+    monkeypatch.setenv("PANOLOC_QUERY_API_KEY", value)
+    with pytest.raises(ValidationError, match="PANOLOC_QUERY_API_KEY starts or ends with whitespace"):
+        Settings(_env_file=None)
+    monkeypatch.setenv("PANOLOC_QUERY_API_KEY", "sec ret")
+    assert Settings(_env_file=None).query_api_key.get_secret_value() == "sec ret"
+
+
+def test_panoloc_serve_refuses_a_key_with_a_newline_with_a_clear_message(monkeypatch, capsys,
+                                                                         tmp_path):
+    from app.cli import main
+    from app.core.config import get_settings
+
+    monkeypatch.setenv("PANOLOC_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("PANOLOC_API_KEY", "the-key\n")
+    get_settings.cache_clear()
+    try:
+        assert main(["serve", "--port", "1"]) == 2
+    finally:
+        get_settings.cache_clear()
+    err = capsys.readouterr().err
+    assert "error: invalid settings: PANOLOC_API_KEY starts or ends with whitespace" in err
+    assert "Traceback" not in err and not (tmp_path / "data").exists()

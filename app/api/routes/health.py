@@ -3,7 +3,8 @@
 The probes are ``async`` and never block: they run on the event loop, not in the thread pool
 that the queries fill under load, so they answer in milliseconds whatever the query load.
 ``/readyz`` reads the answers of `app.services.readiness.ReadinessMonitor` (its own thread does
-the DB round trip) and the app's state. Both answer HEAD too (load balancers use it).
+the DB round trip) and the app's state. Both answer HEAD too (load balancers use it): every GET
+route does (`app.api.middleware.HeadAsGetMiddleware`); their HEAD routes document it.
 """
 
 from __future__ import annotations
