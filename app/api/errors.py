@@ -61,13 +61,41 @@ def _validation_detail(errors: list[dict]) -> str:
     """FastAPI's validation errors as one readable line: ``lat: ...; image: field required``."""
     parts = []
     for error in errors:
+        if error.get("type") == "json_invalid":
+            position = next((p for p in error.get("loc", ()) if isinstance(p, int)), None)
+            where = f" at character {position}" if position is not None else ""
+            reason = (error.get("ctx") or {}).get("error")
+            parts.append(f"the body is not valid JSON{where}" + (f" ({reason})" if reason else ""))
+            continue
         loc = [str(p) for p in error.get("loc", ()) if p not in ("body", "query", "path", "header")]
         field = ".".join(loc) or "request"
         if error.get("type") == "missing":
-            parts.append(f"{field}: field required")
+            parts.append(f"{field}: field required" if loc else
+                         "the body is missing: send a JSON object")
         else:
             parts.append(f"{field}: {error.get('msg', 'invalid value')}")
     return "; ".join(parts) or "the request is invalid"
+
+
+def _json_body_expected(request: Request, errors: list[dict]) -> str | None:
+    """Why a request to a JSON endpoint was refused as a whole, when it sent no JSON object
+    (another Content-Type, e.g. text/plain, or a JSON value that is not an object); None when
+    its fields are what is wrong."""
+    if not errors or any(tuple(e.get("loc", ())) != ("body",) for e in errors):
+        return None
+    if not all(e.get("type") in ("model_attributes_type", "dict_type", "model_type")
+               for e in errors):
+        return None
+    content_type = request.headers.get("content-type") or "none"
+    what = f"{request.method} {request.url.path} takes a JSON object"
+    if _is_json(content_type):
+        return f"{what}; this body is JSON, but not an object"
+    return f"{what} with Content-Type: application/json; this request's is {content_type}"
+
+
+def _is_json(content_type: str) -> bool:
+    media_type = content_type.split(";")[0].strip().lower()
+    return media_type == "application/json" or media_type.endswith("+json")
 
 
 #: An absolute POSIX path (two components at least) that is not part of a URL.
@@ -103,6 +131,11 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
         detail = redact_paths(error.message) if status >= 500 else error.message
         return JSONResponse({"detail": detail}, status_code=status, headers=headers)
     if isinstance(error, RequestValidationError):
+        expected = _json_body_expected(request, error.errors())
+        if expected is not None:
+            # Not JSON at all: 415 (Unsupported Media Type); a JSON value not an object: 422.
+            status = 422 if _is_json(request.headers.get("content-type", "")) else 415
+            return JSONResponse({"detail": expected}, status_code=status)
         errors = [
             {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}
             for e in error.errors()

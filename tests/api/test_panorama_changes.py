@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Panorama
 from app.vision.projection import render_perspective
-from tests.support import PANO_HEIGHT_PX, run_worker_until_idle, upload
+from tests.support import PANO_HEIGHT_PX, assert_error, run_worker_until_idle, upload
 from tests.support.images import encode, synthetic_panorama
 
 
@@ -87,6 +87,28 @@ def test_patch_changes_the_metadata_and_validates_like_the_upload(client):
         assert field in r.json()["detail"], (changes, r.json())
     assert client.get(f"/panoramas/{pano_id}").json()["lat"] == 46.5
     assert client.patch("/panoramas/999", json={"lat": 1}).status_code == 404
+
+
+def test_patch_without_a_json_object_says_json_is_expected(client):
+    """Issue 21, item 7: a text/plain (or form, or no Content-Type) PATCH used to get "request:
+    Input should be a valid dictionary or object to extract fields from"."""
+    pano_id = upload(client, synthetic_panorama(5)).json()["id"]
+    url = f"/panoramas/{pano_id}"
+    for content_type in ("text/plain", "application/x-www-form-urlencoded", None):
+        headers = {"content-type": content_type} if content_type else {}
+        r = client.patch(url, content='{"lat": 1}', headers=headers)
+        detail = assert_error(r, 415)
+        assert "takes a JSON object" in detail and "Content-Type: application/json" in detail
+        assert (content_type or "none") in detail, detail
+    detail = assert_error(client.patch(url, content="[1, 2]",
+                                       headers={"content-type": "application/json"}), 422)
+    assert "JSON, but not an object" in detail
+    detail = assert_error(client.patch(url, content='{"lat": 1',
+                                       headers={"content-type": "application/json"}), 422)
+    assert detail.startswith("the body is not valid JSON at character 9"), detail
+    detail = assert_error(client.patch(url, headers={"content-type": "application/json"}), 422)
+    assert detail == "the body is missing: send a JSON object"
+    assert client.get(url).json()["lat"] != 1
 
 
 def test_patch_needs_the_write_key(make_client):
