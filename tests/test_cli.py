@@ -260,3 +260,32 @@ def test_parser_has_every_command():
     assert {"serve", "worker", "ingest", "query", "reindex", "eval"} <= set(sub.choices)
     args = parser.parse_args(["serve", "--host", "0.0.0.0", "--port", "9000", "--with-worker"])
     assert (args.host, args.port, args.with_worker) == ("0.0.0.0", 9000, True)
+
+
+def test_the_client_commands_never_import_torch(tmp_path):
+    """Issue 21, item 7: `panoloc --help`, `ingest` and `query --api` took 2-4 s to start,
+    importing torch (through the eval harness's parser); now none of them imports torch or
+    OpenCV, and each starts in a fraction of a second (measured: README)."""
+    import subprocess
+    import sys
+
+    from tests.support.processes import importable_env
+
+    data = tmp_path / "set"
+    _write_dataset(data, n=1, broken=False)
+    script = f"""
+import contextlib, io, sys
+from app.cli import main
+for argv in (["--help"], ["ingest", "--help"], ["eval", "run", "--help"]):
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):
+        main(argv)
+with contextlib.redirect_stderr(io.StringIO()):
+    main(["ingest", {str(data)!r}, "--api", "http://127.0.0.1:9", "--no-progress"])
+    main(["query", {str(data / "pano_0.jpg")!r}, "--api", "http://127.0.0.1:9"])
+print(sorted(m for m in ("torch", "cv2", "faiss") if m in sys.modules))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         cwd=tmp_path, env=importable_env(dict(__import__("os").environ)),
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout

@@ -20,7 +20,7 @@ logger = logging.getLogger(__name__)
 
 def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     """Register `make-queries` and `run` on ``subparsers`` (those of the `eval` command)."""
-    from app.eval.methods import METHOD_KEYS
+    from app.eval.method_keys import METHOD_KEYS
 
     mq = subparsers.add_parser(
         "make-queries",

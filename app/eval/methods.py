@@ -20,10 +20,12 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.services.model import VisionModel
+from app.eval.method_keys import METHOD_KEYS
+
 from app.vision.local_features import PanoramaLocalFeatures
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize
@@ -32,14 +34,11 @@ from app.vision.query import query_size_px
 from app.vision.ranking import RankOptions
 from app.vision.windows import WindowConfig, WindowSet, compute_windows, width_cells_for_fov
 
+if TYPE_CHECKING:  # torch is imported only where a model is built: `panoloc --help` starts fast
+    from app.services.model import VisionModel
+
 logger = logging.getLogger(__name__)
 
-#: Row keys, in table order (``--methods``).
-METHOD_KEYS = (
-    "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
-    "heading-verify", "spatial-verify", "geometric", "default", "default-no-geometric",
-    "default-no-fusion", "rerank",
-)
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
 PAPER_WINDOW_FOV_DEG = 90.0
