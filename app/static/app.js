@@ -385,7 +385,9 @@ function renderResults(data) {
           el("dt", { text: "heading" }),
           el("dd", { class: "heading" }, compass(r.heading_deg), ` ${fmt(r.heading_deg, 1)}°`),
           el("dt", { text: "FOV" }),
-          el("dd", { class: "fov", text: `your photo ${fmt(data.fov_deg, 0)}° · window ${fmt(r.fov_deg, 0)}°` }),
+          el("dd", { class: "fov" },
+            el("span", { class: "part", text: `your photo ${fmt(data.fov_deg, 0)}°` }), " ",
+            el("span", { class: "part", text: `· window ${fmt(r.fov_deg, 0)}°` })),
           ...(members.length ? [el("dt", { text: "same spot" }), el("dd", { class: "members", text: members.join(", ") })] : []))));
     list.append(li);
   });

@@ -394,6 +394,56 @@ def test_locate_shows_the_right_panorama_first(live, browser, query_path):
     assert browser.save_screenshot(str(shot))
 
 
+#: Per value of a result's facts: how many lines its text takes (a range's line boxes).
+_LINES_OF_FACTS_JS = """
+const lines = (el) => { const r = document.createRange(); r.selectNodeContents(el);
+  return new Set(Array.from(r.getClientRects()).filter(b => b.width > 0)
+    .map(b => Math.round(b.top))).size; };
+return Array.from(document.querySelectorAll(
+    '#results .facts dd.score, #results .facts dd.confidence, #results .facts dd.heading-margin,'
+    + ' #results .facts dd.latlon, #results .facts .fov .part'))
+  .map(el => [el.className || el.parentNode.className, el.textContent, lines(el)]);
+"""
+#: The FOV field's placeholder: its text width, and the room the field leaves for it.
+_PLACEHOLDER_FITS_JS = """
+const input = document.getElementById('fov'), style = getComputedStyle(input);
+const ctx = document.createElement('canvas').getContext('2d');
+ctx.font = `${style.fontStyle} ${style.fontWeight} ${style.fontSize} ${style.fontFamily}`;
+const room = input.clientWidth - parseFloat(style.paddingLeft) - parseFloat(style.paddingRight);
+return [ctx.measureText(input.placeholder).width, room - 18];  // 18 px: the number spinner
+"""
+
+
+@pytest.mark.parametrize("width_px, height_px", [(1280, 900), (390, 844)])
+def test_layout_at_desktop_and_phone_sizes(live, browser, query_path, width_px, height_px):
+    """Issue 21, item 7: the facts column broke its values ("47.000000 / , 8.007903",
+    "41.4 / °"), the photo had two file controls (the link and the browser's button) and the
+    FOV placeholder was cut; screenshots in test-artifacts/."""
+    browser.set_window_size(width_px, height_px)
+    try:
+        _open(browser, live)
+        # One file control: the "choose a file" label; the input is there but not drawn.
+        chooser = browser.find_element(By.ID, "query-file")
+        size = _rect(browser, chooser)
+        assert size["right"] - size["left"] <= 1 or chooser.value_of_css_property("opacity") == "0"
+        assert browser.find_element(By.CSS_SELECTOR, 'label[for="query-file"]').is_displayed()
+        text_px, room_px = browser.execute_script(_PLACEHOLDER_FITS_JS)
+        assert text_px <= room_px, f"the FOV placeholder needs {text_px:.0f} px, has {room_px:.0f}"
+        _locate(browser, query_path, QUERY_FOV_DEG)
+        _wait_css(browser, "#results .result", "results")
+        facts = browser.execute_script(_LINES_OF_FACTS_JS)
+        assert len(facts) >= 5, facts
+        broken = [f for f in facts if f[2] != 1]
+        ARTIFACTS_DIR.mkdir(exist_ok=True)
+        browser.save_screenshot(str(ARTIFACTS_DIR / f"web-layout-{width_px}x{height_px}.png"))
+        assert broken == [], f"values broken over lines: {broken}"
+        # Nothing wider than the window (no sideways scrolling on a phone).
+        assert browser.execute_script(
+            "return document.documentElement.scrollWidth") <= width_px
+    finally:
+        browser.set_window_size(1400, 1100)
+
+
 def test_map_has_a_true_scale_bar_and_pans_and_zooms(live, browser):
     _open(browser, live)
     # One column, two rows apart, near the middle: both stay in view when zoomed in.
