@@ -83,3 +83,16 @@ def test_client_errors_keep_the_connection_too(live_server):
             assert _exchange(conn, "GET", "/healthz")[0] == 200
     finally:
         conn.close()
+
+
+def test_redact_paths_keeps_urls_and_relative_paths():
+    from app.api.errors import redact_paths
+
+    assert redact_paths("could not stage the upload in /srv/panoloc/data/tmp: No space "
+                        "(PANOLOC_DATA_DIR=/srv/panoloc/data is writable?)") == (
+        "could not stage the upload in …/tmp: No space (PANOLOC_DATA_DIR=…/data is writable?)")
+    assert redact_paths("descriptor file /var/lib/panoloc/descriptors/17.npz is missing") == \
+        "descriptor file …/17.npz is missing"
+    for kept in ("see http://127.0.0.1:8000/docs", "the stored image images/ab/cd.jpg",
+                 "PANOLOC_DATA_DIR/tmp", "a/b or c", "1/2"):
+        assert redact_paths(kept) == kept

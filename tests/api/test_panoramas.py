@@ -228,5 +228,6 @@ def test_missing_image_file_gives_503_for_views_and_queries_still_work(client, p
     state.image_store.path(_image_path(state, pano_id)).unlink()
     r = client.get(f"/panoramas/{pano_id}/view")
     assert r.status_code == 503 and "cannot be read" in r.json()["detail"]
+    assert str(state.settings.data_dir.resolve()) not in r.text, "no server path in a 503"
     q = client.post("/query", files={"image": ("q.jpg", encode(rgb[:, :128]), "image/jpeg")})
     assert q.status_code == 200 and q.json()["results"][0]["panorama_id"] == pano_id
