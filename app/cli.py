@@ -203,15 +203,21 @@ def main(argv: list[str] | None = None) -> int:
         # cannot pass options such as --once through a subcommand).
         from workers.ingest import main as worker_main
 
-        return int(worker_main(argv[1:]) or 0)
+        return _refusing_bad_settings(lambda: worker_main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command not in ("serve", "worker", "reindex"):
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return _refusing_bad_settings(lambda: args.func(args))
+
+
+def _refusing_bad_settings(command) -> int:
+    """Run ``command``; a bad setting (pydantic's ValidationError of `Settings`) is one
+    ``error: invalid settings: ...`` line and exit code 2, not a traceback."""
     try:
-        return int(args.func(args) or 0)
+        return int(command() or 0)
     except ValueError as exc:
-        if type(exc).__name__ != "ValidationError":  # pydantic's: a bad setting
+        if type(exc).__name__ != "ValidationError":
             raise
         print(f"error: invalid settings: {_settings_errors(exc)}", file=sys.stderr)
         return 2

@@ -77,9 +77,11 @@ def test_panoloc_serve_refuses_a_key_with_a_newline_with_a_clear_message(monkeyp
     monkeypatch.setenv("PANOLOC_API_KEY", "the-key\n")
     get_settings.cache_clear()
     try:
-        assert main(["serve", "--port", "1"]) == 2
+        for argv in (["serve", "--port", "1"], ["worker", "--once"]):
+            assert main(argv) == 2, argv
+            err = capsys.readouterr().err
+            assert "error: invalid settings: PANOLOC_API_KEY starts or ends with whitespace" in err
+            assert "Traceback" not in err
     finally:
         get_settings.cache_clear()
-    err = capsys.readouterr().err
-    assert "error: invalid settings: PANOLOC_API_KEY starts or ends with whitespace" in err
-    assert "Traceback" not in err and not (tmp_path / "data").exists()
+    assert not (tmp_path / "data").exists()
