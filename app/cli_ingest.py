@@ -230,8 +230,8 @@ def _wait_ready(client, state, names, args) -> list[tuple[str, str]]:
             # Not the image we sent (the service's database was reset, the id reused): not
             # ours to count; the next run sends the file again.
             outcomes[pano_id] = PanoramaOutcome("other")
-            failures.append((name, f"panorama {pano_id} on the service is another image "
-                             "(its database was reset?); run ingest again to send the file"))
+            failures.append((name, (f"panorama {pano_id} on the service is another image "
+                                    "(its database was reset?); run ingest again to send it")))
             state.pop(name, None)
         elif outcome.status == "deleted":
             failures.append((name, f"panorama {pano_id} was deleted"))

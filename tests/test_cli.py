@@ -284,7 +284,7 @@ with contextlib.redirect_stderr(io.StringIO()):
     main(["query", {str(data / "pano_0.jpg")!r}, "--api", "http://127.0.0.1:9"])
 print(sorted(m for m in ("torch", "cv2", "faiss") if m in sys.modules))
 """
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False,
                          cwd=tmp_path, env=importable_env(dict(__import__("os").environ)),
                          timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]

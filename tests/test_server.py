@@ -35,7 +35,7 @@ def _read_until_closed(sock: socket.socket, timeout_s: float) -> tuple[bytes, bo
             if not chunk:
                 return data, True
             data += chunk
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         return data, False
     except ConnectionResetError:
         return data, True

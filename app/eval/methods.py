@@ -25,7 +25,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.eval.method_keys import METHOD_KEYS
-
 from app.vision.local_features import PanoramaLocalFeatures
 from app.vision.panorama import PanoramaConfig, PanoramaFeatures, extract_panorama, resize_panorama
 from app.vision.pooling import l2_normalize

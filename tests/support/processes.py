@@ -78,15 +78,16 @@ class ServerProcess:
         # (editable) from another checkout.
         preexec_fn = None
         if open_files_soft_limit is not None:  # as a system whose default `ulimit -n` is low
+            import functools
+            import resource
 
-            def preexec_fn() -> None:
-                import resource
-
-                _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-                resource.setrlimit(resource.RLIMIT_NOFILE, (open_files_soft_limit, hard))
-
+            # Everything computed here: the child between fork and exec only makes one call.
+            hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+            preexec_fn = functools.partial(resource.setrlimit, resource.RLIMIT_NOFILE,
+                                           (open_files_soft_limit, hard))
         self.proc = subprocess.Popen(cmd, cwd=cwd, env=importable_env(env), stdout=self._log,
-                                     stderr=subprocess.STDOUT, preexec_fn=preexec_fn)
+                                     stderr=subprocess.STDOUT,
+                                     preexec_fn=preexec_fn)  # noqa: PLW1509 (see above)
 
     def open_files_soft_limit(self) -> int:
         """The server process's soft RLIMIT_NOFILE now."""
