@@ -46,18 +46,15 @@ def _version() -> str:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from app.core.config import get_settings
     from app.core.logs import configure_logging
     from app.main import create_app
+    from app.server import serve
 
     settings = get_settings()
     configure_logging(settings.log_level, settings.log_json)
     app = create_app(settings, with_worker=args.with_worker)
-    # log_config=None: uvicorn's loggers go through the one handler configured above.
-    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level.lower(),
-                log_config=None)
+    serve(app, settings, args.host, args.port)  # timeouts and limits: app.server
     return 0
 
 
@@ -206,12 +203,34 @@ def main(argv: list[str] | None = None) -> int:
         # cannot pass options such as --once through a subcommand).
         from workers.ingest import main as worker_main
 
-        return int(worker_main(argv[1:]) or 0)
+        return _refusing_bad_settings(lambda: worker_main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command not in ("serve", "worker", "reindex"):
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return int(args.func(args) or 0)
+    return _refusing_bad_settings(lambda: args.func(args))
+
+
+def _refusing_bad_settings(command) -> int:
+    """Run ``command``; a bad setting (pydantic's ValidationError of `Settings`) is one
+    ``error: invalid settings: ...`` line and exit code 2, not a traceback."""
+    try:
+        return int(command() or 0)
+    except ValueError as exc:
+        if type(exc).__name__ != "ValidationError":
+            raise
+        print(f"error: invalid settings: {_settings_errors(exc)}", file=sys.stderr)
+        return 2
+
+
+def _settings_errors(exc) -> str:
+    """A pydantic ValidationError of `Settings` as one line per bad setting."""
+    lines = []
+    for error in exc.errors():
+        name = ".".join(str(part) for part in error.get("loc", ())) or "settings"
+        message = str(error.get("msg", "")).removeprefix("Value error, ")
+        lines.append(message if message.startswith("PANOLOC_") else f"{name}: {message}")
+    return "; ".join(lines)
 
 
 if __name__ == "__main__":

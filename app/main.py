@@ -32,6 +32,7 @@ from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 
+from app.api.docs import install_redoc
 from app.api.errors import install_exception_handlers
 from app.api.middleware import install_middleware
 from app.api.routes import api_router
@@ -64,13 +65,17 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
                        "upload (see the README)")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
+    settings.spool_dir.mkdir(parents=True, exist_ok=True)
     state.engine = engine = make_engine(settings)
     run_migrations(settings, engine)
-    state.readiness = ReadinessMonitor({
+    checks = {
         "database": lambda: "ok" if ping(engine) else "not reachable (see the server log)",
         # Uploads and extraction need it (queries do not, but a probe is about the instance).
         "storage": lambda: storage_status(settings.uploads_tmp_dir),
-    })
+    }
+    if settings.spool_dir != settings.uploads_tmp_dir:  # else "storage" probes it already
+        checks["upload_spool"] = lambda: storage_status(settings.spool_dir)
+    state.readiness = ReadinessMonitor(checks)
     state.readiness.check_now()
     state.readiness.start()
     state.image_store = ImageStore(settings.data_dir)
@@ -156,7 +161,9 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
         ),
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
+        redoc_url=None,  # app.api.docs: its script without the CDN logo
     )
+    install_redoc(app)
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.query_gate = QueryGate(settings.max_pending_queries)

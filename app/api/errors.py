@@ -13,11 +13,14 @@ outermost ``ServerErrorMiddleware``: that one sends the 500 and then RE-RAISES t
 (so that the server logs it), and uvicorn answers an exception that follows a sent response by
 closing the connection, so a keep-alive client's next request on it met a connection reset.
 The middleware logs the exception once and ends the request normally instead.
+
+A 5xx body never shows an absolute server path (`redact_paths`; the log line keeps it).
 """
 
 from __future__ import annotations
 
 import logging
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -58,18 +61,63 @@ def _validation_detail(errors: list[dict]) -> str:
     """FastAPI's validation errors as one readable line: ``lat: ...; image: field required``."""
     parts = []
     for error in errors:
+        if error.get("type") == "json_invalid":
+            position = next((p for p in error.get("loc", ()) if isinstance(p, int)), None)
+            where = f" at character {position}" if position is not None else ""
+            reason = (error.get("ctx") or {}).get("error")
+            parts.append(f"the body is not valid JSON{where}" + (f" ({reason})" if reason else ""))
+            continue
         loc = [str(p) for p in error.get("loc", ()) if p not in ("body", "query", "path", "header")]
         field = ".".join(loc) or "request"
         if error.get("type") == "missing":
-            parts.append(f"{field}: field required")
+            parts.append(f"{field}: field required" if loc else
+                         "the body is missing: send a JSON object")
         else:
             parts.append(f"{field}: {error.get('msg', 'invalid value')}")
     return "; ".join(parts) or "the request is invalid"
 
 
+def _json_body_expected(request: Request, errors: list[dict]) -> str | None:
+    """Why a request to a JSON endpoint was refused as a whole, when it sent no JSON object
+    (another Content-Type, e.g. text/plain, or a JSON value that is not an object); None when
+    its fields are what is wrong."""
+    if not errors or any(tuple(e.get("loc", ())) != ("body",) for e in errors):
+        return None
+    if not all(e.get("type") in ("model_attributes_type", "dict_type", "model_type")
+               for e in errors):
+        return None
+    content_type = request.headers.get("content-type") or "none"
+    what = f"{request.method} {request.url.path} takes a JSON object"
+    if _is_json(content_type):
+        return f"{what}; this body is JSON, but not an object"
+    return f"{what} with Content-Type: application/json; this request's is {content_type}"
+
+
+def _is_json(content_type: str) -> bool:
+    media_type = content_type.split(";")[0].strip().lower()
+    return media_type == "application/json" or media_type.endswith("+json")
+
+
+#: An absolute POSIX path (two components at least) that is not part of a URL.
+_ABSOLUTE_PATH = re.compile(r"(?<![\w:/.~-])/(?:[^\s/:()'\"`,;]+/)+([^\s/:()'\"`,;]*)")
+
+
+def redact_paths(text: str) -> str:
+    """``text`` with each absolute server path shortened to ``…/<its last part>``: answers
+    and ``/readyz`` tell a client what failed, not where the server keeps its files (the log
+    keeps the whole path)."""
+    return _ABSOLUTE_PATH.sub(lambda m: f"…/{m.group(1)}", text)
+
+
 async def handle_error(request: Request, error: Exception) -> JSONResponse:
     """The one exception handler (see the module docstring)."""
     where = f"{request.method} {request.url.path}"
+    if (isinstance(error, StarletteHTTPException) and error.status_code == 400
+            and isinstance(error.__cause__, exc.PanolocError)):
+        # FastAPI answers any error met while reading a form with a 400 "There was an error
+        # parsing the body", the error as its cause: ours (the upload spool's disk is full,
+        # `app.api.spool`) is answered as itself.
+        error = error.__cause__
     if isinstance(error, exc.PanolocError):
         status = http_status_for(error)
         headers = None
@@ -80,8 +128,14 @@ async def handle_error(request: Request, error: Exception) -> JSONResponse:
             logger.warning("503 on %s: %s", where, error.message)
         elif status >= 500:
             logger.error("%s on %s: %s", type(error).__name__, where, error.message)
-        return JSONResponse({"detail": error.message}, status_code=status, headers=headers)
+        detail = redact_paths(error.message) if status >= 500 else error.message
+        return JSONResponse({"detail": detail}, status_code=status, headers=headers)
     if isinstance(error, RequestValidationError):
+        expected = _json_body_expected(request, error.errors())
+        if expected is not None:
+            # Not JSON at all: 415 (Unsupported Media Type); a JSON value not an object: 422.
+            status = 422 if _is_json(request.headers.get("content-type", "")) else 415
+            return JSONResponse({"detail": expected}, status_code=status)
         errors = [
             {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}
             for e in error.errors()

@@ -46,6 +46,11 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL; default: SQLite file `<data_dir>/panoloc.db`.",
     )
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="SQLite waits this long for a lock.")
+    upload_spool_dir: Path | None = Field(
+        None,
+        description="Where a request's uploaded file is spooled while the form is parsed (those "
+        "over 1 MB go to disk); default `<data_dir>/tmp`, never the system temp dir.",
+    )
 
     # --- security and limits --------------------------------------------------------------
     api_key: SecretStr | None = Field(
@@ -287,6 +292,26 @@ class Settings(BaseSettings):
     )
     worker_metrics_host: str = Field("127.0.0.1", description="Address of the worker's metrics.")
 
+    # --- HTTP server (`panoloc serve`, app.server) -------------------------------------------
+    http_header_timeout_s: float = Field(
+        10.0, gt=0, le=3600,
+        description="A connection whose request head is not complete this long after it opened "
+        "(or after its previous response) is closed.",
+    )
+    http_body_timeout_s: float = Field(
+        30.0, gt=0, le=3600,
+        description="A request body that sends nothing for this long is cut (the connection "
+        "closed).",
+    )
+    http_keep_alive_s: float = Field(
+        5.0, gt=0, le=3600, description="An idle keep-alive connection is closed after this."
+    )
+    http_max_connections: int = Field(
+        2048, ge=16, le=1_000_000,
+        description="Open client connections at most; beyond, a new one closes the one that "
+        "has waited longest for its request head (capped by the open-files limit).",
+    )
+
     map_tile_url: str | None = Field(
         None,
         description="Base-map tile URL of the web page, e.g. "
@@ -309,6 +334,15 @@ class Settings(BaseSettings):
             logger.warning("PANOLOC_%s is set but empty: treated as unset (no key required)",
                            info.field_name.upper())
             return None
+        if text is not None and text != text.strip():
+            # A trailing newline (`echo key > file`, a compose or .env quirk) used to lock
+            # out every client: no HTTP header can carry it. Refused rather than stripped, so
+            # the key in force is exactly the one written.
+            raise ValueError(
+                f"PANOLOC_{info.field_name.upper()} starts or ends with whitespace (a space, "
+                "tab or newline); a client cannot send that in X-API-Key: remove it from the "
+                "value"
+            )
         return value
 
     @field_validator("cors_allow_origins", mode="before")
@@ -357,6 +391,11 @@ class Settings(BaseSettings):
     @property
     def uploads_tmp_dir(self) -> Path:
         return self.data_dir / "tmp"
+
+    @property
+    def spool_dir(self) -> Path:
+        """Where the form parser spools uploaded files (`app.api.spool`)."""
+        return self.upload_spool_dir or self.uploads_tmp_dir
 
 
 @lru_cache

@@ -3,7 +3,8 @@
 The probes are ``async`` and never block: they run on the event loop, not in the thread pool
 that the queries fill under load, so they answer in milliseconds whatever the query load.
 ``/readyz`` reads the answers of `app.services.readiness.ReadinessMonitor` (its own thread does
-the DB round trip) and the app's state. Both answer HEAD too (load balancers use it).
+the DB round trip) and the app's state. Both answer HEAD too (load balancers use it): every GET
+route does (`app.api.middleware.HeadAsGetMiddleware`); their HEAD routes document it.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
+from app.api.errors import redact_paths
 from app.schemas import HealthPublic, ReadinessPublic
 from app.services.metrics import CONTENT_TYPE_LATEST
 
@@ -40,7 +42,8 @@ async def readyz(request: Request) -> JSONResponse:
     if getattr(state, "engine", None) is None or monitor is None:
         checks["database"] = "no engine (the app has not started)"
     else:
-        checks.update(monitor.results())
+        # The reasons without the server's paths (the log has them: ReadinessMonitor).
+        checks.update({name: redact_paths(answer) for name, answer in monitor.results().items()})
     checks["model"] = "ok" if getattr(state, "model", None) is not None else "not loaded"
     checks["index"] = "ok" if getattr(state, "index", None) is not None else "not loaded"
     ready = all(v == "ok" for v in checks.values())
