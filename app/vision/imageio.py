@@ -4,6 +4,16 @@ Only JPEG (including MPO, the multi-picture JPEG some phones write), PNG and Web
 accepted. The pixel count is checked from the header, before any pixel is decoded, so a
 small file that claims a huge size (a "decompression bomb") costs nothing.
 
+Memory per decode is bounded by the OUTPUT, not by the stored size, wherever the format lets
+it: a JPEG is decoded by libjpeg-turbo directly at a reduced DCT scale; a non-interlaced PNG
+of 1 to 16 bits is decoded in strips of rows (`_decode_png_strips`: its filtered rows are
+inflated a strip at a time and unfiltered by PIL, each strip turned into 8-bit RGB and
+reduced before the next one), so neither a 16-bit nor a full-size RGBA copy ever exists.
+A WebP, an interlaced PNG and a 16-bit RGB(A) PNG are decoded by PIL at full size (8 bits a
+channel, 4 bytes a pixel) and then converted and reduced in strips. `ImageInfo.decode_bytes`
+estimates the peak from the header (the admission budget, `app.services.admission`, reserves
+it before decoding). Measured peaks: ``bench/request_memory.py``.
+
 PIL's own guard (``Image.MAX_IMAGE_PIXELS``) is set to a hard ceiling far above any limit the
 settings allow (``HARD_MAX_PIXELS``): the limits that matter are ours, checked with a message
 that names the setting; PIL's guard only remains as a backstop so that no code path can ever
@@ -15,12 +25,15 @@ from __future__ import annotations
 import io
 import logging
 import math
+import struct
 import warnings
+import zlib
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import simplejpeg
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
 
 from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
 
@@ -50,17 +63,104 @@ _UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 1e-3}
 #: Background that transparent pixels are composited on (RGB).
 ALPHA_BACKGROUND = (255, 255, 255)
 
+#: Pixels (of the stored image) converted at once by the strip decoders: bounds their
+#: transient buffers (raw rows, 8-bit RGB, the composite's wider integers) to a few MB.
+STRIP_PIXELS = 1 << 18
+#: Bytes per pixel of a strip's transient buffers, at most (the estimate of `decode_bytes`).
+STRIP_BYTES_PER_PX = 48
+#: Bytes per stored pixel of PIL's full-size decode (PIL keeps RGB in 4 bytes a pixel) and
+#: of OpenCV's WebP decode (measured on 6000 x 6000: +110 MB opaque and reduced, +247 MB with
+#: alpha or lossless: libwebp's ARGB frame beside the BGRA copy).
+_PIL_BYTES_PER_PX = {"1": 1, "L": 1, "P": 1, "I;16": 2, "I;16B": 2, "I;16L": 2}
+_WEBP_BYTES_PER_PX = 8
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: PNG colour type -> channels (0 grey, 2 RGB, 3 palette, 4 grey + alpha, 6 RGBA).
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+#: Bytes per pixel of a PNG's filter (1, 2, 3, 4) -> the 8-bit colour type with the same
+#: filter unit, which PIL decodes losslessly: the strips are unfiltered as that type.
+_PNG_PROXY_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}
+
+
+@dataclass(frozen=True)
+class PngHeader:
+    """What the strip decoder needs of a PNG: IHDR, the palette and transparency chunks,
+    the eXIf payload and the IDAT payloads (views into the upload, not copies)."""
+
+    width: int
+    height: int
+    bit_depth: int
+    color_type: int
+    interlaced: bool
+    palette: bytes | None
+    transparency: bytes | None
+    exif: bytes | None
+    idat: tuple[memoryview, ...]
+
+    @property
+    def filter_bytes_per_px(self) -> int:
+        return max(1, _PNG_CHANNELS[self.color_type] * self.bit_depth // 8)
+
+    @property
+    def row_bytes(self) -> int:
+        return (self.width * _PNG_CHANNELS[self.color_type] * self.bit_depth + 7) // 8
+
+    @property
+    def strip_decodable(self) -> bool:
+        """Non-interlaced, and its filter unit is that of an 8-bit type (all but 16-bit RGB
+        and RGBA, 6 and 8 bytes a pixel)."""
+        return not self.interlaced and self.filter_bytes_per_px in _PNG_PROXY_TYPE
+
+
+def _png_header(data: bytes) -> PngHeader | None:
+    """Walk a PNG's chunks (no pixel is inflated); None where it is not a well-formed PNG of
+    a known colour type and depth (PIL then decodes it, or says why not)."""
+    view = memoryview(data)
+    if bytes(view[:8]) != _PNG_SIGNATURE:
+        return None
+    pos, ihdr, palette, transparency, exif, idat = 8, None, None, None, None, []
+    while pos + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", view[pos:pos + 8])
+        payload = view[pos + 8:pos + 8 + length]
+        if len(payload) < length:
+            break  # truncated: the IDATs so far are what there is
+        if kind == b"IHDR" and length >= 13:
+            ihdr = struct.unpack(">IIBBBBB", payload[:13])
+        elif kind == b"PLTE":
+            palette = bytes(payload)
+        elif kind == b"tRNS":
+            transparency = bytes(payload)
+        elif kind == b"eXIf":
+            exif = bytes(payload)
+        elif kind == b"IDAT":
+            idat.append(payload)
+        elif kind == b"IEND":
+            break
+        pos += 12 + length
+    if ihdr is None:
+        return None
+    width, height, depth, color_type, _compression, _filter, interlace = ihdr
+    if color_type not in _PNG_CHANNELS or depth not in (1, 2, 4, 8, 16) or width < 1 or height < 1:
+        return None
+    if (color_type in (2, 4, 6) and depth < 8) or (color_type == 3 and depth == 16):
+        return None
+    return PngHeader(width, height, depth, color_type, bool(interlace), palette, transparency,
+                     exif, tuple(idat))
+
 
 @dataclass(frozen=True)
 class ImageInfo:
-    """What the header says: size as stored (before EXIF orientation), format, PIL mode, and
-    the EXIF orientation (1-8; 1 = upright or none)."""
+    """What the header says: size as stored (before EXIF orientation), format, PIL mode, the
+    EXIF orientation (1-8; 1 = upright or none), the horizontal FOV from EXIF (of the upright
+    image, or None) and, for a PNG, whether it is decoded in strips."""
 
     width: int
     height: int
     format: str
     mode: str
     orientation: int = 1
+    exif_fov_deg: float | None = None
+    png_strips: bool = False
 
     @property
     def upright_size(self) -> tuple[int, int]:
@@ -69,6 +169,47 @@ class ImageInfo:
         if self.orientation in (5, 6, 7, 8):
             return self.height, self.width
         return self.width, self.height
+
+    def stored_want(self, min_size_px: tuple[int, int] | None) -> tuple[int, int]:
+        """``min_size_px`` (as displayed; None: the full size) in the stored axes, each side
+        at least 1 and at most the stored one."""
+        if min_size_px is None:
+            return self.width, self.height
+        want_w, want_h = (max(1, int(n)) for n in min_size_px)
+        if self.orientation in (5, 6, 7, 8):
+            want_w, want_h = want_h, want_w
+        return min(want_w, self.width), min(want_h, self.height)
+
+    def decoded_size(self, min_size_px: tuple[int, int] | None) -> tuple[int, int]:
+        """``(width, height)`` as stored of what `decode_image` returns for ``min_size_px``."""
+        want_w, want_h = self.stored_want(min_size_px)
+        if self.format == "JPEG" and self.mode in ("RGB", "L"):
+            return _jpeg_scaled_size(self.width, self.height, want_w, want_h)
+        if self.format == "JPEG":  # PIL's draft: 1/2, 1/4, 1/8
+            scale = 1
+            while scale < 8 and -(-self.width // (2 * scale)) >= want_w and \
+                    -(-self.height // (2 * scale)) >= want_h:
+                scale *= 2
+            return -(-self.width // scale), -(-self.height // scale)
+        factor = _reduction_factor(self.width, self.height, want_w, want_h)
+        return -(-self.width // factor), -(-self.height // factor)
+
+    def decode_bytes(self, min_size_px: tuple[int, int] | None = None) -> int:
+        """An upper estimate (bytes) of the memory `decode_image` holds at its peak for this
+        header and ``min_size_px``, beyond the encoded bytes: what the admission budget
+        reserves before decoding."""
+        out_w, out_h = self.decoded_size(min_size_px)
+        turned = 2 if self.orientation != 1 else 1  # the upright copy
+        out_bytes = out_w * out_h * 3 * turned
+        strip_bytes = min(self.width * self.height, STRIP_PIXELS + self.width) * STRIP_BYTES_PER_PX
+        if self.format == "JPEG" and self.mode in ("RGB", "L"):
+            return out_bytes + out_w * 64  # libjpeg-turbo's row buffers
+        if self.format == "JPEG":  # CMYK & co.: PIL at the draft size, 4 + 4 + 3 bytes a pixel
+            return out_w * out_h * 11 * turned
+        if self.png_strips:
+            return out_bytes + strip_bytes
+        per_px = _WEBP_BYTES_PER_PX if self.format == "WEBP" else _PIL_BYTES_PER_PX.get(self.mode, 4)
+        return self.width * self.height * per_px + out_bytes + strip_bytes
 
 
 @dataclass
@@ -110,32 +251,62 @@ def _open(data: bytes) -> Image.Image:
     return img
 
 
-def _header_orientation(img: Image.Image) -> int:
-    """The EXIF orientation from the EXIF block PIL read while opening, or 1. (Not
-    ``getexif()``: for a PNG without the block in its header it decodes the whole image.)"""
-    raw = img.info.get("exif")
+def _header_exif(img: Image.Image, png: PngHeader | None) -> Image.Exif:
+    """The EXIF block from the header (for a PNG, its eXIf chunk wherever it stands), or an
+    empty one. (Not a PNG's ``getexif()``: without the block in its header it decodes the
+    whole image.)"""
+    raw = png.exif if png is not None and png.exif else img.info.get("exif")
+    exif = Image.Exif()
     if not raw:
-        return 1
+        return exif
     try:
-        exif = Image.Exif()
         exif.load(raw)
+    except Exception:  # noqa: BLE001 - a malformed EXIF block is ignored, not fatal
+        return Image.Exif()
+    return exif
+
+
+def _orientation(exif: Image.Exif) -> int:
+    try:
         orientation = int(exif.get(_TAG_ORIENTATION, 1) or 1)
-    except Exception:  # noqa: BLE001 - a malformed EXIF block is ignored, as decode_image does
+    except Exception:  # noqa: BLE001 - a malformed EXIF value is ignored
         return 1
     return orientation if 1 <= orientation <= 8 else 1
 
 
-def probe_image(data: bytes) -> ImageInfo:
-    """Read size, format, mode and EXIF orientation from the header only (no pixel is
-    decoded)."""
+@dataclass(frozen=True)
+class _Header:
+    img: Image.Image
+    info: ImageInfo
+    exif: Image.Exif
+    png: PngHeader | None
+
+
+def _read_header(data: bytes) -> _Header:
     img = _open(data)
-    return ImageInfo(
-        width=img.width, height=img.height, format=SUPPORTED_FORMATS[img.format], mode=img.mode,
-        orientation=_header_orientation(img),
+    fmt = SUPPORTED_FORMATS[img.format]
+    png = _png_header(data) if fmt == "PNG" else None
+    exif = _header_exif(img, png)
+    orientation = _orientation(exif)
+    fov = exif_fov_deg(exif, img.width, img.height, orientation)
+    if fov is not None and not 1.0 <= fov < 179.0:
+        logger.info("ignoring implausible EXIF FOV %.1f°", fov)
+        fov = None
+    info = ImageInfo(
+        width=img.width, height=img.height, format=fmt, mode=img.mode, orientation=orientation,
+        exif_fov_deg=fov, png_strips=png is not None and png.strip_decodable,
     )
+    return _Header(img, info, exif, png)
 
 
-def _check_pixels(width: int, height: int, max_pixels: int, limit_setting: str) -> None:
+def probe_image(data: bytes) -> ImageInfo:
+    """Read size, format, mode, EXIF orientation and FOV from the header only (no pixel is
+    decoded)."""
+    return _read_header(data).info
+
+
+def check_pixels(width: int, height: int, max_pixels: int, limit_setting: str) -> None:
+    """413 (`PayloadTooLargeError`, naming ``limit_setting``) for more than ``max_pixels``."""
     pixels = width * height
     if pixels > max_pixels:
         raise PayloadTooLargeError(
@@ -160,38 +331,89 @@ _UPRIGHT = {
 }
 
 
-def _decode_jpeg_reduced(data: bytes, img: Image.Image, want: tuple[int, int],
-                         orientation: int) -> np.ndarray | None:
-    """A YCbCr or grey JPEG decoded by libjpeg-turbo (``simplejpeg``) at the smallest of its
-    scalings m/8 whose stored size is at least ``want`` ``(width, height)``, then turned
-    upright; None where PIL should decode it instead (CMYK, or anything libjpeg-turbo
-    refuses: PIL then decodes it or says why not). PIL's own reductions are 1/2, 1/4 and
-    1/8 only: a 4096 x 2048 panorama that the CNN needs at 1536 x 768 was decoded at 2048 x
-    1024 and resized (INTER_AREA); at 3/8 it is decoded at 1536 x 768 directly: decode and
-    resize 57-61 -> 32-37 ms CPU in the workers (README, Speed)."""
-    if img.mode not in ("RGB", "L"):
-        return None
-    try:
-        rgb = simplejpeg.decode_jpeg(data, "RGB", min_width=want[0], min_height=want[1])
-    except ValueError as exc:
-        logger.debug("libjpeg-turbo did not decode the JPEG (%s): PIL decodes it", exc)
-        return None
+def _upright(rgb: np.ndarray, orientation: int) -> np.ndarray:
     turn = _UPRIGHT.get(orientation)
     return np.ascontiguousarray(turn(rgb)) if turn else rgb
 
 
-def _to_rgb(img: Image.Image) -> np.ndarray:
-    """Any PIL mode -> ``H x W x 3`` uint8 RGB."""
+def _jpeg_scaled_size(width: int, height: int, want_w: int, want_h: int) -> tuple[int, int]:
+    """libjpeg-turbo's output size at the smallest scaling m/8 (sides rounded up) that keeps
+    both sides at least ``want``."""
+    for m in range(1, 9):
+        w, h = -(-width * m // 8), -(-height * m // 8)
+        if w >= want_w and h >= want_h:
+            return w, h
+    return width, height
+
+
+def _reduction_factor(width: int, height: int, want_w: int, want_h: int) -> int:
+    """The largest integer ``f`` with ``ceil(width / f) >= want_w`` and the same for the
+    height: the strip decoders average ``f x f`` blocks."""
+    return max(1, min(width // max(1, want_w), height // max(1, want_h)))
+
+
+def _decode_jpeg_reduced(data: bytes, img: Image.Image, want: tuple[int, int]) -> np.ndarray | None:
+    """A YCbCr or grey JPEG decoded by libjpeg-turbo (``simplejpeg``) at the smallest of its
+    scalings m/8 whose stored size is at least ``want`` ``(width, height)`` (8/8: the full
+    size, into the output array and nothing else); None where PIL should decode it instead
+    (CMYK, or anything libjpeg-turbo refuses: PIL then decodes it or says why not). PIL's
+    own reductions are 1/2, 1/4 and 1/8 only: a 4096 x 2048 panorama that the CNN needs at
+    1536 x 768 was decoded at 2048 x 1024 and resized (INTER_AREA); at 3/8 it is decoded at
+    1536 x 768 directly: decode and resize 57-61 -> 32-37 ms CPU in the workers (README,
+    Speed)."""
+    if img.mode not in ("RGB", "L"):
+        return None
+    try:
+        return simplejpeg.decode_jpeg(data, "RGB", min_width=want[0], min_height=want[1])
+    except ValueError as exc:
+        logger.debug("libjpeg-turbo did not decode the JPEG (%s): PIL decodes it", exc)
+        return None
+
+
+class _Reducer:
+    """Averages ``factor x factor`` blocks of RGB strips (rows a multiple of ``factor``,
+    but the last) into one ``ceil(H / factor) x ceil(W / factor)`` image, strip by strip:
+    INTER_AREA on whole blocks, so the result does not depend on where the strips end."""
+
+    def __init__(self, width: int, height: int, factor: int):
+        self.factor = factor
+        self.out_w = -(-width // factor)
+        self.out = np.empty((-(-height // factor), self.out_w, 3), np.uint8)  # HxWx3
+        self.row = 0
+
+    def add(self, rgb: np.ndarray) -> None:
+        rows = -(-rgb.shape[0] // self.factor)
+        if self.factor == 1:
+            self.out[self.row:self.row + rows] = rgb
+        else:
+            self.out[self.row:self.row + rows] = cv2.resize(
+                rgb, (self.out_w, rows), interpolation=cv2.INTER_AREA)
+        self.row += rows
+
+
+def _strip_rows(width: int, factor: int) -> int:
+    return max(factor, STRIP_PIXELS // max(1, width) // factor * factor)
+
+
+def _composite(rgb: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
+    """``rgb`` (HxWx3 uint8) over `ALPHA_BACKGROUND` by ``alpha`` (HxW uint8, or None)."""
+    if alpha is None or alpha.min(initial=255) == 255:
+        return rgb
+    # At most 255 * 255 + 127 < 2 ** 16: uint16 holds it.
+    a = alpha.astype(np.uint16)[:, :, None]
+    background = np.array(ALPHA_BACKGROUND, np.uint16)
+    out = (rgb.astype(np.uint16) * a + background * (255 - a) + 127) // 255
+    return out.astype(np.uint8)
+
+
+def _to_rgb(img: Image.Image, grey_scale: float | None = None) -> np.ndarray:
+    """Any PIL mode -> ``H x W x 3`` uint8 RGB. ``grey_scale`` divides 32-bit integer or
+    float grey (decided once for the whole image, not per strip)."""
     mode = img.mode
     if mode.startswith("I;16") or mode in ("I", "F"):
         # PIL's convert() would CLIP 16-bit values to 255 instead of scaling them.
         arr = np.asarray(img).astype(np.float64)
-        if mode.startswith("I;16"):
-            arr = arr / 257.0
-        elif mode == "I":
-            arr = arr / 257.0 if arr.max(initial=0) > 255 else arr
-        else:  # float: 0..1 if it looks normalised, else 0..255
-            arr = arr * 255.0 if arr.max(initial=0) <= 1.0 else arr
+        arr = arr / (257.0 if mode.startswith("I;16") else (grey_scale or 1.0))
         grey = np.clip(np.rint(arr), 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)
     has_alpha = mode in ("RGBA", "LA", "PA", "RGBa", "La") or (
@@ -203,6 +425,172 @@ def _to_rgb(img: Image.Image) -> np.ndarray:
         img = Image.alpha_composite(background, rgba)
     rgb = np.asarray(img if img.mode == "RGB" else img.convert("RGB"), dtype=np.uint8)
     return np.ascontiguousarray(rgb)
+
+
+def _decode_pil_strips(img: Image.Image, factor: int) -> np.ndarray:
+    """PIL decodes at full size (the one full-size buffer); its rows are then converted to
+    RGB and reduced a strip at a time, so no full-size converted copy is made."""
+    img.load()
+    grey_scale = None
+    if img.mode in ("I", "F"):  # 0..65535 or 0..1 -> 0..255, from the whole image's maximum
+        top = float(img.getextrema()[1])
+        grey_scale = (257.0 if top > 255 else 1.0) if img.mode == "I" else (
+            1 / 255.0 if top <= 1.0 else 1.0)
+    width, height = img.size
+    reducer = _Reducer(width, height, factor)
+    step = _strip_rows(width, factor)
+    for top_row in range(0, height, step):
+        strip = img.crop((0, top_row, width, min(height, top_row + step)))
+        reducer.add(_to_rgb(strip, grey_scale))
+    return reducer.out
+
+
+#: OpenCV's reduced decodes (full-size decode inside, the reduced copy out).
+_CV_REDUCED_COLOR = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                     8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def _decode_webp(data: bytes, img: Image.Image, factor: int) -> np.ndarray | None:
+    """A WebP through OpenCV's libwebp: into one full-size 8-bit buffer (BGR, or BGRA with
+    alpha), about half of what PIL's decoder holds (measured: +247 vs +555 MB for 6000 x
+    6000 RGBA); opaque ones reduced by OpenCV by the largest power of two in ``factor``
+    first. libwebp can scale while decoding, but neither binding lets us ask for it. None:
+    OpenCV could not decode it (PIL then decodes it or says why not)."""
+    encoded = np.frombuffer(data, np.uint8)
+    power = max((p for p in _CV_REDUCED_COLOR if p <= factor), default=1)
+    with_alpha = img.mode not in ("RGB", "L")
+    flag = cv2.IMREAD_UNCHANGED if with_alpha or power == 1 else _CV_REDUCED_COLOR[power]
+    bgr = cv2.imdecode(encoded, flag)
+    if bgr is None or bgr.ndim != 3 or bgr.dtype != np.uint8:
+        return None
+    factor = factor if flag == cv2.IMREAD_UNCHANGED else max(1, factor // power)
+    height, width = bgr.shape[:2]
+    reducer = _Reducer(width, height, factor)
+    step = _strip_rows(width, factor)
+    for top_row in range(0, height, step):
+        strip = bgr[top_row:top_row + step]
+        rgb = np.ascontiguousarray(strip[:, :, 2::-1])
+        reducer.add(_composite(rgb, strip[:, :, 3] if strip.shape[2] == 4 else None))
+    return reducer.out
+
+
+def _png_chunk(kind: bytes, payload: bytes) -> bytes:
+    return (struct.pack(">I", len(payload)) + kind + payload
+            + struct.pack(">I", zlib.crc32(payload, zlib.crc32(kind)) & 0xFFFFFFFF))
+
+
+class _PngRows:
+    """The PNG's filtered rows (filter byte + row bytes), inflated a strip at a time: a
+    small file that inflates to gigabytes never does all at once."""
+
+    def __init__(self, png: PngHeader):
+        self.stride = 1 + png.row_bytes
+        self._chunks = iter(png.idat)
+        self._inflate = zlib.decompressobj()
+        self._pending = b""
+        self._buffer = bytearray()
+
+    def take(self, rows: int) -> bytes:
+        need = rows * self.stride
+        while len(self._buffer) < need:
+            if not self._pending:
+                if self._inflate.eof:
+                    break
+                self._pending = next(self._chunks, None)
+                if self._pending is None:
+                    break
+            try:
+                self._buffer += self._inflate.decompress(self._pending, need - len(self._buffer))
+            except zlib.error as exc:
+                raise ValueError(f"corrupt image data ({exc})") from exc
+            self._pending = self._inflate.unconsumed_tail
+        if len(self._buffer) < need:
+            raise ValueError("image file is truncated")
+        out = bytes(self._buffer[:need])
+        del self._buffer[:need]
+        return out
+
+
+def _png_pixels(png: PngHeader, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Unfiltered PNG rows (``rows x row_bytes`` uint8) -> 8-bit RGB and alpha (None: opaque),
+    16-bit samples rounded to 8 bits (``v / 257``), 1-4 bit grey scaled to 0..255."""
+    rows, width, depth = raw.shape[0], png.width, png.bit_depth
+    ct, trns = png.color_type, png.transparency
+
+    def samples(channels: int) -> np.ndarray:  # rows x width x channels, as integers
+        if depth == 16:
+            pairs = raw.reshape(rows, width, channels, 2).astype(np.uint16)
+            return (pairs[..., 0] << 8) | pairs[..., 1]
+        if depth == 8:
+            return raw.reshape(rows, width, channels)
+        bits = np.unpackbits(raw, axis=1)[:, :width * depth].reshape(rows, width, depth)
+        weights = (1 << np.arange(depth - 1, -1, -1)).astype(np.uint8)
+        return (bits * weights).sum(axis=2, dtype=np.uint8)[:, :, None]
+
+    def to8(values: np.ndarray) -> np.ndarray:
+        if depth == 16:
+            return ((values.astype(np.uint32) + 128) // 257).astype(np.uint8)
+        if depth < 8:
+            return (values * (255 // ((1 << depth) - 1))).astype(np.uint8)
+        return values.astype(np.uint8)
+
+    if ct == 3:
+        index = samples(1)[:, :, 0]
+        table = np.zeros((256, 3), np.uint8)
+        if png.palette:
+            entries = np.frombuffer(png.palette[:768], np.uint8)
+            entries = entries[:len(entries) // 3 * 3].reshape(-1, 3)
+            table[:len(entries)] = entries
+        rgb = table[index]
+        if not trns:
+            return rgb, None
+        alpha_table = np.full(256, 255, np.uint8)
+        alpha_table[:min(256, len(trns))] = np.frombuffer(trns[:256], np.uint8)
+        return rgb, alpha_table[index]
+    channels = _PNG_CHANNELS[ct]
+    values = samples(channels)
+    colour = values[:, :, :3] if ct in (2, 6) else values[:, :, :1]
+    alpha = None
+    if ct in (4, 6):
+        alpha = to8(values[:, :, -1])
+    elif trns and len(trns) >= 2 * colour.shape[2]:
+        key = np.array(struct.unpack(f">{colour.shape[2]}H", trns[:2 * colour.shape[2]]))
+        alpha = np.where((colour == key).all(axis=2), 0, 255).astype(np.uint8)
+    rgb = to8(colour)
+    if rgb.shape[2] == 1:
+        rgb = np.repeat(rgb, 3, axis=2)
+    return np.ascontiguousarray(rgb), alpha
+
+
+def _decode_png_strips(png: PngHeader, factor: int) -> np.ndarray:
+    """A non-interlaced PNG, a strip of rows at a time: its filtered rows are inflated
+    (`_PngRows`) and wrapped, behind the previous strip's last row (unfiltered, filter
+    type 0), into a small PNG of the 8-bit colour type with the same filter unit
+    (`_PNG_PROXY_TYPE`), which PIL unfilters; its bytes are the original rows, turned into
+    8-bit RGB (`_png_pixels`), composited and reduced (`_Reducer`) before the next strip."""
+    proxy_type = _PNG_PROXY_TYPE[png.filter_bytes_per_px]
+    proxy_width = png.row_bytes // _PNG_CHANNELS[proxy_type]
+    rows_in = _PngRows(png)
+    reducer = _Reducer(png.width, png.height, factor)
+    step = _strip_rows(png.width, factor)
+    previous: bytes | None = None
+    for top_row in range(0, png.height, step):
+        rows = min(step, png.height - top_row)
+        filtered = rows_in.take(rows)
+        prefix = b"" if previous is None else b"\x00" + previous
+        ihdr = struct.pack(">IIBBBBB", proxy_width, rows + (previous is not None), 8,
+                           proxy_type, 0, 0, 0)
+        strip_png = (_PNG_SIGNATURE + _png_chunk(b"IHDR", ihdr)
+                     + _png_chunk(b"IDAT", zlib.compress(prefix + filtered, 0))
+                     + _png_chunk(b"IEND", b""))
+        with Image.open(io.BytesIO(strip_png)) as strip:
+            raw = np.asarray(strip).reshape(strip.height, png.row_bytes)
+        if previous is not None:
+            raw = raw[1:]
+        previous = raw[-1].tobytes()
+        rgb, alpha = _png_pixels(png, raw)
+        reducer.add(_composite(rgb, alpha))
+    return reducer.out
 
 
 def _ratio(value) -> float | None:
@@ -256,6 +644,7 @@ def exif_fov_deg(
     return math.degrees(2 * math.atan(extent_mm / (2 * focal_mm)))
 
 
+
 def decode_image(
     data: bytes, max_pixels: int, limit_setting: str = "PANOLOC_MAX_QUERY_PIXELS",
     min_size_px: tuple[int, int] | None = None,
@@ -264,45 +653,40 @@ def decode_image(
 
     ``limit_setting`` names the setting behind ``max_pixels`` (``PANOLOC_MAX_PANORAMA_PIXELS``
     or ``PANOLOC_MAX_QUERY_PIXELS``) for the error message. ``min_size_px`` ``(width,
-    height)``, as displayed: what the caller needs at least; a JPEG is then decoded directly
-    at the smallest of libjpeg-turbo's scalings 1/8, 2/8, ..., 8/8 (sides rounded up) that
-    keeps both sides at least that (`_decode_jpeg_reduced`: its DCT scaling skips most of the
-    work, and no copy of the full image is made), other formats at full size. The pixel limit
-    and the EXIF FOV are judged on the full size.
+    height)``, as displayed: what the caller needs at least (None: the full size). The image
+    is decoded at reduced scale from the start (`ImageInfo.decoded_size`): a JPEG at the
+    smallest of libjpeg-turbo's scalings 1/8, 2/8, ..., 8/8 (sides rounded up) that keeps
+    both sides at least that (`_decode_jpeg_reduced`); a PNG or WebP averaged over the
+    largest ``f x f`` blocks that keep them (`_reduction_factor`), strip by strip. The pixel
+    limit and the EXIF FOV are judged on the full size.
     """
-    img = _open(data)
-    _check_pixels(img.width, img.height, max_pixels, limit_setting)
-    fmt = SUPPORTED_FORMATS[img.format]
-    stored_w, stored_h = img.size
+    header = _read_header(data)
+    img, info = header.img, header.info
+    check_pixels(img.width, img.height, max_pixels, limit_setting)
+    fmt, orientation = info.format, info.orientation
+    want = info.stored_want(min_size_px)
     try:
-        exif = img.getexif()
-        orientation = int(exif.get(_TAG_ORIENTATION, 1) or 1)
-    except Exception:  # noqa: BLE001 - a malformed EXIF block is ignored, not fatal
-        exif, orientation = Image.Exif(), 1
-    rgb = None
-    if min_size_px is not None and fmt == "JPEG":
-        want_w, want_h = (max(1, int(n)) for n in min_size_px)
-        # As stored: orientations 5-8 swap the axes.
-        want = (want_h, want_w) if orientation in (5, 6, 7, 8) else (want_w, want_h)
-        rgb = _decode_jpeg_reduced(data, img, want, orientation)
-        if rgb is None:  # PIL's reductions (1/2, 1/4, 1/8), picked from the stored size
-            img.draft(None, want)
-    if rgb is None:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-                img.load()
-                # exif_transpose copies the image even when there is nothing to turn.
-                upright = (ImageOps.exif_transpose(img) or img) if orientation != 1 else img
-                rgb = _to_rgb(upright)
-        except (OSError, SyntaxError, ValueError, EOFError) as exc:
-            raise UnsupportedMediaError(f"the {fmt} image could not be decoded: {exc}") from exc
-    fov = exif_fov_deg(exif, stored_w, stored_h, orientation)
-    if fov is not None and not 1.0 <= fov < 179.0:
-        logger.info("ignoring implausible EXIF FOV %.1f°", fov)
-        fov = None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            rgb = None
+            if fmt == "JPEG":
+                rgb = _decode_jpeg_reduced(data, img, want)
+                if rgb is None:  # PIL's reductions (1/2, 1/4, 1/8), picked from the stored size
+                    img.draft(None, want)
+                    img.load()
+                    rgb = _to_rgb(img)
+            elif header.png is not None and header.png.strip_decodable:
+                rgb = _decode_png_strips(header.png, _reduction_factor(*img.size, *want))
+            elif fmt == "WEBP":
+                rgb = _decode_webp(data, img, _reduction_factor(*img.size, *want))
+            if rgb is None:
+                rgb = _decode_pil_strips(img, _reduction_factor(*img.size, *want))
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
+        raise UnsupportedMediaError(f"the {fmt} image could not be decoded: {exc}") from exc
+    rgb = _upright(rgb, orientation)
     height, width = rgb.shape[:2]
-    return DecodedImage(rgb=rgb, width=width, height=height, exif_fov_deg=fov, format=fmt)
+    return DecodedImage(rgb=rgb, width=width, height=height, exif_fov_deg=info.exif_fov_deg,
+                        format=fmt)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:

@@ -215,8 +215,9 @@ def test_a_jpeg_is_decoded_at_the_smallest_eighth_that_keeps_the_size_asked_for(
         assert np.abs(reduced.astype(int) - resized).mean() < 2.0, want
     # At 8/8 it is the full decode itself, pixel for pixel.
     assert np.array_equal(decode_image(jpeg, BIG, min_size_px=(1600, 800)).rgb, full)
-    # Other formats decode in full; the pixel limit is judged on the full size.
-    assert decode_image(_save(Image.fromarray(big), "PNG"), BIG, min_size_px=(400, 200)).width == 1600
+    # Other formats are reduced by whole blocks (here 4 x 4); the pixel limit is judged on the
+    # full size.
+    assert decode_image(_save(Image.fromarray(big), "PNG"), BIG, min_size_px=(400, 200)).width == 400
     with pytest.raises(PayloadTooLargeError):
         decode_image(jpeg, 1600 * 800 - 1, min_size_px=(400, 200))
 
@@ -276,3 +277,172 @@ def test_no_or_incomplete_exif_gives_no_fov():
     # A focal length alone says nothing about the angle.
     out = decode_image(_exif_jpeg(rgb, sub={0x920A: 4.2}), max_pixels=BIG)
     assert out.exif_fov_deg is None
+
+
+# --- bounded memory: PNG in strips, reduced decodes, the estimate ---------------------------
+
+
+def _png_filtered(rows: np.ndarray, width: int, color_type: int, bit_depth: int = 8,
+                  trns: bytes | None = None, palette: bytes | None = None) -> bytes:
+    """A PNG whose rows (``H x row_bytes`` uint8, raw samples) are filtered with the five
+    filter types in turn (0 None, 1 Sub, 2 Up, 3 Average, 4 Paeth), as encoders mix them."""
+    height, row_bytes = rows.shape
+    channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}[color_type]
+    bpp = max(1, channels * bit_depth // 8)
+    out = bytearray()
+    prior = np.zeros(row_bytes, np.int32)
+    for y in range(height):
+        cur = rows[y].astype(np.int32)
+        left = np.concatenate([np.zeros(bpp, np.int32), cur[:-bpp]])
+        up_left = np.concatenate([np.zeros(bpp, np.int32), prior[:-bpp]])
+        kind = y % 5
+        if kind == 0:
+            filtered = cur
+        elif kind == 1:
+            filtered = cur - left
+        elif kind == 2:
+            filtered = cur - prior
+        elif kind == 3:
+            filtered = cur - (left + prior) // 2
+        else:
+            p = left + prior - up_left
+            pa, pb, pc = np.abs(p - left), np.abs(p - prior), np.abs(p - up_left)
+            pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, prior, up_left))
+            filtered = cur - pred
+        out += bytes([kind]) + (filtered % 256).astype(np.uint8).tobytes()
+        prior = cur
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, color_type, 0, 0, 0)
+    chunks = _png_chunk(b"IHDR", ihdr)
+    if palette is not None:
+        chunks += _png_chunk(b"PLTE", palette)
+    if trns is not None:
+        chunks += _png_chunk(b"tRNS", trns)
+    return (b"\x89PNG\r\n\x1a\n" + chunks + _png_chunk(b"IDAT", zlib.compress(bytes(out)))
+            + _png_chunk(b"IEND", b""))
+
+
+def _pil_reference(data: bytes) -> np.ndarray:
+    """What PIL makes of the whole image (16-bit scaled by 1/257, alpha composited on the
+    background): the decode the strips must reproduce."""
+    img = Image.open(io.BytesIO(data))
+    img.load()
+    if img.mode.startswith("I;16"):
+        grey = np.rint(np.asarray(img).astype(np.float64) / 257.0).astype(np.uint8)
+        return np.repeat(grey[:, :, None], 3, axis=2)
+    rgba = np.asarray(img.convert("RGBA")).astype(np.int32)
+    a = rgba[:, :, 3:]
+    return ((rgba[:, :, :3] * a + 255 * (255 - a) + 127) // 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("color_type, bit_depth", [
+    (0, 1), (0, 2), (0, 4), (0, 8), (0, 16), (2, 8), (3, 4), (3, 8), (4, 8), (4, 16), (6, 8),
+])
+def test_a_png_decoded_in_strips_equals_the_whole_image_decode(monkeypatch, color_type, bit_depth):
+    import app.vision.imageio as imageio
+
+    monkeypatch.setattr(imageio, "STRIP_PIXELS", 37 * 3)  # 1 row a strip... several filters each
+    rng = np.random.default_rng(color_type * 100 + bit_depth)
+    width, height = 37, 23
+    channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}[color_type]
+    row_bytes = (width * channels * bit_depth + 7) // 8
+    rows = rng.integers(0, 256, (height, row_bytes), dtype=np.uint8)
+    if bit_depth < 8:  # the padding bits past the last pixel are zero
+        rows[:, -1] &= (0xFF << ((8 - width * channels * bit_depth % 8) % 8)) & 0xFF
+    palette = bytes(rng.integers(0, 256, 3 * 256, dtype=np.uint8)) if color_type == 3 else None
+    trns = bytes(rng.integers(0, 256, 16, dtype=np.uint8)) if color_type == 3 else None
+    data = _png_filtered(rows, width, color_type, bit_depth, trns=trns, palette=palette)
+    assert imageio.probe_image(data).png_strips
+    out = decode_image(data, BIG).rgb
+    reference = _pil_reference(data)
+    assert out.shape == reference.shape == (height, width, 3)
+    # The composite's rounding; PIL truncates 16-bit alpha to its high byte, we round it.
+    assert np.abs(out.astype(int) - reference).max() <= (2 if bit_depth == 16 else 1)
+
+
+def test_a_reduced_png_is_the_area_average_of_the_full_one_whatever_the_strips(monkeypatch):
+    import app.vision.imageio as imageio
+
+    rgba = np.random.default_rng(3).integers(0, 256, (96, 160, 4), dtype=np.uint8)
+    data = _save(Image.fromarray(rgba, "RGBA"), "PNG")
+    full = decode_image(data, BIG).rgb
+    expected = cv2.resize(full, (40, 24), interpolation=cv2.INTER_AREA)  # 4 x 4 blocks
+    for strip_px in (160 * 4, 160 * 12, 1 << 18):
+        monkeypatch.setattr(imageio, "STRIP_PIXELS", strip_px)
+        reduced = decode_image(data, BIG, min_size_px=(40, 24)).rgb
+        np.testing.assert_array_equal(reduced, expected)
+
+
+def test_png_exif_orientation_is_read_from_its_chunk_and_applied():
+    rgb = np.zeros((20, 40, 3), np.uint8)
+    rgb[:, :20] = 255  # left half white
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    data = _save(Image.fromarray(rgb), "PNG", exif=exif.tobytes())
+    info = probe_image(data)
+    assert info.orientation == 6 and info.upright_size == (20, 40)
+    out = decode_image(data, BIG).rgb
+    assert out.shape == (40, 20, 3)
+    assert out[0, 0].tolist() == [255, 255, 255] and out[-1, 0].tolist() == [0, 0, 0]
+
+
+def test_truncated_png_could_not_be_decoded():
+    data = _save(Image.fromarray(np.random.default_rng(1).integers(0, 256, (64, 64, 3),
+                                                                    dtype=np.uint8)), "PNG")
+    with pytest.raises(UnsupportedMediaError, match="could not be decoded"):
+        decode_image(data[: len(data) // 2], max_pixels=BIG)
+
+
+def test_the_decode_estimate_follows_the_path_and_the_reduction():
+    rgb = np.zeros((10, 10, 3), np.uint8)
+    big_grey16 = probe_image(_png_claiming(6000, 6000)).__class__(
+        width=6000, height=6000, format="PNG", mode="I;16", png_strips=True)
+    # Reduced to 750 x 750 in strips: a few MB, not the 0.9 GB a full 16-bit decode took.
+    assert big_grey16.decoded_size((725, 725)) == (750, 750)
+    assert big_grey16.decode_bytes((725, 725)) < 20 << 20
+    jpeg = probe_image(encode_jpeg(rgb)).__class__(width=6000, height=6000, format="JPEG", mode="RGB")
+    assert jpeg.decoded_size((725, 725)) == (750, 750)
+    assert jpeg.decode_bytes((725, 725)) < 5 << 20
+    webp = jpeg.__class__(width=6000, height=6000, format="WEBP", mode="RGBA")
+    assert webp.decode_bytes((725, 725)) >= 6000 * 6000 * 4  # one full-size buffer, honestly
+
+
+_PEAK_CHILD = """
+import sys
+from app.vision.imageio import decode_image
+data = open(sys.argv[1], "rb").read()
+def kib(field):
+    for line in open("/proc/self/status"):
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+open("/proc/self/clear_refs", "w").write("5")  # VmHWM := VmRSS
+before = kib("VmRSS")
+out = decode_image(data, 10**9, min_size_px=(int(sys.argv[2]), int(sys.argv[3]))).rgb
+print(out.shape[1], out.shape[0], (kib("VmHWM") - before) // 1024)
+"""
+
+
+@pytest.mark.parametrize("kind", ["grey16", "rgba"])
+def test_decoding_a_large_png_for_a_small_size_stays_small_in_a_child_process(tmp_path, kind):
+    """Measured, not assumed: PIL's buffers are C memory, so the peak RSS of a child process.
+    Before the strip decoder a 4000 x 4000 16-bit PNG cost +400 MB (float64 copies) and an
+    RGBA one +400 MB (RGBA, composite and RGB copies) for any size asked for."""
+    import subprocess
+    import sys
+
+    from tests.support import REPO_ROOT
+
+    y, x = np.mgrid[0:4000, 0:4000]
+    if kind == "grey16":
+        img = Image.fromarray(((x * 7 + y * 3) % 65536).astype(np.uint16))
+    else:
+        img = Image.fromarray(np.dstack([x % 256, y % 256, (x + y) % 256, (x // 10) % 256])
+                              .astype(np.uint8), "RGBA")
+    path = tmp_path / "big.png"
+    img.save(path)
+    result = subprocess.run([sys.executable, "-c", _PEAK_CHILD, str(path), "500", "500"],
+                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
+                            env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
+    assert result.returncode == 0, result.stderr
+    width, height, peak_mb = (int(v) for v in result.stdout.split())
+    assert (width, height) == (500, 500)
+    assert peak_mb < 40, f"+{peak_mb} MB to decode a 4000 x 4000 {kind} PNG at 500 x 500"
