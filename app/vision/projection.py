@@ -12,12 +12,19 @@ import math
 import cv2
 import numpy as np
 
+#: Output pixels whose rays are computed at once: the ray arrays cost ~80 bytes a pixel, so a
+#: 2048 x 1536 view computed in one go peaked at +241 MB; in bands of rows, at the output.
+RAY_BAND_PX = 1 << 16
 
-def _rays(yaw_deg: float, pitch_deg: float, fov_deg: float, width_px: int, height_px: int):
-    """Longitude/latitude (radians) seen through the centre of every output pixel."""
+
+def _rays(yaw_deg: float, pitch_deg: float, fov_deg: float, width_px: int, height_px: int,
+          rows: tuple[int, int] | None = None):
+    """Longitude/latitude (radians) seen through the centre of every output pixel (of the
+    output rows ``rows`` = ``(first, end)``, default all)."""
+    first, end = rows if rows is not None else (0, height_px)
     focal_px = (width_px / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
     u = (np.arange(width_px, dtype=np.float64) + 0.5 - width_px / 2.0) / focal_px
-    v = (height_px / 2.0 - (np.arange(height_px, dtype=np.float64) + 0.5)) / focal_px
+    v = (height_px / 2.0 - (np.arange(first, end, dtype=np.float64) + 0.5)) / focal_px
     x, y = np.meshgrid(u, v)  # camera frame: x right, y up, z forward (= 1)
     z = np.ones_like(x)
     pitch, yaw = math.radians(pitch_deg), math.radians(yaw_deg)
@@ -61,20 +68,28 @@ def render_perspective(
         new_h = max(4, int(round(pano_h * new_w / pano_w)))
         pano = cv2.resize(pano, (new_w, new_h), interpolation=cv2.INTER_AREA)
         pano_h, pano_w = pano.shape[:2]
-    lon, lat = _rays(yaw_deg, pitch_deg, fov_deg, width_px, height_px)
-    # Inverse of the pixel-centre convention: x + 0.5 = (yaw/360 + 1/2) W.
-    map_x = (lon / (2 * math.pi) + 0.5) * pano_w - 0.5
-    map_y = (0.5 - lat / math.pi) * pano_h - 0.5
-    map_x = np.mod(map_x, pano_w)  # BORDER_WRAP covers the half pixel past the last column
-    # Rows do not wrap (that would mix the zenith with the nadir): clamp instead.
-    map_y = np.clip(map_y, 0.0, pano_h - 1.0)
-    return cv2.remap(
-        pano,
-        map_x.astype(np.float32),
-        map_y.astype(np.float32),
-        interpolation=interpolation,
-        borderMode=cv2.BORDER_WRAP,
-    )
+    out = None
+    band_rows = max(1, RAY_BAND_PX // width_px)
+    for first in range(0, height_px, band_rows):  # rows in bands: see RAY_BAND_PX
+        end = min(height_px, first + band_rows)
+        lon, lat = _rays(yaw_deg, pitch_deg, fov_deg, width_px, height_px, (first, end))
+        # Inverse of the pixel-centre convention: x + 0.5 = (yaw/360 + 1/2) W.
+        map_x = (lon / (2 * math.pi) + 0.5) * pano_w - 0.5
+        map_y = (0.5 - lat / math.pi) * pano_h - 0.5
+        map_x = np.mod(map_x, pano_w)  # BORDER_WRAP covers the half pixel past the last column
+        # Rows do not wrap (that would mix the zenith with the nadir): clamp instead.
+        map_y = np.clip(map_y, 0.0, pano_h - 1.0)
+        band = cv2.remap(
+            pano,
+            map_x.astype(np.float32),
+            map_y.astype(np.float32),
+            interpolation=interpolation,
+            borderMode=cv2.BORDER_WRAP,
+        )
+        if out is None:
+            out = np.empty((height_px, *band.shape[1:]), band.dtype)
+        out[first:end] = band
+    return out
 
 
 def gnomonic_views(
