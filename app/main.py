@@ -10,7 +10,8 @@ snapshot is written. A second thread runs the reconcile (`app.services.reconcile
 without a row removed, ready rows without descriptors requeued) at start and every
 ``settings.reconcile_interval_s``. ``with_worker=True`` also runs an ingestion worker in a thread (its
 metrics are the app's). A `ReadinessMonitor` thread pings the DB for ``/readyz``; a `QueryGate`
-bounds the queries waiting for the model (``max_pending_queries``).
+bounds the queries waiting for the model (``max_pending_queries``) and a `MemoryBudget` the
+bytes that queries and views hold at once (``memory_budget_mb``).
 
 OpenAPI operation ids are the route functions' names (``upload_panorama``, ``query``), so a
 client generated from ``/openapi.json`` has stable, readable method names.
@@ -39,7 +40,7 @@ from app.core.config import Settings, get_settings
 from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
 from app.index.refresher import IndexRefresher
-from app.services.admission import QueryGate
+from app.services.admission import MIB, MemoryBudget, QueryGate
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel
 from app.services.reconcile import Reconciler
@@ -62,6 +63,9 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
         logger.warning("PANOLOC_API_KEY is not set: anyone who can reach this service can "
                        "upload and delete panoramas, and any web page its users open can "
                        "upload (see the README)")
+    if settings.read_api_key is None and (settings.api_key or settings.query_api_key):
+        logger.warning("PANOLOC_READ_API_KEY is not set: listings, views and /metrics are "
+                       "public although writes or queries need a key (see the README)")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     settings.uploads_tmp_dir.mkdir(parents=True, exist_ok=True)
     state.engine = engine = make_engine(settings)
@@ -75,7 +79,8 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     state.readiness.start()
     state.image_store = ImageStore(settings)
     state.descriptor_store = DescriptorStore(settings)
-    state.view_cache = PanoramaCache(state.image_store, max_items=8)
+    state.view_cache = PanoramaCache(state.image_store, max_bytes=settings.view_cache_mb * MIB,
+                                     max_pixels=settings.max_panorama_pixels)
     started = time.perf_counter()
     state.model = VisionModel.from_settings(settings)
     logger.info("model %s loaded in %.2f s", state.model.name, time.perf_counter() - started)
@@ -159,7 +164,8 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
     )
     app.state.settings = settings
     app.state.metrics = Metrics()
-    app.state.query_gate = QueryGate(settings.max_pending_queries)
+    app.state.memory_budget = MemoryBudget(settings.memory_budget_mb * MIB)
+    app.state.query_gate = QueryGate(settings.max_pending_queries, app.state.memory_budget)
     app.state.metrics.bind_query_gate(app.state.query_gate)
     # Loaded by the lifespan; None until then (the dependencies answer 503 meanwhile).
     for name in ("engine", "model", "index", "image_store", "descriptor_store", "view_cache",

@@ -25,6 +25,7 @@ from app.exceptions import (
     ServiceUnavailableError,
 )
 from app.index import PanoramaIndex
+from app.services.admission import MemoryBudget, QueryGate
 from app.services.metrics import Metrics
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache
@@ -105,6 +106,14 @@ def get_searchable_index(request: Request) -> PanoramaIndex:
     return index
 
 
+def get_query_gate(request: Request) -> QueryGate:
+    return _state(request, "query_gate", "query gate")
+
+
+def get_memory_budget(request: Request) -> MemoryBudget:
+    return _state(request, "memory_budget", "memory budget")
+
+
 def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
@@ -125,6 +134,8 @@ ModelDep = Annotated[VisionModel, Depends(get_model)]
 ImageStoreDep = Annotated[ImageStore, Depends(get_image_store)]
 DescriptorStoreDep = Annotated[DescriptorStore, Depends(get_descriptor_store)]
 ViewCacheDep = Annotated[PanoramaCache, Depends(get_view_cache)]
+MemoryBudgetDep = Annotated[MemoryBudget, Depends(get_memory_budget)]
+QueryGateDep = Annotated[QueryGate, Depends(get_query_gate)]
 
 
 # --- API keys --------------------------------------------------------------------------------
@@ -150,8 +161,10 @@ def _check_key(sent: str | None, accepted: list[str], purpose: str) -> None:
 #: whether a key is needed depends on the settings, checked below.
 api_key_header = APIKeyHeader(
     name="X-API-Key", scheme_name="APIKey", auto_error=False,
-    description="PANOLOC_API_KEY for uploads and deletes; PANOLOC_QUERY_API_KEY (or the write "
-    "key) for POST /query. Needed only where the service sets them.",
+    description="PANOLOC_API_KEY for uploads, changes and deletes; PANOLOC_QUERY_API_KEY (or the "
+    "write key) for POST /query; PANOLOC_READ_API_KEY (or either of the others) for listings, "
+    "panoramas, views and /metrics. Needed only where the service sets them: without "
+    "PANOLOC_READ_API_KEY, reads are public.",
 )
 ApiKeyHeaderDep = Annotated[str | None, Security(api_key_header)]
 
@@ -174,5 +187,18 @@ def require_query_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) 
     _check_key(x_api_key, accepted, "PANOLOC_QUERY_API_KEY")
 
 
+def require_read_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) -> None:
+    """Reads (listings, a panorama, views, /metrics): protected only when
+    ``settings.read_api_key`` is set; the query and write keys are accepted too (a client that
+    may query is shown the views of its answers)."""
+    if settings.read_api_key is None:
+        return
+    accepted = [key.get_secret_value()
+                for key in (settings.read_api_key, settings.query_api_key, settings.api_key)
+                if key is not None]
+    _check_key(x_api_key, accepted, "PANOLOC_READ_API_KEY")
+
+
 WriteKeyDep = Depends(require_write_key)
 QueryKeyDep = Depends(require_query_key)
+ReadKeyDep = Depends(require_read_key)

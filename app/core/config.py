@@ -54,6 +54,10 @@ class Settings(BaseSettings):
     query_api_key: SecretStr | None = Field(
         None, description="If set, POST /query needs X-API-Key equal to it (or to api_key)."
     )
+    read_api_key: SecretStr | None = Field(
+        None, description="If set, reads (GET /panoramas..., views, /metrics) need X-API-Key "
+        "equal to it, to query_api_key or to api_key; unset: reads are public.",
+    )
     cors_allow_origins: Annotated[list[str], NoDecode] = Field(
         [], description="Web origins allowed to call the API from a browser (CORS), "
         "comma-separated, e.g. https://maps.example.org; empty: no CORS headers.",
@@ -91,6 +95,17 @@ class Settings(BaseSettings):
     max_pending_queries: int = Field(
         16, ge=1, description="Queries admitted at once (running or waiting for the model); "
         "more get 503 with Retry-After.",
+    )
+    # Bytes in flight, estimated from each image's header before it is decoded (the upload,
+    # the decode's peak, a view's rendering): with the default, 16 queries at once stayed
+    # under +0.6 GB (bench/request_memory.py).
+    memory_budget_mb: int = Field(
+        1024, ge=64, le=1 << 20, description="Memory that queries and views in flight may "
+        "hold together (MB); what does not fit gets 503 with Retry-After.",
+    )
+    view_cache_mb: int = Field(
+        256, ge=0, le=1 << 20, description="Downscaled panoramas kept for views and "
+        "rendered re-ranking (MB; 0: none kept).",
     )
 
     # --- model ----------------------------------------------------------------------------
@@ -294,7 +309,7 @@ class Settings(BaseSettings):
     log_level: str = Field("INFO", description="Python logging level.")
     log_json: bool = Field(False, description="Log one JSON object per line instead of text.")
 
-    @field_validator("api_key", "query_api_key", mode="before")
+    @field_validator("api_key", "query_api_key", "read_api_key", mode="before")
     @classmethod
     def _empty_key_is_unset(cls, value: object, info: ValidationInfo) -> object:
         # `PANOLOC_API_KEY=` (e.g. a blank line in .env or compose) used to require a key

@@ -25,7 +25,11 @@ import torch
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
 from app.vision.geometry import VerifyConfig
-from app.vision.local_detection import extract_panorama_local, extract_query_local
+from app.vision.local_detection import (
+    extract_panorama_local,
+    extract_query_local,
+    query_detect_size_px,
+)
 from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
 from app.vision.localize import rank_candidates
 from app.vision.panorama import (
@@ -36,7 +40,7 @@ from app.vision.panorama import (
     extract_panoramas,
 )
 from app.vision.pooling import Pooling, create_pooling
-from app.vision.query import QueryFeatures, describe_query
+from app.vision.query import QueryFeatures, describe_query, query_size_px
 from app.vision.ranking import Candidate, RankedCandidate, RankOptions
 from app.vision.windows import WindowConfig
 
@@ -243,6 +247,18 @@ class VisionModel:
             return local, 1e3 * (time.perf_counter() - t0)
 
         return self.submit(timed)
+
+    def query_decode_size_px(self, fov_deg: float, width_px: int, height_px: int) -> tuple[int, int]:
+        """The least ``(width, height)`` a ``width_px x height_px`` photo of ``fov_deg`` must
+        be decoded at for `describe_query`: the CNN's size at the panoramas' scale and,
+        with geometric verification, the local features' detection size (both only ever
+        shrink the photo, so a decode at least this large gives them the same input size)."""
+        width, height = query_size_px(fov_deg, width_px, height_px, self.pano_width_px,
+                                      self.backbone.output_stride)
+        if self.rank_options.geometric_verification and 0 < fov_deg < 180:
+            local_w, local_h = query_detect_size_px(width_px, height_px, fov_deg, self.local_config)
+            width, height = max(width, local_w), max(height, local_h)
+        return width, height
 
     def describe_query(
         self, image: np.ndarray, fov_deg: float, fov_source: str = "request",

@@ -1,8 +1,11 @@
 """A query photo -> ranked POSITIONS with headings.
 
-Flow: check the photo's shape from its header (`check_query_shape`) -> decode (pixel count
-header-checked) -> choose the FOV (request > EXIF > default) -> check its size at the
-panoramas' scale (`check_query_shape`) -> describe the
+Flow: from the photo's header, check its pixel count and shape (`check_query_shape`), choose
+the FOV (request > EXIF > default) and check its size at the panoramas' scale -> reserve the
+bytes the query will hold from the memory budget (`app.services.admission`; estimated from
+the header: the upload, the decode's peak, the resized copies) -> decode at reduced scale,
+at least the size the CNN and the local features need (`VisionModel.query_decode_size_px`:
+a 6000 x 6000 photo at 90° is decoded at 750 x 750, not 6000 x 6000) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
 (restricted to the GPS prior when given; meanwhile the model thread extracts the query's local
 features for geometric verification) -> the vision core's ranking (`app.vision.localize`:
@@ -17,8 +20,7 @@ Bounded work: the query is resized to the panoramas' pixels per degree keeping i
 so its cost grows with the aspect ratio, not with the upload's size (a 10 x 1000 px strip
 becomes 384 x 38400 px). A photo longer than ``max_query_aspect`` times its width (either
 way), or larger than ``max_query_resized_pixels`` once resized, is refused with a 422 that
-names the setting, before any pixel is decoded or resized (the second check needs the FOV,
-so it runs after the decode, before the CNN). Refusing rather than cropping: a crop would
+names the setting, before any pixel is decoded or resized. Refusing rather than cropping: a crop would
 change what the photo shows, and so the answer, without the caller knowing.
 """
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -39,10 +42,11 @@ from app.exceptions import InvalidInputError, StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
+from app.services.admission import QueryGate
 from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
-from app.vision.imageio import decode_image, probe_image
+from app.vision.imageio import check_pixels, decode_image, probe_image
 from app.vision.ranking import Candidate, RankedCandidate
 from app.vision.query import choose_fov, query_size_px
 
@@ -149,22 +153,69 @@ def locate(
     top_n: int,
     fov_deg: float | None = None,
     prior: GpsPrior | None = None,
+    gate: QueryGate | None = None,
 ) -> QueryResponsePublic:
-    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes)."""
+    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes). With ``gate``,
+    the bytes the query will hold are reserved from its memory budget first, estimated from
+    the header (`OverloadedError`, a 503, when they do not fit)."""
     started = time.perf_counter()
     timings: dict[str, float] = {}
 
+    t = time.perf_counter()
+    info = probe_image(photo)  # the header: size, mode, EXIF orientation and FOV
+    check_pixels(info.width, info.height, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
+    width, height = info.upright_size
+    check_query_shape(settings, width, height)
+    fov, fov_source = choose_fov(fov_deg, info.exif_fov_deg, settings.default_query_fov_deg)
+    check_query_shape(settings, width, height, fov, model.pano_width_px,
+                      model.backbone.output_stride)
+    decode_size = model.query_decode_size_px(fov, width, height)
+    # The memory this query holds, reserved before any pixel is decoded (README, "Memory").
+    nbytes = len(photo) + info.decode_bytes(decode_size) + query_work_bytes(decode_size)
+    with reserve(gate, nbytes):
+        return _locate(session, settings, model, index, cache, photo, decode_size,
+                       top_n=top_n, fov=fov, fov_source=fov_source, prior=prior,
+                       started=started, timings=timings, t=t)
+
+
+#: Bytes per pixel of the decoded photo that a query holds beyond the decode: the RGB
+#: resized for the CNN and the local features, their float tensors (4 bytes a channel).
+QUERY_WORK_BYTES_PER_PX = 3 * (1 + 4) + 4
+
+
+def query_work_bytes(decode_size: tuple[int, int]) -> int:
+    return decode_size[0] * decode_size[1] * QUERY_WORK_BYTES_PER_PX
+
+
+def reserve(gate: QueryGate | None, nbytes: int) -> AbstractContextManager[None]:
+    return gate.reserve(nbytes) if gate is not None else nullcontext()
+
+
+def _locate(
+    session: Session,
+    settings: Settings,
+    model: VisionModel,
+    index: PanoramaIndex,
+    cache: PanoramaCache,
+    photo: bytes,
+    decode_size: tuple[int, int],
+    *,
+    top_n: int,
+    fov: float,
+    fov_source: str,
+    prior: GpsPrior | None,
+    started: float,
+    timings: dict[str, float],
+    t: float,
+) -> QueryResponsePublic:
     def lap(name: str, since: float) -> float:
         now = time.perf_counter()
         timings[name] = timings.get(name, 0.0) + (now - since) * 1000.0
         return now
 
-    t = time.perf_counter()
-    check_query_shape(settings, *probe_image(photo).upright_size)  # from the header
-    decoded = decode_image(photo, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
-    fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
-    check_query_shape(settings, decoded.width, decoded.height, fov, model.pano_width_px,
-                      model.backbone.output_stride)
+    # At reduced scale from the start: the CNN and the local features only shrink it further.
+    decoded = decode_image(photo, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS",
+                           min_size_px=decode_size)
     t = lap("decode", t)
     query = model.describe_query(decoded.rgb, fov, fov_source, with_local=False)
     # The ranking compares the query with windows in the index's space (whitened or not).

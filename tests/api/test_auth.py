@@ -64,3 +64,34 @@ def test_query_key(make_client, with_write_key):
     if with_write_key:  # the query key does not grant writes
         r = upload(client, synthetic_panorama(2), headers={"X-API-Key": QUERY_KEY})
         assert r.status_code == 403
+
+
+READ_KEY = "r-key-5555555555"
+
+
+def test_reads_need_the_read_key_when_it_is_set_and_probes_never_do(make_client):
+    client = make_client(api_key=WRITE_KEY, query_api_key=QUERY_KEY, read_api_key=READ_KEY)
+    pano_id = upload(client, synthetic_panorama(2), headers={"X-API-Key": WRITE_KEY}).json()["id"]
+    reads = ["/panoramas", f"/panoramas/{pano_id}", f"/panoramas/{pano_id}/view?width=64",
+             "/metrics"]
+    for path in reads:
+        r = client.get(path)
+        assert r.status_code == 401 and "PANOLOC_READ_API_KEY" in r.json()["detail"], path
+        assert client.get(path, headers={"X-API-Key": "wrong"}).status_code == 403, path
+        for key in (READ_KEY, QUERY_KEY, WRITE_KEY):  # whoever may query or write may read
+            assert client.get(path, headers={"X-API-Key": key}).status_code == 200, (path, key)
+    for path in ("/healthz", "/readyz", "/page-config"):
+        assert client.get(path).status_code == 200, path
+    # The read key is not a query or write key.
+    assert _query(client, {"X-API-Key": READ_KEY}).status_code == 403
+    assert upload(client, synthetic_panorama(3), headers={"X-API-Key": READ_KEY}).status_code == 403
+
+
+def test_reads_stay_public_without_a_read_key_and_the_start_up_says_so(make_client, caplog):
+    with caplog.at_level(logging.WARNING, logger="app.main"):
+        client = make_client(api_key=WRITE_KEY, query_api_key=QUERY_KEY)
+    assert any("PANOLOC_READ_API_KEY is not set" in rec.message for rec in caplog.records)
+    assert client.get("/panoramas").status_code == 200
+    assert client.get("/metrics").status_code == 200
+    scheme = client.get("/openapi.json").json()["components"]["securitySchemes"]["APIKey"]
+    assert "reads are public" in scheme["description"]

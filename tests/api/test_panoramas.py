@@ -230,3 +230,39 @@ def test_missing_image_file_gives_503_for_views_and_queries_still_work(client, p
     assert r.status_code == 503 and "cannot be read" in r.json()["detail"]
     q = client.post("/query", files={"image": ("q.jpg", encode(rgb[:, :128]), "image/jpeg")})
     assert q.status_code == 200 and q.json()["results"][0]["panorama_id"] == pano_id
+
+
+def test_a_view_is_revalidated_by_its_etag_which_a_heading_patch_changes(client):
+    """It was ``public, max-age=3600`` although a PATCH of heading_deg changes the image at
+    the same URL."""
+    pano_id = upload(client, synthetic_panorama(32), heading_deg=0).json()["id"]
+    url = f"/panoramas/{pano_id}/view?heading_deg=90&fov_deg=60&width=64"
+    first = client.get(url)
+    assert first.status_code == 200
+    assert first.headers["cache-control"] == "private, no-cache"
+    etag = first.headers["etag"]
+    assert etag.startswith('"') and etag.endswith('"')
+    again = client.get(url, headers={"If-None-Match": etag})
+    assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == etag
+    assert client.patch(f"/panoramas/{pano_id}", json={"heading_deg": 90}).status_code == 200
+    changed = client.get(url, headers={"If-None-Match": etag})
+    assert changed.status_code == 200 and changed.headers["etag"] != etag
+    assert changed.content != first.content
+
+
+def test_views_and_queries_share_the_memory_budget(client):
+    from app.services.admission import MIB
+
+    rgb = synthetic_panorama(33)
+    pano_id = upload(client, rgb).json()["id"]
+    budget = client.app.state.memory_budget
+    assert client.app.state.query_gate.budget is budget
+    with budget.reserve(budget.budget_bytes, "test"):  # held by someone else
+        view = client.get(f"/panoramas/{pano_id}/view?width=64")
+        assert view.status_code == 503 and "PANOLOC_MEMORY_BUDGET_MB" in view.json()["detail"]
+        assert int(view.headers["retry-after"]) >= 1
+        query = client.post("/query", files={"image": ("q.jpg", encode(rgb[:, :128]), "image/jpeg")})
+        assert query.status_code == 503 and "PANOLOC_MEMORY_BUDGET_MB" in query.json()["detail"]
+    assert budget.in_flight_bytes == 0
+    assert client.get(f"/panoramas/{pano_id}/view?width=64").status_code == 200
+    assert budget.budget_bytes == client.app.state.settings.memory_budget_mb * MIB

@@ -3,6 +3,7 @@ empty DB; error paths."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -406,3 +407,30 @@ def test_the_milvus_backend_gives_the_faiss_answers(client, three_panoramas, mak
     assert [r["panorama_id"] for r in near] == [ids[1], ids[0]]  # panorama 2 is 197 m away
     assert milvus.delete(f"/panoramas/{ids[1]}").status_code == 204
     assert ids[1] not in [r["panorama_id"] for r in query(milvus, view, top_n=3).json()["results"]]
+
+
+def test_a_large_photo_is_decoded_at_the_size_the_model_needs_not_in_full(client, monkeypatch):
+    """A 6000 x 6000 photo at 90° needs ~0.5 Mpx for the CNN; it was decoded at 36 Mpx
+    (+895 MB for a 16-bit PNG). The decode must be asked for the reduced size."""
+    import app.services.search as search
+
+    asked = []
+    decode = search.decode_image
+
+    def spy(data, *args, **kwargs):
+        out = decode(data, *args, **kwargs)
+        asked.append((kwargs.get("min_size_px"), out.width, out.height))
+        return out
+
+    monkeypatch.setattr(search, "decode_image", spy)
+    grey16 = np.tile((np.arange(2400, dtype=np.uint16) * 27)[None, :], (1800, 1))
+    buf = io.BytesIO()
+    Image.fromarray(grey16).save(buf, format="PNG")
+    r = client.post("/query", files={"image": ("q.png", buf.getvalue(), "image/png")},
+                    data={"fov_deg": "60"})
+    assert r.status_code == 200, r.text
+    (min_size, width, height), = asked
+    model = client.app.state.model
+    need = model.query_decode_size_px(60.0, 2400, 1800)
+    assert min_size == need and need[0] < 600
+    assert need[0] <= width < 2 * need[0] + 2 and need[1] <= height < 2 * need[1] + 2

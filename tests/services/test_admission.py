@@ -45,3 +45,36 @@ def test_retry_after_follows_the_query_latency(monkeypatch):
 def test_a_gate_needs_room_for_one():
     with pytest.raises(ValueError):
         QueryGate(0)
+
+
+def test_the_memory_budget_refuses_what_does_not_fit_beside_what_is_held():
+    from app.services.admission import MIB, MemoryBudget
+
+    budget = MemoryBudget(100 * MIB)
+    gate = QueryGate(16, budget)
+    with gate.reserve(60 * MIB):
+        assert budget.in_flight_bytes == 60 * MIB
+        with budget.reserve(40 * MIB, "view"):  # exactly full still fits
+            with pytest.raises(OverloadedError) as refused:
+                with gate.reserve(1):
+                    pass
+        assert "PANOLOC_MEMORY_BUDGET_MB" in refused.value.message
+        assert "100 MB budget" in refused.value.message
+        assert refused.value.retry_after_s >= 1
+        with pytest.raises(OverloadedError, match="this view"):
+            with budget.reserve(41 * MIB, "view"):
+                pass
+    assert budget.in_flight_bytes == 0 and budget.holders == 0 and budget.rejected_total == 2
+
+
+def test_a_request_alone_always_fits_the_budget_and_failures_free_their_bytes():
+    from app.services.admission import MemoryBudget
+
+    budget = MemoryBudget(10)
+    with budget.reserve(10**9, "query"):  # nothing else held: admitted (bounded by the pixel limits)
+        assert budget.in_flight_bytes == 10**9
+    with pytest.raises(RuntimeError), budget.reserve(5, "query"):
+        raise RuntimeError("boom")
+    assert budget.in_flight_bytes == 0 and budget.holders == 0
+    with pytest.raises(ValueError):
+        MemoryBudget(0)

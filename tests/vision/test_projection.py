@@ -90,3 +90,16 @@ def test_bad_arguments():
         render_perspective(_random_pano(), 0, 0, 180.0, 10, 10)
     with pytest.raises(ValueError, match="n_views"):
         gnomonic_views(_random_pano(), 0)
+
+
+def test_a_view_rendered_in_bands_of_rows_equals_one_rendered_at_once(monkeypatch):
+    """The ray maps are computed a band of rows at a time (their ~80 bytes a pixel made a
+    2048 x 1536 view cost +241 MB); the pixels must not depend on the bands."""
+    import app.vision.projection as projection
+
+    pano = np.random.default_rng(5).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    monkeypatch.setattr(projection, "RAY_BAND_PX", 1 << 30)
+    whole = projection.render_perspective(pano, 33.0, 12.0, 80.0, 50, 37)
+    monkeypatch.setattr(projection, "RAY_BAND_PX", 50 * 4 + 7)  # 4 rows a band, 37 = 9*4 + 1
+    banded = projection.render_perspective(pano, 33.0, 12.0, 80.0, 50, 37)
+    np.testing.assert_array_equal(banded, whole)

@@ -1,4 +1,5 @@
-"""``/healthz`` (process alive), ``/readyz`` (DB, model, index, storage) and ``/metrics``.
+"""``/healthz`` (process alive), ``/readyz`` (DB, model, index, storage) and ``/metrics``
+(behind the read key when ``PANOLOC_READ_API_KEY`` is set; the probes never need a key).
 
 The probes are ``async`` and never block: they run on the event loop, not in the thread pool
 that the queries fill under load, so they answer in milliseconds whatever the query load.
@@ -11,7 +12,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from app.schemas import HealthPublic, ReadinessPublic
+from app.api.deps import ReadKeyDep
+from app.schemas import ErrorPublic, HealthPublic, ReadinessPublic
 from app.services.metrics import CONTENT_TYPE_LATEST
 
 router = APIRouter(tags=["health"])
@@ -52,7 +54,11 @@ async def readyz(request: Request) -> JSONResponse:
     "/metrics",
     response_class=Response,
     summary="Prometheus metrics (text exposition format)",
-    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}},
+    dependencies=[ReadKeyDep],
+    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}},
+               401: {"model": ErrorPublic, "description": "X-API-Key missing "
+                     "(PANOLOC_READ_API_KEY is set; unset: /metrics is public)"},
+               403: {"model": ErrorPublic, "description": "X-API-Key wrong"}},
 )
 def metrics(request: Request) -> Response:
     # A plain def (the thread pool): the scrape-time gauges count rows in the DB.

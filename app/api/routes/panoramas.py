@@ -6,7 +6,18 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile, status
+from fastapi import (
+    APIRouter,
+    File,
+    Form,
+    Header,
+    Path,
+    Query,
+    Request,
+    Response,
+    UploadFile,
+    status,
+)
 from fastapi.responses import JSONResponse
 from pydantic import Field
 from starlette.concurrency import run_in_threadpool
@@ -15,6 +26,8 @@ from app.api.deps import (
     DescriptorStoreDep,
     ImageStoreDep,
     IndexDep,
+    MemoryBudgetDep,
+    ReadKeyDep,
     SessionDep,
     SettingsDep,
     ViewCacheDep,
@@ -42,6 +55,12 @@ _ERRORS = {
     401: {"model": ErrorPublic, "description": "X-API-Key missing (PANOLOC_API_KEY is set)"},
     403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
 }
+#: The reads' key errors (only where PANOLOC_READ_API_KEY is set; else reads are public).
+_READ_ERRORS = {
+    401: {"model": ErrorPublic,
+          "description": "X-API-Key missing (PANOLOC_READ_API_KEY is set; unset: reads are public)"},
+    403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
+}
 #: Ids are 32-bit integers in the DB (PostgreSQL INTEGER); a larger one cannot exist, and
 #: passing it to the driver would overflow (a 500) instead of a clear 422.
 PANORAMA_ID_MAX = 2**31 - 1
@@ -53,6 +72,9 @@ PanoramaId = Annotated[
 OFFSET_MAX = PANORAMA_ID_MAX
 #: The largest page of GET /panoramas (and the most ids it filters on at once).
 LIST_MAX = 500
+#: Views: a client (or proxy) must revalidate with the ETag before reusing one; "private":
+#: not kept by shared caches, since reads may need a key.
+VIEW_CACHE_CONTROL = "private, no-cache"
 
 
 def panorama_public(panorama) -> PanoramaPublic:
@@ -151,7 +173,8 @@ async def upload_panorama(
     )
 
 
-@router.get("", response_model=PanoramaListPublic, summary="List panoramas (newest first)")
+@router.get("", response_model=PanoramaListPublic, summary="List panoramas (newest first)",
+            dependencies=[ReadKeyDep], responses=_READ_ERRORS)
 def list_panoramas(
     session: SessionDep,
     status_filter: Annotated[
@@ -177,7 +200,8 @@ def list_panoramas(
     "/{panorama_id}",
     response_model=PanoramaPublic,
     summary="A panorama and its processing status",
-    responses={404: {"model": ErrorPublic, "description": "No such panorama"}},
+    dependencies=[ReadKeyDep],
+    responses={**_READ_ERRORS, 404: {"model": ErrorPublic, "description": "No such panorama"}},
 )
 def get_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic:
     return panorama_public(panoramas.get_panorama(session, panorama_id))
@@ -262,17 +286,27 @@ def delete_panorama(
     "/{panorama_id}/view",
     response_class=Response,
     summary="A perspective JPEG view rendered from the panorama",
+    dependencies=[ReadKeyDep],
     responses={
-        200: {"content": {"image/jpeg": {}}, "description": "JPEG, 4:3"},
+        200: {"content": {"image/jpeg": {}},
+              "description": "JPEG, 4:3, with an ETag (`Cache-Control: private, no-cache`)"},
+        304: {"description": "If-None-Match names the current ETag: not rendered again"},
+        **_READ_ERRORS,
         404: {"model": ErrorPublic, "description": "No such panorama"},
         422: {"model": ValidationErrorPublic,
               "description": "Bad parameter, or wider than PANOLOC_MAX_VIEW_WIDTH_PX"},
+        503: {"model": ErrorPublic,
+              "description": "The memory budget is taken by requests in flight "
+                             "(PANOLOC_MEMORY_BUDGET_MB): retry after Retry-After seconds",
+              "headers": {"Retry-After": {"description": "Seconds to wait",
+                                          "schema": {"type": "integer"}}}},
     },
 )
 def get_view(
     settings: SettingsDep,
     session: SessionDep,
     cache: ViewCacheDep,
+    budget: MemoryBudgetDep,
     panorama_id: PanoramaId,
     heading_deg: Annotated[
         float, Query(allow_inf_nan=False, description="Compass heading to look at"),
@@ -290,10 +324,17 @@ def get_view(
                                  "(default 2048)"),
         PLAIN_INTEGER,
     ] = 640,
+    if_none_match: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> Response:
-    jpeg = views.render_view(
+    """Rendered from the panorama downscaled to what the view needs; the same URL shows a
+    new image after a PATCH of `heading_deg`, so the answer is revalidated (ETag, `private,
+    no-cache`) rather than cached for a fixed time."""
+    view = views.render_view(
         session, cache, panorama_id, heading_deg=heading_deg, fov_deg=fov_deg,
         pitch_deg=pitch_deg, width_px=width, max_width_px=settings.max_view_width_px,
+        budget=budget, if_none_match=if_none_match,
     )
-    return Response(jpeg, media_type="image/jpeg",
-                    headers={"Cache-Control": "public, max-age=3600"})
+    headers = {"Cache-Control": VIEW_CACHE_CONTROL, "ETag": view.etag}
+    if view.jpeg is None:
+        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
+    return Response(view.jpeg, media_type="image/jpeg", headers=headers)

@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import (
     MetricsDep,
     ModelDep,
+    QueryGateDep,
     QueryKeyDep,
     QuerySlotDep,
     SearchableIndexDep,
@@ -64,8 +65,10 @@ router = APIRouter(tags=["query"], route_class=QueryRoute)
                              "photo too elongated or too large at the panoramas' scale "
                              "(PANOLOC_MAX_QUERY_ASPECT, PANOLOC_MAX_QUERY_RESIZED_PIXELS)"},
         503: {"model": ErrorPublic,
-              "description": "Too many queries waiting (PANOLOC_MAX_PENDING_QUERIES): retry "
-                             "after the Retry-After header's seconds; or not started yet",
+              "description": "Too many queries waiting (PANOLOC_MAX_PENDING_QUERIES), or the "
+                             "memory budget taken by requests in flight "
+                             "(PANOLOC_MEMORY_BUDGET_MB): retry after the Retry-After "
+                             "header's seconds; or not started yet",
               "headers": {"Retry-After": {"description": "Seconds to wait",
                                           "schema": {"type": "integer"}}}},
     },
@@ -77,6 +80,7 @@ async def query(
     index: SearchableIndexDep,
     cache: ViewCacheDep,
     metrics: MetricsDep,
+    gate: QueryGateDep,
     image: Annotated[UploadFile, File(description="Perspective photo (JPEG/PNG/WebP)")],
     top_n: Annotated[
         int, Form(ge=1, le=100, description="Number of positions returned"), PLAIN_INTEGER
@@ -112,7 +116,7 @@ async def query(
     photo = await uploads.read_in_memory(image.read, settings)
     answer = await run_in_threadpool(
         search.locate, session, settings, model, index, cache, photo,
-        top_n=top_n, fov_deg=fov_deg, prior=prior,
+        top_n=top_n, fov_deg=fov_deg, prior=prior, gate=gate,
     )
     metrics.observe_query_stages(answer.timings_ms.model_dump())
     return answer
