@@ -23,6 +23,7 @@ Settings reach the routes one way: ``create_app(settings)`` keeps them on ``app.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -46,7 +47,7 @@ from app.services.model import VisionModel
 from app.services.reconcile import Reconciler
 from app.services.readiness import ReadinessMonitor
 from app.services.storage_check import storage_status
-from app.services.views import PanoramaCache
+from app.services.views import PanoramaCache, RenderSlots
 from app.storage import DescriptorStore, ImageStore
 
 logger = logging.getLogger(__name__)
@@ -81,6 +82,7 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     state.descriptor_store = DescriptorStore(settings)
     state.view_cache = PanoramaCache(state.image_store, max_bytes=settings.view_cache_mb * MIB,
                                      max_pixels=settings.max_panorama_pixels)
+    state.view_slots = RenderSlots(max(1, (os.cpu_count() or 2) // 2))
     started = time.perf_counter()
     state.model = VisionModel.from_settings(settings)
     logger.info("model %s loaded in %.2f s", state.model.name, time.perf_counter() - started)
@@ -169,7 +171,7 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
     app.state.metrics.bind_query_gate(app.state.query_gate)
     # Loaded by the lifespan; None until then (the dependencies answer 503 meanwhile).
     for name in ("engine", "model", "index", "image_store", "descriptor_store", "view_cache",
-                 "refresher", "reconciler", "readiness", "worker", "worker_stop"):
+                 "view_slots", "refresher", "reconciler", "readiness", "worker", "worker_stop"):
         setattr(app.state, name, None)
 
     install_exception_handlers(app)

@@ -28,7 +28,7 @@ from app.index import PanoramaIndex
 from app.services.admission import MemoryBudget, QueryGate
 from app.services.metrics import Metrics
 from app.services.model import VisionModel
-from app.services.views import PanoramaCache
+from app.services.views import PanoramaCache, RenderSlots
 from app.storage import DescriptorStore, ImageStore
 
 logger = logging.getLogger(__name__)
@@ -106,6 +106,10 @@ def get_searchable_index(request: Request) -> PanoramaIndex:
     return index
 
 
+def get_view_slots(request: Request) -> RenderSlots:
+    return _state(request, "view_slots", "view renderer")
+
+
 def get_query_gate(request: Request) -> QueryGate:
     return _state(request, "query_gate", "query gate")
 
@@ -136,6 +140,7 @@ DescriptorStoreDep = Annotated[DescriptorStore, Depends(get_descriptor_store)]
 ViewCacheDep = Annotated[PanoramaCache, Depends(get_view_cache)]
 MemoryBudgetDep = Annotated[MemoryBudget, Depends(get_memory_budget)]
 QueryGateDep = Annotated[QueryGate, Depends(get_query_gate)]
+ViewSlotsDep = Annotated[RenderSlots, Depends(get_view_slots)]
 
 
 # --- API keys --------------------------------------------------------------------------------

@@ -7,7 +7,8 @@ a few widths so that views share cache entries, at most ``VIEW_PANO_MAX_WIDTH_PX
 at reduced scale from the start (`app.vision.imageio.decode_image`), once per panorama and
 width however many clients ask at once. The decode and the rendering reserve their bytes from
 the memory budget that queries use (`app.services.admission.MemoryBudget`), and the cache
-holds at most ``view_cache_mb``.
+holds at most ``view_cache_mb``. At most one view per two CPU cores is decoded and rendered
+at once (`RenderSlots`; the others wait), so that views leave the CPU to queries.
 
 A view's URL does not name the panorama's version: a PATCH of ``heading_deg`` (or a new
 panorama under a reused id) changes the image at the same URL. Views are therefore sent with
@@ -23,13 +24,20 @@ import logging
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.exceptions import InvalidInputError, NotFoundError, StorageError
+from app.exceptions import (
+    InvalidInputError,
+    NotFoundError,
+    OverloadedError,
+    StorageError,
+)
 from app.models import Panorama
 from app.services.admission import MemoryBudget
 from app.vision.imageio import decode_image, encode_jpeg, probe_image
@@ -146,6 +154,31 @@ class PanoramaCache:
         return len(self._items)
 
 
+class RenderSlots:
+    """At most ``n`` views decoded and rendered at once; the others wait up to ``wait_s``,
+    then get `OverloadedError` (503). 16 clients rendering at once on 2 cores left a
+    concurrent query 15 s of waiting for the CPU (0.12 s idle)."""
+
+    def __init__(self, n: int, wait_s: float = 30.0):
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        self.n, self.wait_s = n, wait_s
+        self._semaphore = threading.BoundedSemaphore(n)
+
+    @contextmanager
+    def slot(self) -> Iterator[None]:
+        if not self._semaphore.acquire(timeout=self.wait_s):
+            raise OverloadedError(
+                f"too many views being rendered: {self.n} at once (one per two CPU cores), "
+                f"and this one waited {self.wait_s:g} s; retry in a few seconds",
+                retry_after_s=5,
+            )
+        try:
+            yield
+        finally:
+            self._semaphore.release()
+
+
 def view_url(panorama_id: int, heading_deg: float, fov_deg: float) -> str:
     return f"/panoramas/{panorama_id}/view?heading_deg={heading_deg:.1f}&fov_deg={fov_deg:.1f}"
 
@@ -201,13 +234,14 @@ def render_view(
     width_px: int,
     max_width_px: int = 2048,
     budget: MemoryBudget | None = None,
+    slots: RenderSlots | None = None,
     if_none_match: str | None = None,
 ) -> RenderedView:
     """JPEG of the panorama seen at a compass heading (4:3, ``width_px`` wide, at most
     ``max_width_px``: the rendering's work and memory grow with its pixels), rendered from
     the panorama downscaled to `view_pano_width_px`; its decode and rendering reserve their
-    bytes from ``budget`` (`OverloadedError` when they do not fit). Not rendered when
-    ``if_none_match`` names the current ETag."""
+    bytes from ``budget`` (`OverloadedError` when they do not fit), and it waits for one of
+    the ``slots``. Not rendered when ``if_none_match`` names the current ETag."""
     for name, value in (("heading_deg", heading_deg), ("fov_deg", fov_deg),
                         ("pitch_deg", pitch_deg)):
         if not math.isfinite(value):
@@ -226,12 +260,10 @@ def render_view(
         return RenderedView(etag=etag, jpeg=None)
     height_px = max(1, round(width_px / VIEW_ASPECT))
     pano_w = view_pano_width_px(width_px, fov_deg, min(VIEW_PANO_MAX_WIDTH_PX, panorama.width_px))
-    pano = cache.get(panorama.image_path, pano_w, budget)
-    yaw_deg = yaw_for_heading(panorama, heading_deg)
-    render_bytes = width_px * height_px * RENDER_BYTES_PER_PX
-    if budget is None:
-        rgb = render_perspective(pano, yaw_deg, pitch_deg, fov_deg, width_px, height_px)
-        return RenderedView(etag=etag, jpeg=encode_jpeg(rgb, quality=VIEW_JPEG_QUALITY))
-    with budget.reserve(render_bytes, "view"):
-        rgb = render_perspective(pano, yaw_deg, pitch_deg, fov_deg, width_px, height_px)
-        return RenderedView(etag=etag, jpeg=encode_jpeg(rgb, quality=VIEW_JPEG_QUALITY))
+    with slots.slot() if slots is not None else nullcontext():
+        pano = cache.get(panorama.image_path, pano_w, budget)
+        yaw_deg = yaw_for_heading(panorama, heading_deg)
+        render_bytes = width_px * height_px * RENDER_BYTES_PER_PX
+        with budget.reserve(render_bytes, "view") if budget is not None else nullcontext():
+            rgb = render_perspective(pano, yaw_deg, pitch_deg, fov_deg, width_px, height_px)
+            return RenderedView(etag=etag, jpeg=encode_jpeg(rgb, quality=VIEW_JPEG_QUALITY))

@@ -31,6 +31,7 @@ from app.api.deps import (
     SessionDep,
     SettingsDep,
     ViewCacheDep,
+    ViewSlotsDep,
     WriteKeyDep,
 )
 from app.api.forms import PLAIN_DECIMAL, PLAIN_INTEGER, SingleFieldsDep
@@ -297,7 +298,8 @@ def delete_panorama(
               "description": "Bad parameter, or wider than PANOLOC_MAX_VIEW_WIDTH_PX"},
         503: {"model": ErrorPublic,
               "description": "The memory budget is taken by requests in flight "
-                             "(PANOLOC_MEMORY_BUDGET_MB): retry after Retry-After seconds",
+                             "(PANOLOC_MEMORY_BUDGET_MB), or too many views waited to be "
+                             "rendered: retry after Retry-After seconds",
               "headers": {"Retry-After": {"description": "Seconds to wait",
                                           "schema": {"type": "integer"}}}},
     },
@@ -307,6 +309,7 @@ def get_view(
     session: SessionDep,
     cache: ViewCacheDep,
     budget: MemoryBudgetDep,
+    slots: ViewSlotsDep,
     panorama_id: PanoramaId,
     heading_deg: Annotated[
         float, Query(allow_inf_nan=False, description="Compass heading to look at"),
@@ -332,7 +335,7 @@ def get_view(
     view = views.render_view(
         session, cache, panorama_id, heading_deg=heading_deg, fov_deg=fov_deg,
         pitch_deg=pitch_deg, width_px=width, max_width_px=settings.max_view_width_px,
-        budget=budget, if_none_match=if_none_match,
+        budget=budget, slots=slots, if_none_match=if_none_match,
     )
     headers = {"Cache-Control": VIEW_CACHE_CONTROL, "ETag": view.etag}
     if view.jpeg is None:
