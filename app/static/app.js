@@ -342,6 +342,24 @@ function viewSrc(viewUrl) {
   return url.toString();
 }
 
+// A view: a plain <img src> when no key is typed; with one (PANOLOC_READ_API_KEY may protect
+// views, and an <img> cannot send a header) it is fetched with the key, shown from a blob: URL.
+function viewImage(viewUrl, attrs) {
+  const src = viewSrc(viewUrl);
+  const key = headers();
+  if (!Object.keys(key).length) return el("img", { ...attrs, src });
+  const img = el("img", attrs);
+  fetch(src, { headers: key })
+    .then((resp) => (resp.ok ? resp.blob() : null))
+    .then((blob) => {
+      if (!blob) return;
+      img.addEventListener("load", () => URL.revokeObjectURL(img.src), { once: true });
+      img.src = URL.createObjectURL(blob);
+    })
+    .catch(() => {});
+  return img;
+}
+
 function timingsText(timings) {
   const t = timings || {};
   const names = [...TIMING_ORDER.filter((k) => k in t),
@@ -362,8 +380,8 @@ function renderResults(data) {
       el("figure", { class: "pair" },
         el("figcaption", { text: "your photo · the panorama seen at the estimated heading" }),
         el("img", { class: "query-thumb", src: state.queryUrl, alt: "Your photo" }),
-        el("img", {
-          class: "view", src: viewSrc(r.view_url), loading: "lazy",
+        viewImage(r.view_url, {
+          class: "view", loading: "lazy",
           alt: `View from panorama ${r.panorama_id} at heading ${fmt(r.heading_deg, 0)}°`,
         })),
       el("div", { class: "facts" },

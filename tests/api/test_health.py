@@ -265,10 +265,13 @@ def test_openapi_declares_the_api_key_scheme_and_the_422_errors_list(client):
     scheme = schema["components"]["securitySchemes"]["APIKey"]
     assert scheme == {**scheme, "type": "apiKey", "in": "header", "name": "X-API-Key"}
     paths = schema["paths"]
+    # Reads too: they need the read key where PANOLOC_READ_API_KEY is set. The probes never.
     for path, method in (("/panoramas", "post"), ("/panoramas/{panorama_id}", "delete"),
-                         ("/query", "post")):
+                         ("/query", "post"), ("/panoramas", "get"),
+                         ("/panoramas/{panorama_id}/view", "get"), ("/metrics", "get")):
         assert paths[path][method]["security"] == [{"APIKey": []}], (path, method)
-    assert "security" not in paths["/panoramas"]["get"]
+    for path in ("/healthz", "/readyz", "/page-config"):
+        assert "security" not in paths[path]["get"], path
     error = schema["components"]["schemas"]["ValidationErrorPublic"]
     assert {"detail", "errors"} <= set(error["properties"])
     for path, ops in paths.items():
