@@ -155,24 +155,38 @@ class PanoramaCache:
 
 
 class RenderSlots:
-    """At most ``n`` views decoded and rendered at once; the others wait up to ``wait_s``,
-    then get `OverloadedError` (503). 16 clients rendering at once on 2 cores left a
-    concurrent query 15 s of waiting for the CPU (0.12 s idle)."""
+    """At most ``n`` views decoded and rendered at once; up to ``max_waiting`` others wait, up
+    to ``wait_s`` each, and the rest get `OverloadedError` (503) at once: a waiting view holds
+    one of the request threads that queries need too. 16 clients rendering at once on 2
+    cores left a concurrent query 15 s of waiting for the CPU (0.12 s idle)."""
 
-    def __init__(self, n: int, wait_s: float = 30.0):
-        if n < 1:
-            raise ValueError(f"n must be >= 1, got {n}")
-        self.n, self.wait_s = n, wait_s
+    def __init__(self, n: int, wait_s: float = 30.0, max_waiting: int = 8):
+        if n < 1 or max_waiting < 0:
+            raise ValueError(f"n >= 1 and max_waiting >= 0 needed, got {n}, {max_waiting}")
+        self.n, self.wait_s, self.max_waiting = n, wait_s, max_waiting
+        self.waiting = 0
         self._semaphore = threading.BoundedSemaphore(n)
+        self._lock = threading.Lock()
+
+    def _refusal(self, why: str) -> OverloadedError:
+        return OverloadedError(
+            f"too many views being rendered: {self.n} at once (one per two CPU cores) and "
+            f"{why}; retry in a few seconds", retry_after_s=5)
 
     @contextmanager
     def slot(self) -> Iterator[None]:
-        if not self._semaphore.acquire(timeout=self.wait_s):
-            raise OverloadedError(
-                f"too many views being rendered: {self.n} at once (one per two CPU cores), "
-                f"and this one waited {self.wait_s:g} s; retry in a few seconds",
-                retry_after_s=5,
-            )
+        if not self._semaphore.acquire(blocking=False):
+            with self._lock:
+                if self.waiting >= self.max_waiting:
+                    raise self._refusal(f"{self.waiting} waiting")
+                self.waiting += 1
+            try:
+                admitted = self._semaphore.acquire(timeout=self.wait_s)
+            finally:
+                with self._lock:
+                    self.waiting -= 1
+            if not admitted:
+                raise self._refusal(f"this one waited {self.wait_s:g} s")
         try:
             yield
         finally:

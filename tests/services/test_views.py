@@ -91,13 +91,29 @@ def test_a_cold_decode_reserves_its_bytes_from_the_budget():
         assert cache.get("a.png", 128, budget).shape == (64, 128, 3)
 
 
-def test_render_slots_let_n_views_in_and_the_next_wait_then_get_a_503():
+def test_render_slots_let_n_views_in_the_next_wait_and_the_rest_get_a_503():
     from app.services.views import RenderSlots
 
     slots = RenderSlots(1, wait_s=0.05)
     with slots.slot():
-        with pytest.raises(OverloadedError, match="too many views being rendered"):
+        with pytest.raises(OverloadedError, match="this one waited"):
             with slots.slot():
                 pass
     with slots.slot():  # freed
         pass
+    slots = RenderSlots(1, wait_s=5.0, max_waiting=1)
+    entered = []
+    with slots.slot():
+        waiter = threading.Thread(target=lambda: entered.append(slots.slot().__enter__()))
+        waiter.start()
+        deadline = time.monotonic() + 5
+        while slots.waiting == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert slots.waiting == 1
+        started = time.monotonic()
+        with pytest.raises(OverloadedError, match="1 waiting"):  # at once, no wait
+            with slots.slot():
+                pass
+        assert time.monotonic() - started < 1.0
+    waiter.join(timeout=5)
+    assert entered == [None] and slots.waiting == 0
