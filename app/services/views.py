@@ -160,7 +160,7 @@ class RenderSlots:
     one of the request threads that queries need too. 16 clients rendering at once on 2
     cores left a concurrent query 15 s of waiting for the CPU (0.12 s idle)."""
 
-    def __init__(self, n: int, wait_s: float = 30.0, max_waiting: int = 8):
+    def __init__(self, n: int, wait_s: float = 30.0, max_waiting: int = 16):
         if n < 1 or max_waiting < 0:
             raise ValueError(f"n >= 1 and max_waiting >= 0 needed, got {n}, {max_waiting}")
         self.n, self.wait_s, self.max_waiting = n, wait_s, max_waiting

@@ -430,6 +430,7 @@ def test_a_large_photo_is_decoded_at_the_size_the_model_needs_not_in_full(client
                     data={"fov_deg": "60"})
     assert r.status_code == 200, r.text
     (min_size, width, height), = asked
+    assert min_size is not None and width < 1000, f"decoded at {width} x {height} for {min_size}"
     model = client.app.state.model
     need = model.query_decode_size_px(60.0, 2400, 1800)
     assert min_size == need and need[0] < 600

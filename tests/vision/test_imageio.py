@@ -444,5 +444,5 @@ def test_decoding_a_large_png_for_a_small_size_stays_small_in_a_child_process(tm
                             env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
     assert result.returncode == 0, result.stderr
     width, height, peak_mb = (int(v) for v in result.stdout.split())
+    assert peak_mb < 40, f"+{peak_mb} MB to decode a 4000 x 4000 {kind} PNG for 500 x 500"
     assert (width, height) == (500, 500)
-    assert peak_mb < 40, f"+{peak_mb} MB to decode a 4000 x 4000 {kind} PNG at 500 x 500"
