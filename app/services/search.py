@@ -20,8 +20,8 @@ Bounded work: the query is resized to the panoramas' pixels per degree keeping i
 so its cost grows with the aspect ratio, not with the upload's size (a 10 x 1000 px strip
 becomes 384 x 38400 px). A photo longer than ``max_query_aspect`` times its width (either
 way), or larger than ``max_query_resized_pixels`` once resized, is refused with a 422 that
-names the setting, before any pixel is decoded or resized. Refusing rather than cropping: a crop would
-change what the photo shows, and so the answer, without the caller knowing.
+names the setting, before any pixel is decoded or resized. Refusing rather than cropping: a
+crop would change what the photo shows, and so the answer, without the caller knowing.
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def locate(
     check_query_shape(settings, width, height, fov, model.pano_width_px,
                       model.backbone.output_stride)
     decode_size = model.query_decode_size_px(fov, width, height)
-    # The memory this query holds, reserved before any pixel is decoded (README, "Memory").
+    # The memory this query holds, reserved before any pixel is decoded (README, "Under load").
     nbytes = len(photo) + info.decode_bytes(decode_size) + query_work_bytes(decode_size)
     with reserve(gate, nbytes):
         return _locate(session, settings, model, index, cache, photo, decode_size,
