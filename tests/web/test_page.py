@@ -688,3 +688,27 @@ def test_the_page_works_under_its_content_security_policy(live, browser, query_p
     _wait(browser, lambda d: d.execute_script(
         "return arguments[0].complete && arguments[0].naturalWidth > 0", view), "the view")
     assert _csp_violations(browser) == []
+
+
+def test_with_a_read_key_the_views_are_fetched_with_the_key_typed(live, browser, query_path):
+    """An <img src> cannot send X-API-Key: where PANOLOC_READ_API_KEY protects views, the
+    page fetches each view with the key typed and shows it from a blob: URL."""
+    from pydantic import SecretStr
+
+    _open(browser, live)
+    live.settings.read_api_key = SecretStr("r-" + API_KEY)
+    try:
+        _set_key(browser, API_KEY)  # the write key reads too
+        _locate(browser, query_path, QUERY_FOV_DEG)
+        results = _wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#results .result"),
+                        "results")
+        view = results[0].find_element(By.CSS_SELECTOR, "img.view")
+        _wait(browser, lambda d: d.execute_script(
+            "return arguments[0].complete && arguments[0].naturalWidth", view), "the view")
+        assert view.get_attribute("src").startswith("blob:")
+        with httpx.Client(base_url=live.url) as client:  # without the key: refused
+            assert client.get(f"/panoramas/{results[0].get_attribute('data-panorama-id')}"
+                              "/view").status_code == 401
+    finally:
+        live.settings.read_api_key = None
+        _set_key(browser, "")
