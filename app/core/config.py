@@ -103,6 +103,13 @@ class Settings(BaseSettings):
         1024, ge=64, le=1 << 20, description="Memory that queries and views in flight may "
         "hold together (MB); what does not fit gets 503 with Retry-After.",
     )
+    # A WebP, an interlaced PNG and a 16-bit RGB(A) PNG cannot be decoded at reduced scale (a
+    # 6000 x 6000 WebP with alpha took +276 MB): a photo whose decode would hold more is
+    # refused (413) from its header; JPEG and other PNGs are decoded small and never are.
+    max_query_decode_mb: int = Field(
+        150, ge=16, le=1 << 20, description="Largest decode of one query photo (MB), "
+        "estimated from its header; more gets 413.",
+    )
     view_cache_mb: int = Field(
         256, ge=0, le=1 << 20, description="Downscaled panoramas kept for views and "
         "rendered re-ranking (MB; 0: none kept).",

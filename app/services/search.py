@@ -38,15 +38,15 @@ from sqlalchemy.orm import Session
 
 from app.core.config import Settings
 from app.core.geo import EARTH_RADIUS_M, haversine_m
-from app.exceptions import InvalidInputError, StorageError
+from app.exceptions import InvalidInputError, PayloadTooLargeError, StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
-from app.services.admission import QueryGate
+from app.services.admission import MIB, QueryGate
 from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
-from app.vision.imageio import check_pixels, decode_image, probe_image
+from app.vision.imageio import ImageInfo, check_pixels, decode_image, probe_image
 from app.vision.ranking import Candidate, RankedCandidate
 from app.vision.query import choose_fov, query_size_px
 
@@ -170,12 +170,28 @@ def locate(
     check_query_shape(settings, width, height, fov, model.pano_width_px,
                       model.backbone.output_stride)
     decode_size = model.query_decode_size_px(fov, width, height)
+    decode_bytes = info.decode_bytes(decode_size)
+    check_decode_bytes(settings, info, decode_bytes)
     # The memory this query holds, reserved before any pixel is decoded (README, "Under load").
-    nbytes = len(photo) + info.decode_bytes(decode_size) + query_work_bytes(decode_size)
+    nbytes = len(photo) + decode_bytes + query_work_bytes(decode_size)
     with reserve(gate, nbytes):
         return _locate(session, settings, model, index, cache, photo, decode_size,
                        top_n=top_n, fov=fov, fov_source=fov_source, prior=prior,
                        started=started, timings=timings, t=t)
+
+
+def check_decode_bytes(settings: Settings, info: ImageInfo, decode_bytes: int) -> None:
+    """413 for a photo whose decode would hold more than ``max_query_decode_mb`` (only formats
+    that cannot be decoded at reduced scale get near it: WebP, interlaced or 16-bit RGB PNG)."""
+    limit_bytes = settings.max_query_decode_mb * MIB
+    if decode_bytes > limit_bytes:
+        raise PayloadTooLargeError(
+            f"decoding this {info.width}x{info.height} {info.format} photo would take about "
+            f"{math.ceil(decode_bytes / MIB)} MB, more than {settings.max_query_decode_mb} MB "
+            "(setting PANOLOC_MAX_QUERY_DECODE_MB): a WebP (or an interlaced or 16-bit RGB "
+            "PNG) is decoded at full size; send it as a JPEG or an 8-bit PNG, or smaller",
+            limit=limit_bytes, actual=decode_bytes,
+        )
 
 
 #: Bytes per pixel of the decoded photo that a query holds beyond the decode: the RGB

@@ -69,9 +69,10 @@ STRIP_PIXELS = 1 << 18
 #: Bytes per pixel of a strip's transient buffers, at most (the estimate of `decode_bytes`).
 STRIP_BYTES_PER_PX = 48
 #: Bytes per stored pixel of PIL's full-size decode (PIL keeps RGB in 4 bytes a pixel) and
-#: of OpenCV's WebP decode (measured on 6000 x 6000: +110 MB opaque and reduced, +247 MB with
-#: alpha or lossless: libwebp's ARGB frame beside the BGRA copy).
+#: of OpenCV's WebP decode (measured on 6000 x 6000: +111 MB lossy and opaque, reduced on the
+#: way out; +250 to +276 MB with alpha or lossless: libwebp's ARGB frame beside the BGRA copy).
 _PIL_BYTES_PER_PX = {"1": 1, "L": 1, "P": 1, "I;16": 2, "I;16B": 2, "I;16L": 2}
+_WEBP_LOSSY_OPAQUE_BYTES_PER_PX = 3.5
 _WEBP_BYTES_PER_PX = 8
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -110,6 +111,18 @@ class PngHeader:
         """Non-interlaced, and its filter unit is that of an 8-bit type (all but 16-bit RGB
         and RGBA, 6 and 8 bytes a pixel)."""
         return not self.interlaced and self.filter_bytes_per_px in _PNG_PROXY_TYPE
+
+
+def _webp_lossy_opaque(data: bytes) -> bool:
+    """A WebP whose image is a lossy VP8 frame without an alpha chunk (RIFF chunks)."""
+    kinds, pos = set(), 12
+    while pos + 8 <= len(data) and len(kinds) < 16:
+        kind = data[pos:pos + 4]
+        kinds.add(kind)
+        if kind in (b"VP8 ", b"VP8L"):
+            break
+        pos += 8 + ((int.from_bytes(data[pos + 4:pos + 8], "little") + 1) & ~1)
+    return b"VP8 " in kinds and b"ALPH" not in kinds and b"ANMF" not in kinds
 
 
 def _png_header(data: bytes) -> PngHeader | None:
@@ -152,7 +165,8 @@ def _png_header(data: bytes) -> PngHeader | None:
 class ImageInfo:
     """What the header says: size as stored (before EXIF orientation), format, PIL mode, the
     EXIF orientation (1-8; 1 = upright or none), the horizontal FOV from EXIF (of the upright
-    image, or None) and, for a PNG, whether it is decoded in strips."""
+    image, or None), for a PNG whether it is decoded in strips, for a WebP whether it is lossy
+    without alpha (libwebp then needs no full-size ARGB frame)."""
 
     width: int
     height: int
@@ -161,6 +175,7 @@ class ImageInfo:
     orientation: int = 1
     exif_fov_deg: float | None = None
     png_strips: bool = False
+    webp_lossy_opaque: bool = False
 
     @property
     def upright_size(self) -> tuple[int, int]:
@@ -208,8 +223,12 @@ class ImageInfo:
             return out_w * out_h * 11 * turned
         if self.png_strips:
             return out_bytes + strip_bytes
-        per_px = _WEBP_BYTES_PER_PX if self.format == "WEBP" else _PIL_BYTES_PER_PX.get(self.mode, 4)
-        return self.width * self.height * per_px + out_bytes + strip_bytes
+        if self.format == "WEBP":
+            per_px = (_WEBP_LOSSY_OPAQUE_BYTES_PER_PX if self.webp_lossy_opaque
+                      else _WEBP_BYTES_PER_PX)
+        else:
+            per_px = _PIL_BYTES_PER_PX.get(self.mode, 4)
+        return int(self.width * self.height * per_px) + out_bytes + strip_bytes
 
 
 @dataclass
@@ -295,6 +314,7 @@ def _read_header(data: bytes) -> _Header:
     info = ImageInfo(
         width=img.width, height=img.height, format=fmt, mode=img.mode, orientation=orientation,
         exif_fov_deg=fov, png_strips=png is not None and png.strip_decodable,
+        webp_lossy_opaque=fmt == "WEBP" and _webp_lossy_opaque(data),
     )
     return _Header(img, info, exif, png)
 

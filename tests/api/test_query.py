@@ -435,3 +435,20 @@ def test_a_large_photo_is_decoded_at_the_size_the_model_needs_not_in_full(client
     need = model.query_decode_size_px(60.0, 2400, 1800)
     assert min_size == need and need[0] < 600
     assert need[0] <= width < 2 * need[0] + 2 and need[1] <= height < 2 * need[1] + 2
+
+
+def test_a_photo_whose_decode_would_pass_the_decode_limit_is_413_from_its_header(make_client):
+    """A WebP cannot be decoded at reduced scale (6000 x 6000 with alpha: +276 MB): above
+    PANOLOC_MAX_QUERY_DECODE_MB it is refused before decoding; a JPEG of the same size is
+    decoded small and passes."""
+    client = make_client(max_query_decode_mb=16)
+    y, x = np.mgrid[0:1600, 0:1600]
+    rgba = np.dstack([x % 256, y % 256, (x + y) % 256, (x // 7) % 256]).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(rgba, "RGBA").save(buf, format="WEBP", quality=50, method=0)
+    r = client.post("/query", files={"image": ("q.webp", buf.getvalue(), "image/webp")})
+    assert r.status_code == 413
+    assert "PANOLOC_MAX_QUERY_DECODE_MB" in r.json()["detail"] and "1600x1600 WEBP" in r.json()["detail"]
+    buf = io.BytesIO()
+    Image.fromarray(rgba[:, :, :3]).save(buf, format="JPEG")
+    assert client.post("/query", files={"image": ("q.jpg", buf.getvalue(), "image/jpeg")}).status_code == 200

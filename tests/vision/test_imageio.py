@@ -446,3 +446,15 @@ def test_decoding_a_large_png_for_a_small_size_stays_small_in_a_child_process(tm
     width, height, peak_mb = (int(v) for v in result.stdout.split())
     assert peak_mb < 40, f"+{peak_mb} MB to decode a 4000 x 4000 {kind} PNG for 500 x 500"
     assert (width, height) == (500, 500)
+
+
+def test_the_webp_estimate_knows_lossy_opaque_from_alpha_and_lossless():
+    rgb = _gradient(64, 48)
+    lossy = probe_image(_save(Image.fromarray(rgb), "WEBP", quality=50))
+    alpha = probe_image(_save(Image.fromarray(np.dstack([rgb, rgb[:, :, :1]]), "RGBA"), "WEBP"))
+    lossless = probe_image(_save(Image.fromarray(rgb), "WEBP", lossless=True))
+    assert (lossy.webp_lossy_opaque, alpha.webp_lossy_opaque, lossless.webp_lossy_opaque) == (
+        True, False, False)
+    big = {name: info.__class__(**{**info.__dict__, "width": 6000, "height": 6000}).decode_bytes(
+        (750, 750)) for name, info in (("lossy", lossy), ("alpha", alpha))}
+    assert big["lossy"] < 150 << 20 < big["alpha"]  # PANOLOC_MAX_QUERY_DECODE_MB's default

@@ -58,7 +58,9 @@ router = APIRouter(tags=["query"], route_class=QueryRoute)
     responses={
         401: {"model": ErrorPublic, "description": "X-API-Key missing (query key set)"},
         403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
-        413: {"model": ErrorPublic, "description": "Too many bytes or pixels"},
+        413: {"model": ErrorPublic,
+              "description": "Too many bytes or pixels, or a decode larger than "
+                             "PANOLOC_MAX_QUERY_DECODE_MB (a large WebP)"},
         415: {"model": ErrorPublic, "description": "Not a JPEG/PNG/WebP image"},
         422: {"model": ValidationErrorPublic,
               "description": "Bad field, a field sent twice, only part of the GPS prior, or a "
