@@ -181,6 +181,21 @@ class _QueryGateCollector(Collector):
             "Queries answered 503 because PANOLOC_MAX_PENDING_QUERIES were pending",
             value=self.gate.rejected_total,
         )
+        budget = self.gate.budget
+        yield GaugeMetricFamily(
+            "panoloc_memory_in_flight_bytes",
+            "Bytes reserved by queries and views in flight (of PANOLOC_MEMORY_BUDGET_MB)",
+            value=budget.in_flight_bytes,
+        )
+        yield GaugeMetricFamily(
+            "panoloc_memory_budget_bytes", "PANOLOC_MEMORY_BUDGET_MB in bytes",
+            value=budget.budget_bytes,
+        )
+        yield CounterMetricFamily(
+            "panoloc_memory_rejected",
+            "Queries and views answered 503 because PANOLOC_MEMORY_BUDGET_MB was taken",
+            value=budget.rejected_total,
+        )
 
 
 class Metrics:

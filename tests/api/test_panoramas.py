@@ -266,3 +266,9 @@ def test_views_and_queries_share_the_memory_budget(client):
     assert budget.in_flight_bytes == 0
     assert client.get(f"/panoramas/{pano_id}/view?width=64").status_code == 200
     assert budget.budget_bytes == client.app.state.settings.memory_budget_mb * MIB
+    metrics = client.get("/metrics").text
+    assert "panoloc_memory_rejected_total 2.0" in metrics
+    values = dict(line.rsplit(" ", 1) for line in metrics.splitlines()
+                  if line.startswith("panoloc_memory_"))
+    assert float(values["panoloc_memory_budget_bytes"]) == budget.budget_bytes
+    assert float(values["panoloc_memory_in_flight_bytes"]) == 0
