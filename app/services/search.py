@@ -1,8 +1,11 @@
 """A query photo -> ranked POSITIONS with headings.
 
-Flow: check the photo's shape from its header (`check_query_shape`) -> decode (pixel count
-header-checked) -> choose the FOV (request > EXIF > default) -> check its size at the
-panoramas' scale (`check_query_shape`) -> describe the
+Flow: from the photo's header, check its pixel count and shape (`check_query_shape`), choose
+the FOV (request > EXIF > default) and check its size at the panoramas' scale -> reserve the
+bytes the query will hold from the memory budget (`app.services.admission`; estimated from
+the header: the upload, the decode's peak, the resized copies) -> decode at reduced scale,
+at least the size the CNN and the local features need (`VisionModel.query_decode_size_px`:
+a 6000 x 6000 photo at 90° is decoded at 750 x 750, not 6000 x 6000) -> describe the
 query with the vision model -> FAISS search over all windows for enough distinct panoramas
 (restricted to the GPS prior when given; meanwhile the model thread extracts the query's local
 features for geometric verification) -> the vision core's ranking (`app.vision.ranking.localize`:
@@ -17,9 +20,8 @@ Bounded work: the query is resized to the panoramas' pixels per degree keeping i
 so its cost grows with the aspect ratio, not with the upload's size (a 10 x 1000 px strip
 becomes 384 x 38400 px). A photo longer than ``max_query_aspect`` times its width (either
 way), or larger than ``max_query_resized_pixels`` once resized, is refused with a 422 that
-names the setting, before any pixel is decoded or resized (the second check needs the FOV,
-so it runs after the decode, before the CNN). Refusing rather than cropping: a crop would
-change what the photo shows, and so the answer, without the caller knowing.
+names the setting, before any pixel is decoded or resized. Refusing rather than cropping: a
+crop would change what the photo shows, and so the answer, without the caller knowing.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -36,14 +39,15 @@ from sqlalchemy.orm import Session
 
 from app.common.geo import EARTH_RADIUS_M, haversine_m
 from app.core.config import Settings
-from app.exceptions import InvalidInputError, StorageError
+from app.exceptions import InvalidInputError, PayloadTooLargeError, StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
+from app.services.admission import MIB, QueryGate
 from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
-from app.vision.imageio import decode_image, probe_image
+from app.vision.imageio import ImageInfo, check_pixels, decode_image, probe_image
 from app.vision.query import choose_fov, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
 
@@ -182,21 +186,81 @@ def locate(
     top_n: int,
     fov_deg: float | None = None,
     prior: GpsPrior | None = None,
+    gate: QueryGate | None = None,
 ) -> QueryResponsePublic:
-    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes)."""
+    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes). With ``gate``,
+    the bytes the query will hold are reserved from its memory budget first, estimated from
+    the header (`OverloadedError`, a 503, when they do not fit)."""
     times = StageTimes()
-    check_query_shape(settings, *probe_image(photo).upright_size)  # from the header
-    decoded = decode_image(photo, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
-    fov, fov_source = choose_fov(fov_deg, decoded.exif_fov_deg, settings.default_query_fov_deg)
-    check_query_shape(settings, decoded.width, decoded.height, fov, model.pano_width_px,
+    info = probe_image(photo)  # the header: size, mode, EXIF orientation and FOV
+    check_pixels(info.width, info.height, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
+    width, height = info.upright_size
+    check_query_shape(settings, width, height)
+    fov, fov_source = choose_fov(fov_deg, info.exif_fov_deg, settings.default_query_fov_deg)
+    check_query_shape(settings, width, height, fov, model.pano_width_px,
                       model.backbone.output_stride)
-    times.lap("decode")
-    query = model.describe_query(decoded.rgb, fov, fov_source, with_local=False)
+    decode_size = model.query_decode_size_px(fov, width, height)
+    decode_bytes = info.decode_bytes(decode_size)
+    check_decode_bytes(settings, info, decode_bytes)
+    # The memory this query holds, reserved before any pixel is decoded (README, "Under load").
+    nbytes = len(photo) + decode_bytes + query_work_bytes(decode_size)
+    with reserve(gate, nbytes):
+        # At reduced scale from the start: the CNN and the local features only shrink it further.
+        decoded = decode_image(photo, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS",
+                               min_size_px=decode_size)
+        times.lap("decode")
+        return _rank_query(session, settings, model, index, cache, decoded.rgb, times,
+                           top_n=top_n, fov=fov, fov_source=fov_source, prior=prior)
+
+
+def check_decode_bytes(settings: Settings, info: ImageInfo, decode_bytes: int) -> None:
+    """413 for a photo whose decode would hold more than ``max_query_decode_mb`` (only formats
+    that cannot be decoded at reduced scale get near it: WebP, interlaced or 16-bit RGB PNG)."""
+    limit_bytes = settings.max_query_decode_mb * MIB
+    if decode_bytes > limit_bytes:
+        raise PayloadTooLargeError(
+            f"decoding this {info.width}x{info.height} {info.format} photo would take about "
+            f"{math.ceil(decode_bytes / MIB)} MB, more than {settings.max_query_decode_mb} MB "
+            "(setting PANOLOC_MAX_QUERY_DECODE_MB): a WebP (or an interlaced or 16-bit RGB "
+            "PNG) is decoded at full size; send it as a JPEG or an 8-bit PNG, or smaller",
+            limit=limit_bytes, actual=decode_bytes,
+        )
+
+
+#: Bytes per pixel of the decoded photo that a query holds beyond the decode: the RGB
+#: resized for the CNN and the local features, their float tensors (4 bytes a channel).
+QUERY_WORK_BYTES_PER_PX = 3 * (1 + 4) + 4
+
+
+def query_work_bytes(decode_size: tuple[int, int]) -> int:
+    return decode_size[0] * decode_size[1] * QUERY_WORK_BYTES_PER_PX
+
+
+def reserve(gate: QueryGate | None, nbytes: int) -> AbstractContextManager[None]:
+    return gate.reserve(nbytes) if gate is not None else nullcontext()
+
+
+def _rank_query(
+    session: Session,
+    settings: Settings,
+    model: VisionModel,
+    index: PanoramaIndex,
+    cache: PanoramaCache,
+    rgb: np.ndarray,
+    times: StageTimes,
+    *,
+    top_n: int,
+    fov: float,
+    fov_source: str,
+    prior: GpsPrior | None,
+) -> QueryResponsePublic:
+    """The decoded photo -> the answer: CNN, search, the ranking, positions."""
+    query = model.describe_query(rgb, fov, fov_source, with_local=False)
     # The ranking compares the query with windows in the index's space (whitened or not).
     query = replace(query, search_descriptor=index.to_search_space(query.descriptor[None])[0])
     times.lap("cnn")
     # The query's local features are extracted while the index is searched (another core).
-    local_job = (model.submit_query_local(decoded.rgb, fov)
+    local_job = (model.submit_query_local(rgb, fov)
                  if model.rank_options.geometric_verification else None)
 
     allowed = ids_within(session, prior) if prior is not None else None
