@@ -15,7 +15,7 @@ from app.vision import confidence
 from app.vision.fusion import FUSION_RADIUS_MAX_M, neighbour_radius_m
 from app.vision.query import QueryFeatures
 from app.vision.ranking import Candidate, RankedCandidate
-from app.vision.whitening import PCAWhitening
+from app.vision.whitening import LearnedWhitening, PCAWhitening
 from app.vision.windows import WindowSet
 
 
@@ -61,8 +61,12 @@ class Ranker:
     def __init__(self, model: VisionModel, spec: MethodSpec, sets: list[WindowSet],
                  sliding: SlidingPass | None, images: list[np.ndarray],
                  pano_headings_deg: list[float | None], whitening: PCAWhitening | None = None,
-                 local: LocalPass | None = None, pano_latlon: np.ndarray | None = None):
+                 local: LocalPass | None = None, pano_latlon: np.ndarray | None = None,
+                 learned_whitening: LearnedWhitening | None = None):
         self.model = model
+        #: The row's learned whitening (blended into the window stage), fitted without the
+        #: query's left-out panoramas by the caller.
+        self.learned_whitening = learned_whitening
         self.spec = spec
         if pano_latlon is not None and spec.rank_options.neighbour_fusion:
             spacing = median_nearest_neighbour_m(pano_latlon[:, 0], pano_latlon[:, 1],
@@ -125,5 +129,6 @@ class Ranker:
         if exclude:
             order = order[~np.isin(order, list(exclude))]
         top = order[:max_n + max(opts.rerank_k, opts.verify_k) + 10]
-        ranked = self.model.rank(query, [self.candidates[i] for i in top], self.spec.rank_options)
+        ranked = self.model.rank(query, [self.candidates[i] for i in top], self.spec.rank_options,
+                                 learned_whitening=self.learned_whitening)
         return ranked[:max_n]

@@ -38,6 +38,7 @@ from app.vision.panorama import (
 from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query
 from app.vision.ranking import Candidate, RankedCandidate, RankOptions
+from app.vision.whitening import LearnedWhitening
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)
@@ -265,6 +266,7 @@ class VisionModel:
         candidates: Sequence[Candidate],
         options: RankOptions | None = None,
         timings_ms: dict[str, float] | None = None,
+        learned_whitening: LearnedWhitening | None = None,
     ) -> list[RankedCandidate]:
         """`app.vision.localize.rank_candidates` with this model's backbone, pooling and
         panorama width, and its rank options unless ``options`` are given, on the torch
@@ -272,4 +274,5 @@ class VisionModel:
         return self.run(
             rank_candidates, query, candidates, self.rank_options if options is None else options,
             self.backbone, self.pooling, self.pano_width_px, timings_ms=timings_ms,
+            learned_whitening=learned_whitening,
         )

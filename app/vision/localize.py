@@ -7,7 +7,9 @@ Stages (each a small function, switched by ``RankOptions``; a, b, d and e are he
 
 a. ``score_windows``: every candidate's score is its best window's cosine with the query
    (``heading.window_scores`` + ``heading.estimate_heading``: parabola-refined yaw, heading
-   margin). Candidates are sorted by it. With ``match_query_fov`` and a known query FOV
+   margin). Candidates are sorted by it. With a learned whitening of the database
+   (``learned_whitening``, switched on by the self-evaluation's evidence) every window score
+   is ``(1 - w) * cosine + w * cosine in the learned space``, ``w = learned_weight``. With ``match_query_fov`` and a known query FOV
    (``QueryFeatures.fov_known``; the rule is ``RankOptions.scoring_fov_deg``), only the windows
    of the nearest FOV are scored: the scale is known, and wider windows otherwise win by
    pooling more generic content (measured on 6 real panoramas, Lite0: known-FOV 9/9 right
@@ -79,6 +81,7 @@ from app.vision.pooling import Pooling
 from app.vision.query import QueryFeatures
 from app.vision.ranking import Candidate, RankedCandidate, RankOptions, WorkingCandidate
 from app.vision.rendered_stages import Renderer, blend_stage, heading_verify_stage
+from app.vision.whitening import LearnedWhitening
 from app.vision.windows import WindowSet, nearest_fov
 
 if TYPE_CHECKING:  # a type only: the backbones load torch
@@ -102,11 +105,18 @@ def score_windows(
     candidates: Sequence[Candidate],
     min_sep_deg: float = heading.DEFAULT_MIN_SEP_DEG,
     fov_deg: float | None = None,
+    learned: LearnedWhitening | None = None,
+    learned_weight: float = 0.0,
 ) -> list[WorkingCandidate]:
     """Stage a: best-window score, yaw and heading margin of every candidate, best first.
 
-    With ``fov_deg`` only each candidate's windows of the FOV nearest to it are scored.
+    With ``fov_deg`` only each candidate's windows of the FOV nearest to it are scored. With a
+    ``learned`` whitening and ``learned_weight`` w > 0, each window's score is ``(1 - w) *
+    cosine + w * learned cosine`` (both of the query and window in ``learned``'s input space,
+    that of ``query_descriptor``); its best window and heading follow that score.
     """
+    use_learned = learned is not None and learned_weight > 0
+    q_learned = learned.apply(query_descriptor) if use_learned else None
     work = []
     for cand in candidates:
         if fov_deg is not None:
@@ -115,6 +125,10 @@ def score_windows(
             logger.warning("candidate %r has no windows; skipped", cand.key)
             continue
         scores = heading.window_scores(query_descriptor, cand.windows)
+        if use_learned:
+            learned_scores = learned.apply(cand.windows.descriptors) @ q_learned
+            scores = ((1.0 - learned_weight) * scores + learned_weight * learned_scores
+                      ).astype(np.float32)
         est = heading.estimate_heading(scores, cand.windows, min_sep_deg)
         work.append(
             WorkingCandidate(
@@ -183,8 +197,13 @@ def rank_candidates(
     pooling: Pooling,
     pano_width_px: int,
     timings_ms: dict[str, float] | None = None,
+    learned_whitening: LearnedWhitening | None = None,
 ) -> list[RankedCandidate]:
     """Rank ``candidates`` for ``query`` through the stages ``options`` switch on; best first.
+
+    ``learned_whitening``: a fit of the database's neighbouring captures
+    (`app.vision.whitening.LearnedWhitening`, in the windows' space), blended into every
+    window score with ``options.learned_weight`` (stage a); None = the window cosine alone.
 
     ``pano_width_px`` is the width panoramas were resized to for their feature band (the
     rendering stages render at that resolution). The candidates' windows must be in the space
@@ -192,7 +211,8 @@ def rank_candidates(
     gets the milliseconds of the geometric verification stage (key ``"verify"``) when it ran.
     """
     q = np.asarray(query.window_descriptor, dtype=np.float32)
-    work = score_windows(q, candidates, options.min_sep_deg, options.scoring_fov_deg(query))
+    work = score_windows(q, candidates, options.min_sep_deg, options.scoring_fov_deg(query),
+                         learned_whitening, options.learned_weight)
     renderer = Renderer(backbone, pooling, pano_width_px, query)
     if options.spatial_rescoring:
         work = spatial_stage(work, query, options)

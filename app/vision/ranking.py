@@ -85,6 +85,10 @@ class RankOptions:
     #: rho: how much of a neighbour's evidence repeats the candidate's own (0 = independent
     #: captures, 1 = copies; measured 0.91-0.98 on cc0-series, see ``app.vision.fusion``).
     fusion_correlation: float = 0.9
+    #: Weight of the learned whitening's cosine in every window score (stage a): 0 = the
+    #: window cosine alone; w = ``(1 - w) * cosine + w * learned cosine`` where the caller
+    #: hands a fit (``rank_candidates(learned_whitening=...)``; none: the cosine alone).
+    learned_weight: float = 0.5
 
     def scoring_fov_deg(self, query: QueryFeatures) -> float | None:
         """The FOV whose windows alone are scored for ``query`` (the search may look at those
@@ -100,6 +104,8 @@ class RankOptions:
                 "spatial_row_offset_cells and fusion_radius_m must be >= 0, got "
                 f"{self.spatial_row_offset_cells}, {self.fusion_radius_m}"
             )
+        if not 0.0 <= self.learned_weight <= 1.0:
+            raise ValueError(f"learned_weight must be in [0, 1], got {self.learned_weight}")
         if not 0.0 <= self.fusion_correlation <= 1.0:
             raise ValueError(f"fusion_correlation must be in [0, 1], got {self.fusion_correlation}")
         if (self.rerank_k < 1 or self.heading_verify_results < 0 or self.verify_candidates < 1

@@ -154,3 +154,112 @@ class PCAWhitening:
             raise
         except (OSError, ValueError, KeyError) as exc:
             raise ValueError(f"{str(path)!r} is not a whitening file: {exc}") from exc
+
+
+# --- Learned discriminative whitening from matching pairs ("Lw") ---------------------------
+
+
+def mutual_nearest_pairs(a: np.ndarray, b: np.ndarray, min_cosine: float = 0.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``i`` of ``a (N, D)`` and ``j`` of ``b (M, D)`` (L2-normalised) that are each
+    other's nearest neighbour by cosine, at least ``min_cosine`` -> (i indices, j indices)."""
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    sim = a @ b.T  # N x M
+    best_j = np.argmax(sim, axis=1)
+    best_i = np.argmax(sim, axis=0)
+    i = np.flatnonzero(best_i[best_j] == np.arange(len(a)))
+    j = best_j[i]
+    keep = sim[i, j] >= min_cosine
+    return i[keep].astype(np.int64), j[keep].astype(np.int64)
+
+
+class LearnedWhitening:
+    """Learned discriminative whitening (Radenović et al., TPAMI 2018, "Lw"): the pair
+    differences of MATCHING descriptors (two captures of one place) are whitened away, then
+    the descriptors are rotated onto their principal directions in that space.
+
+    ``apply(x) = normalize(projection @ (x - mean))`` with ``projection = V.T @ C_S'^-1/2``:
+    ``C_S' = (1 - s) C_S + s (tr(C_S) / D) I`` the covariance of the pair differences shrunk
+    toward a multiple of the identity by ``s`` (``shrinkage``, in [0, 1]: 1 = no learning,
+    plain centring), ``V`` the top ``dim`` eigenvectors of the covariance of the descriptors
+    in the ``C_S'^-1/2`` space. A direction along which matching pairs differ much (a
+    nuisance: light, season) is damped; one along which they agree is kept. ``provenance``
+    says what it was learned from (pairs, panoramas, date: stored with the fit).
+    """
+
+    def __init__(self, mean: np.ndarray, projection: np.ndarray,
+                 provenance: dict[str, Any] | None = None):
+        self.mean = np.asarray(mean, dtype=np.float64).reshape(-1)
+        self.projection = np.asarray(projection, dtype=np.float64)
+        if self.projection.ndim != 2 or self.projection.shape[1] != len(self.mean) \
+                or self.projection.shape[0] < 1:
+            raise ValueError(f"learned whitening arrays disagree: mean {self.mean.shape}, "
+                             f"projection {self.projection.shape}")
+        self.provenance = dict(provenance or {})
+        self._matrix = self.projection.T  # D x dim
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.mean)
+
+    @property
+    def dim(self) -> int:
+        return self.projection.shape[0]
+
+    def __repr__(self) -> str:
+        return f"LearnedWhitening({self.input_dim} -> {self.dim}, {self.provenance})"
+
+    @classmethod
+    def fit(cls, X: np.ndarray, pair_a: np.ndarray, pair_b: np.ndarray, shrinkage: float = 0.1,
+            dim: int | None = None, provenance: dict[str, Any] | None = None
+            ) -> LearnedWhitening:
+        """Learn from descriptors ``X (N, D)`` (the mean and the rotation) and matching pairs
+        ``pair_a[k] ~ pair_b[k]`` (``(P, D)`` each). ``dim`` None keeps every dimension."""
+        X = np.asarray(X, dtype=np.float64)
+        A = np.asarray(pair_a, dtype=np.float64)
+        B = np.asarray(pair_b, dtype=np.float64)
+        if X.ndim != 2 or X.shape[0] < 2:
+            raise ValueError(f"learned whitening needs (N >= 2, D) descriptors, got {X.shape}")
+        d = X.shape[1]
+        if A.shape != B.shape or A.ndim != 2 or A.shape[1] != d or len(A) < 1:
+            raise ValueError(f"learned whitening needs matching pairs of {d}-d descriptors, "
+                             f"got {A.shape} and {B.shape}")
+        if not (np.isfinite(X).all() and np.isfinite(A).all() and np.isfinite(B).all()):
+            raise ValueError("learned whitening training descriptors contain NaN or inf")
+        if not 0.0 <= shrinkage <= 1.0:
+            raise ValueError(f"shrinkage must be in [0, 1], got {shrinkage!r}")
+        if dim is not None and not 1 <= dim:
+            raise ValueError(f"dim must be >= 1, got {dim}")
+        diff = A - B
+        c_s = diff.T @ diff / len(diff)
+        scale = max(float(np.trace(c_s)) / d, 1e-12)
+        c_s = (1.0 - shrinkage) * c_s + shrinkage * scale * np.eye(d)
+        val, vec = np.linalg.eigh((c_s + c_s.T) / 2)
+        inv_sqrt = vec @ np.diag(1.0 / np.sqrt(np.maximum(val, 1e-12 * scale))) @ vec.T
+        mean = X.mean(axis=0)
+        Y = (X - mean) @ inv_sqrt  # inv_sqrt is symmetric
+        c_d = Y.T @ Y / max(len(Y) - 1, 1)
+        val_d, vec_d = np.linalg.eigh((c_d + c_d.T) / 2)
+        order = np.argsort(val_d)[::-1]
+        out_dim = d if dim is None else min(int(dim), d)
+        rot = vec_d[:, order[:out_dim]]  # D x dim
+        # Deterministic signs: each direction's largest component is positive.
+        signs = np.sign(rot[np.argmax(np.abs(rot), axis=0), np.arange(out_dim)])
+        rot = rot * np.where(signs == 0, 1.0, signs)[None, :]
+        prov = {"n_pairs": int(len(A)), "shrinkage": float(shrinkage), "dim": int(out_dim)}
+        prov.update(provenance or {})
+        return cls(mean, rot.T @ inv_sqrt, prov)
+
+    def project(self, X: np.ndarray) -> np.ndarray:
+        """Centred and projected, NOT normalised: ``(N, dim)``."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.shape[-1] != self.input_dim:
+            raise ValueError(f"descriptors have {X.shape[-1]} dims, whitening expects {self.input_dim}")
+        return (X - self.mean) @ self._matrix
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """``(N, D)`` or ``(D,)`` -> L2-normalised ``(N, dim)`` or ``(dim,)`` float32."""
+        return l2_normalize(self.project(X), axis=-1).astype(np.float32)
