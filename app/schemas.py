@@ -306,3 +306,67 @@ class ValidationErrorPublic(ErrorPublic):
     )
 
     errors: list[FieldErrorPublic] | None = None
+
+
+# --- the self-evaluation (GET /stats/accuracy) -------------------------------------------------
+
+
+class AccuracyRowPublic(BaseModel):
+    """One kind of the self-evaluation at one crop width under one ranking variant."""
+
+    kind: Literal["same-capture", "cross-time", "cross-position"]
+    width_px: int = Field(description="Width of the query crops (px).")
+    variant: str = Field(description='The ranking compared ("default": the service\'s own).')
+    n_crops: int
+    n_panoramas: int = Field(description="Held-out panoramas the crops came from.")
+    r_at_1: float = Field(description="Share of crops whose first position is right (0-1).")
+    r_at_1_ci95: tuple[float, float] = Field(description="Wilson 95% interval of r_at_1.")
+    r_at_5: float = Field(description="Share of crops with a right position in the first 5.")
+    r_at_5_ci95: tuple[float, float]
+
+
+class AccuracyKindComparisonPublic(BaseModel):
+    """A decision's paired numbers on one kind: crops ranked by both, R@1 of each, the crops
+    only the variant got right (``wins``) or only the baseline (``losses``), and the exact
+    one-sided sign test's p of "better" and "worse"."""
+
+    kind: str
+    n_crops: int
+    baseline_r_at_1: float
+    variant_r_at_1: float
+    wins: int
+    losses: int
+    discordant: int
+    p_better: float
+    p_worse: float
+    wins_beyond_noise: bool
+    loses_beyond_noise: bool
+
+
+class AccuracyDecisionPublic(BaseModel):
+    """Whether a ranking variant beat the baseline on this database, why, and when."""
+
+    baseline: str
+    variant: str
+    use_variant: bool
+    reason: str
+    decided_at: datetime
+    kinds: list[AccuracyKindComparisonPublic]
+
+
+class AccuracyReportPublic(BaseModel):
+    """The latest self-evaluation (``panoloc eval self``): crops of held-out panoramas queried
+    against the rest of the database, per kind (same-capture: the stored panorama must be
+    found; cross-time: another date's capture of its place, same-date ones hidden;
+    cross-position: a capture at least the merge radius away), crop width and variant."""
+
+    created_at: datetime
+    wall_s: float = Field(description="Seconds the run that wrote this took.")
+    parameters: dict = Field(description="Seed, sample size, crops, radius, model.")
+    database: dict = Field(description="Panoramas indexed, with neighbours, sampled.")
+    variants: list[str]
+    rows: list[AccuracyRowPublic]
+    decisions: list[AccuracyDecisionPublic] = Field(
+        default_factory=list, description="Each variant after the first against the first.")
+    outcomes_file: str | None = Field(
+        None, description="The per-crop outcomes, relative to the data directory.")

@@ -174,5 +174,16 @@ def require_query_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) 
     _check_key(x_api_key, accepted, "PANOLOC_QUERY_API_KEY")
 
 
+def require_any_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) -> None:
+    """Statistics about the database (GET /stats/accuracy): anonymous only when neither key
+    is set; else the query key or the write key."""
+    accepted = [key.get_secret_value() for key in (settings.query_api_key, settings.api_key)
+                if key is not None]
+    if not accepted:
+        return
+    _check_key(x_api_key, accepted, "PANOLOC_QUERY_API_KEY or PANOLOC_API_KEY")
+
+
 WriteKeyDep = Depends(require_write_key)
 QueryKeyDep = Depends(require_query_key)
+AnyKeyDep = Depends(require_any_key)

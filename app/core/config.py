@@ -244,6 +244,26 @@ class Settings(BaseSettings):
         description="Share of a neighbour's evidence that repeats a candidate's own (0-1).",
     )
 
+    # --- self-evaluation (`panoloc eval self`, GET /stats/accuracy) ---------------------------
+    self_eval_max_panoramas: int = Field(
+        200, ge=1, le=100_000,
+        description="Self-evaluation: panoramas held out (sampled among those with a "
+        "neighbour), 1-100000.",
+    )
+    self_eval_crops_per_size: int = Field(
+        2, ge=1, le=50,
+        description="Self-evaluation: query crops per held-out panorama at each width (250 "
+        "and 640 px), 1-50.",
+    )
+    self_eval_seed: int = Field(
+        0, ge=0, le=2**32 - 1, description="Self-evaluation: seed of the sample and the crops."
+    )
+    self_eval_neighbour_radius_m: float = Field(
+        0.0, ge=0, le=1000,
+        description="Self-evaluation: panoramas this close (m) are neighbours, 0-1000; 0 = "
+        "auto: 0.9 x the median nearest-neighbour spacing, within 15-100 m.",
+    )
+
     # --- worker and index freshness -------------------------------------------------------
     worker_lease_s: float = Field(60.0, gt=0, description="A job not renewed this long is re-claimed.")
     worker_poll_s: float = Field(0.5, gt=0, description="Idle worker polls the queue this often.")

@@ -1,5 +1,5 @@
-"""`panoloc eval make-queries | make-cross-capture | run` — the evaluation harness on the
-command line.
+"""`panoloc eval make-queries | make-cross-capture | run | self` — the evaluation harness on
+the command line (``self``: the database measures itself, `app.eval.self_eval`).
 
 `app/cli.py` hooks this in for `panoloc eval ...`: it creates the `eval` command and passes
 that command's subparsers to `add_subparsers`, then calls `run(args)` for it. Standalone:
@@ -93,6 +93,31 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     rn.add_argument("--no-progress", action="store_true")
     rn.set_defaults(eval_command="run")
 
+    se = subparsers.add_parser(
+        "self",
+        help="the database measures itself: crops of held-out panoramas queried against the rest",
+        description="Self-evaluation on the configured database (the settings of `panoloc "
+        "serve`: PANOLOC_DATA_DIR, ...): crops of sampled panoramas with a neighbour, queried "
+        "same-capture (the panorama stays), cross-time and cross-position (it is left out); "
+        "prints R@1/R@5 per kind, width and variant and writes <data_dir>/stats/accuracy.json. "
+        "Resumable; one thread, low priority.",
+    )
+    se.add_argument("--max-panoramas", type=int, default=None,
+                    help="held-out panoramas (default PANOLOC_SELF_EVAL_MAX_PANORAMAS)")
+    se.add_argument("--crops-per-size", type=int, default=None,
+                    help="crops per panorama and width (default PANOLOC_SELF_EVAL_CROPS_PER_SIZE)")
+    se.add_argument("--seed", type=int, default=None, help="default PANOLOC_SELF_EVAL_SEED")
+    se.add_argument("--radius-m", type=float, default=None,
+                    help="neighbour radius in metres, 0 = auto (default "
+                    "PANOLOC_SELF_EVAL_NEIGHBOUR_RADIUS_M)")
+    se.add_argument("--variants", nargs="+", default=["default"], metavar="NAME",
+                    help="ranking variants, the first the baseline (default: default, the "
+                    "service's ranking)")
+    se.add_argument("--nice", type=int, default=10,
+                    help="lower this process's priority by this much (default 10)")
+    se.add_argument("--no-progress", action="store_true")
+    se.set_defaults(eval_command="self")
+
 
 def run(args: argparse.Namespace) -> int:
     """Execute a parsed `eval` command; returns the process exit code."""
@@ -103,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
             return _make_cross_capture(args)
         if args.eval_command == "run":
             return _run(args)
+        if args.eval_command == "self":
+            return _self(args)
     except PanolocError as exc:
         print(f"error: {exc.message}", file=sys.stderr)
         return 2
@@ -147,6 +174,12 @@ def _run(args: argparse.Namespace) -> int:
     print(summary.table_markdown)
     print(f"wrote {summary.table_path}, {summary.json_path}, {summary.plot_path}")
     return 0
+
+
+def _self(args: argparse.Namespace) -> int:
+    from app.eval.self_eval.cli import run_self_command
+
+    return run_self_command(args)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,25 @@
+"""``GET /stats/accuracy``: the latest self-evaluation of this database (``panoloc eval
+self``). Thin: the key check, then the accuracy service."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import AnyKeyDep, SettingsDep
+from app.schemas import AccuracyReportPublic, ErrorPublic
+from app.services.accuracy import latest_accuracy
+
+router = APIRouter(prefix="/stats", tags=["stats"])
+
+
+@router.get(
+    "/accuracy",
+    response_model=AccuracyReportPublic,
+    summary="How well this database localizes itself: the latest self-evaluation",
+    dependencies=[AnyKeyDep],
+    responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic},
+               404: {"model": ErrorPublic, "description": "No self-evaluation has run yet"}},
+)
+def get_accuracy(settings: SettingsDep) -> AccuracyReportPublic:
+    # A plain def (the thread pool): it reads a file.
+    return latest_accuracy(settings)
