@@ -55,3 +55,17 @@ def test_cors_origins_from_a_comma_separated_or_json_list(monkeypatch):
     monkeypatch.setenv("PANOLOC_CORS_ALLOW_ORIGINS", "c.example")
     with pytest.raises(ValidationError, match="not an origin"):
         Settings(_env_file=None)
+
+
+@pytest.mark.parametrize("name, bad, bound", [
+    ("self_eval_max_panoramas", 0, "greater than or equal to 1"),
+    ("self_eval_max_panoramas", 100_001, "less than or equal to 100000"),
+    ("self_eval_crops_per_size", 51, "less than or equal to 50"),
+    ("self_eval_seed", -1, "greater than or equal to 0"),
+    ("self_eval_neighbour_radius_m", -5.0, "greater than or equal to 0"),
+    ("self_eval_neighbour_radius_m", 1e4, "less than or equal to 1000"),
+])
+def test_self_evaluation_settings_are_refused_outside_their_range(name, bad, bound):
+    with pytest.raises(ValidationError, match=name) as info:
+        Settings(_env_file=None, **{name: bad})
+    assert bound in str(info.value)

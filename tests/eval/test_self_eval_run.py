@@ -1,0 +1,205 @@
+"""The self-evaluation end to end on a small ingested database (tiny-test backbone, synthetic
+panoramas): dropped panoramas are never candidates, same-date neighbours are hidden, a
+panorama without a date is cross-position only, every variant ranks the same crops, the
+state file resumes, and ``panoloc eval self`` writes the report."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+
+import pytest
+from sqlalchemy.orm import Session
+
+from app.core.db import dispose_engines, make_engine, run_migrations
+from app.core.geo import EARTH_RADIUS_M
+from app.eval.self_eval.crops import render_crops
+from app.eval.self_eval.run import SelfEvalConfig, SelfEvaluation, state_path
+from app.eval.self_eval.sampling import CROSS_POSITION, CROSS_TIME, SAME_CAPTURE
+from app.eval.self_eval.variants import RankingVariant, service_variant, VariantContext
+from app.index import PanoramaIndex
+from app.models import Panorama
+from app.services.model import VisionModel
+from app.vision.imageio import decode_image
+from tests.support import PANO_HEIGHT_PX, insert_panorama, make_test_settings, run_worker_until_idle
+from tests.support.images import encode, synthetic_panorama
+
+LAT, LON = 47.0, 8.0
+D1, D2 = dt.date(2020, 1, 1), dt.date(2021, 6, 1)
+
+
+def _east(metres: float, lat: float = LAT, lon: float = LON) -> float:
+    return lon + math.degrees(metres / (EARTH_RADIUS_M * math.cos(math.radians(lat))))
+
+
+def _north(metres: float, lat: float = LAT) -> float:
+    return lat + math.degrees(metres / EARTH_RADIUS_M)
+
+
+#: (lat, lon, captured_at) of panoramas 1..7 (ids in insertion order).
+LAYOUT = [
+    (LAT, LON, D1),                  # 1
+    (LAT, _east(10), D2),            # 2: another date, 10 m from 1
+    (_north(5), LON, D1),            # 3: same date as 1, 5 m
+    (LAT, _east(1), D2),             # 4: 1 m from 1: merged with it
+    (48.0, 9.0, None),               # 5: no date
+    (_north(8, 48.0), 9.0, D1),      # 6: 8 m from 5
+    (49.0, 10.0, D1),                # 7: alone
+]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    settings = make_test_settings(tmp_path_factory.mktemp("selfeval") / "data")
+    engine = make_engine(settings)
+    run_migrations(settings, engine)
+    ids = [insert_panorama(settings, engine, encode(synthetic_panorama(40 + i)), lat, lon, "jpg",
+                           2 * PANO_HEIGHT_PX, PANO_HEIGHT_PX)
+           for i, (lat, lon, _) in enumerate(LAYOUT)]
+    with Session(engine) as session:
+        for pid, (_, _, day) in zip(ids, LAYOUT):
+            session.get(Panorama, pid).captured_at = day
+        session.commit()
+    model = VisionModel.from_settings(settings)
+    assert run_worker_until_idle(settings, engine=engine, model=model) == len(LAYOUT)
+    index = PanoramaIndex(settings, model.fingerprint_hash)
+    index.rebuild(engine)
+    assert index.n_panoramas == len(LAYOUT)
+    yield settings, engine, model, index, ids
+    engine.dispose()
+    dispose_engines()
+
+
+def _evaluation(world, seed: int, variants=None, **config) -> SelfEvaluation:
+    settings, engine, model, index, _ = world
+    cfg = SelfEvalConfig(seed=seed, crops_per_size=1, neighbour_radius_m=30.0, **config)
+    return SelfEvaluation(settings, engine, model, index, cfg, variants=variants)
+
+
+def _spy(world, seen: list):
+    """The service's ranking, recording the candidate ids it was given."""
+    settings, engine, model, index, _ = world
+    ev = _evaluation(world, seed=0)
+    default = service_variant(VariantContext(model, index, ev.options, settings, engine))
+
+    def rank(query, candidates):
+        seen.append({int(c.key) for c in candidates})
+        return default.rank(query, candidates)
+
+    return RankingVariant("default", rank)
+
+
+def test_dropped_panoramas_are_never_candidates(world):
+    settings, engine, model, index, ids = world
+    ev = _evaluation(world, seed=1)
+    for pid in ids:
+        row = ev.rows[pid]
+        rgb = decode_image(ev.images.read_bytes(row.image_path), 1 << 26).rgb
+        query = ev.describe(render_crops(rgb, pid, 1, seed=1)[0])
+        with_it, _ = ev.source.candidates(query)
+        without, rows = ev.source.candidates(query, frozenset({pid}))
+        assert pid in {int(c.key) for c in with_it}  # a small database: every panorama
+        assert pid not in {int(c.key) for c in without} and pid not in rows
+        assert {int(c.key) for c in without} == set(ids) - {pid}
+
+
+def test_kinds_hidden_neighbours_and_the_held_out_panorama(world):
+    _, _, _, _, ids = world
+    seen: list[set[int]] = []
+    ev = _evaluation(world, seed=2, variants=[_spy(world, seen)])
+    held = {h.panorama_id: h for h in ev.sample}
+    assert set(held) == set(ids[:6])  # 7 has no neighbour
+    outcomes = ev.run().outcomes
+    p1, p3, p4, p5 = ids[0], ids[2], ids[3], ids[4]
+    kinds_of = {pid: {o.kind for o in outcomes if o.panorama_id == pid} for pid in held}
+    assert kinds_of[p1] == {SAME_CAPTURE, CROSS_TIME, CROSS_POSITION}
+    assert kinds_of[p5] == {SAME_CAPTURE, CROSS_POSITION}  # no captured_at
+    for o in outcomes:
+        ranked = {r["panorama"] for r in o.results}
+        truth = held[o.panorama_id].truths[o.kind]
+        assert not ranked & truth.dropped, (o.kind, o.panorama_id)
+        if o.kind == SAME_CAPTURE:
+            assert o.panorama_id in ranked
+        else:
+            assert o.panorama_id not in ranked
+        assert all(r["right"] == (r["panorama"] in truth.positives) for r in o.results)
+    ct1 = [o for o in outcomes if o.panorama_id == p1 and o.kind == CROSS_TIME]
+    assert ct1 and all(p3 not in {r["panorama"] for r in o.results} for o in ct1)  # same date
+    cp1 = [o for o in outcomes if o.panorama_id == p1 and o.kind == CROSS_POSITION]
+    assert all(p3 in {r["panorama"] for r in o.results} for o in cp1)
+    assert all(p4 not in {r["panorama"] for r in o.results} for o in cp1)  # merged with 1
+    # one ranking per crop, kind and variant: 2 widths x 1 crop x the panorama's kinds
+    assert len(seen) == 2 * sum(len(h.truths) for h in ev.sample) == len(outcomes)
+
+
+def test_every_variant_ranks_the_same_crops_and_is_decided(world):
+    settings, engine, model, index, _ = world
+    ev = _evaluation(world, seed=3)
+    default = ev.variants[0]
+
+    def worst_first(query, candidates):
+        return list(reversed(default.rank(query, candidates)))
+
+    ev = _evaluation(world, seed=3, variants=[default, RankingVariant("reversed", worst_first)])
+    report = ev.run()
+    keys = {v: {o.pair_key for o in report.outcomes if o.variant == v} for v in report.variants}
+    assert report.variants == ["default", "reversed"] and keys["default"] == keys["reversed"]
+    (decision,) = report.decisions
+    assert decision.variant == "reversed" and not decision.use_variant
+    assert {r.variant for r in report.rows} == {"default", "reversed"}
+
+
+def test_the_state_file_resumes(world):
+    ev = _evaluation(world, seed=4, max_panoramas=3)
+    first = ev.run()
+    lines = ev.state.path.read_text().splitlines()
+    assert len(lines) == 3 and first.database["n_evaluated_now"] == 3
+
+    def refuse(query, candidates):
+        raise AssertionError("a done panorama was evaluated again")
+
+    again = _evaluation(world, seed=4, max_panoramas=3, variants=[RankingVariant("default", refuse)])
+    assert again.state.path == ev.state.path
+    report = again.run()
+    assert report.database["n_resumed"] == 3 and report.database["n_evaluated_now"] == 0
+    assert [o.to_dict() for o in report.outcomes] == [o.to_dict() for o in first.outcomes]
+    # a line cut short by a crash: that panorama alone is done again
+    ev.state.path.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    redo = _evaluation(world, seed=4, max_panoramas=3).run()
+    assert redo.database["n_evaluated_now"] == 1
+    assert len(ev.state.path.read_text().splitlines()) == 4  # the torn line, then a whole one
+    # other parameters: another state file
+    assert _evaluation(world, seed=5, max_panoramas=3).state.path != ev.state.path
+
+
+def test_panoloc_eval_self_writes_the_report(world, monkeypatch, capsys):
+    from app.cli import main
+    from app.core.config import get_settings
+    from app.eval.self_eval import cli as self_cli
+
+    settings = world[0]
+    monkeypatch.setenv("PANOLOC_DATA_DIR", str(settings.data_dir))
+    monkeypatch.setenv("PANOLOC_BACKBONE", "tiny-test")
+    monkeypatch.setenv("PANOLOC_PANO_HEIGHT_PX", str(PANO_HEIGHT_PX))
+    monkeypatch.setenv("PANOLOC_SELF_EVAL_NEIGHBOUR_RADIUS_M", "30")
+    limited = []
+    monkeypatch.setattr(self_cli, "limit_cpu", limited.append)  # not this test process
+    get_settings.cache_clear()
+    try:
+        assert main(["eval", "self", "--seed", "6", "--crops-per-size", "1", "--no-progress",
+                     "--nice", "3"]) == 0
+        out = capsys.readouterr().out
+        assert main(["eval", "self", "--variants", "nope", "--no-progress", "--nice", "0"]) == 2
+        assert "unknown ranking variant" in capsys.readouterr().err
+    finally:
+        get_settings.cache_clear()
+    assert limited == [3, 0]
+    assert "self-evaluation of 6 panoramas" in out and "| cross-time | 640 | default |" in out
+    report = json.loads((settings.data_dir / "stats" / "accuracy.json").read_text())
+    assert report["parameters"]["seed"] == 6 and report["parameters"]["neighbour_radius_m"] == 30
+    assert {r["kind"] for r in report["rows"]} == {SAME_CAPTURE, CROSS_TIME, CROSS_POSITION}
+    outcomes = json.loads((settings.data_dir / report["outcomes_file"]).read_text())["outcomes"]
+    assert sum(r["n_crops"] for r in report["rows"]) == len(outcomes)
+    key = report["parameters"]["state_key"]
+    assert state_path(settings.data_dir, key).is_file()
