@@ -30,7 +30,7 @@ def _write_planted_report(data_dir) -> SelfEvalReport:
         created_at="2026-12-24T15:00:00+00:00", wall_s=12.5,
         parameters={"seed": 0, "max_panoramas": 200}, database={"n_indexed": 63},
         variants=["default", "lw"], rows=summarize(base + lw, ["default", "lw"], [250, 640]),
-        decisions=[decide(base, lw, decided_at=dt.datetime(2026, 12, 24, tzinfo=dt.timezone.utc))],
+        decisions=[decide(base, lw, decided_at=dt.datetime(2026, 12, 24, tzinfo=dt.UTC))],
         outcomes=base + lw,
     )
     write_report(report, data_dir)

@@ -8,7 +8,12 @@ import datetime as dt
 import pytest
 
 from app.eval.self_eval.decision import MIN_CROSS_CROPS, decide, sign_test_p
-from app.eval.self_eval.outcomes import CropOutcome, summarize, table_markdown, wilson_interval
+from app.eval.self_eval.outcomes import (
+    CropOutcome,
+    summarize,
+    table_markdown,
+    wilson_interval,
+)
 from app.eval.self_eval.sampling import CROSS_POSITION, CROSS_TIME, SAME_CAPTURE
 
 
@@ -34,7 +39,7 @@ def _planted(kind: str, n: int, baseline_right: int, wins: int, losses: int):
 def _decide(*groups, **kw):
     base = [o for g in groups for o in g[0]]
     var = [o for g in groups for o in g[1]]
-    return decide(base, var, decided_at=dt.datetime(2026, 12, 24, tzinfo=dt.timezone.utc), **kw)
+    return decide(base, var, decided_at=dt.datetime(2026, 12, 24, tzinfo=dt.UTC), **kw)
 
 
 def test_sign_test_is_exact_and_one_sided():

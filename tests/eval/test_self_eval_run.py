@@ -17,12 +17,17 @@ from app.core.geo import EARTH_RADIUS_M
 from app.eval.self_eval.crops import render_crops
 from app.eval.self_eval.run import SelfEvalConfig, SelfEvaluation, state_path
 from app.eval.self_eval.sampling import CROSS_POSITION, CROSS_TIME, SAME_CAPTURE
-from app.eval.self_eval.variants import RankingVariant, service_variant, VariantContext
+from app.eval.self_eval.variants import RankingVariant, VariantContext, service_variant
 from app.index import PanoramaIndex
 from app.models import Panorama
 from app.services.model import VisionModel
 from app.vision.imageio import decode_image
-from tests.support import PANO_HEIGHT_PX, insert_panorama, make_test_settings, run_worker_until_idle
+from tests.support import (
+    PANO_HEIGHT_PX,
+    insert_panorama,
+    make_test_settings,
+    run_worker_until_idle,
+)
 from tests.support.images import encode, synthetic_panorama
 
 LAT, LON = 47.0, 8.0
@@ -91,7 +96,7 @@ def _spy(world, seen: list):
 
 
 def test_dropped_panoramas_are_never_candidates(world):
-    settings, engine, model, index, ids = world
+    ids = world[-1]
     ev = _evaluation(world, seed=1)
     for pid in ids:
         row = ev.rows[pid]
@@ -134,7 +139,6 @@ def test_kinds_hidden_neighbours_and_the_held_out_panorama(world):
 
 
 def test_every_variant_ranks_the_same_crops_and_is_decided(world):
-    settings, engine, model, index, _ = world
     ev = _evaluation(world, seed=3)
     default = ev.variants[0]
 
@@ -203,3 +207,27 @@ def test_panoloc_eval_self_writes_the_report(world, monkeypatch, capsys):
     assert sum(r["n_crops"] for r in report["rows"]) == len(outcomes)
     key = report["parameters"]["state_key"]
     assert state_path(settings.data_dir, key).is_file()
+
+
+def test_a_variant_may_rank_each_held_out_panorama_with_its_own_fit(world):
+    ev = _evaluation(world, seed=7, max_panoramas=2)
+    default = ev.variants[0]
+    prepared, ranked_for = [], []
+
+    def leave_out(held):
+        prepared.append(held.panorama_id)
+
+        def rank(query, candidates):
+            ranked_for.append(held.panorama_id)
+            return default.rank(query, candidates)
+
+        return rank
+
+    def never(query, candidates):
+        raise AssertionError("rank is replaced by leave_out's")
+
+    ev = _evaluation(world, seed=7, max_panoramas=2,
+                     variants=[default, RankingVariant("fit-without-it", never, leave_out)])
+    report = ev.run()
+    assert prepared == [h.panorama_id for h in ev.sample]  # once each, in sample order
+    assert ranked_for == [o.panorama_id for o in report.outcomes if o.variant == "fit-without-it"]

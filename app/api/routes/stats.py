@@ -18,7 +18,8 @@ router = APIRouter(prefix="/stats", tags=["stats"])
     summary="How well this database localizes itself: the latest self-evaluation",
     dependencies=[AnyKeyDep],
     responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic},
-               404: {"model": ErrorPublic, "description": "No self-evaluation has run yet"}},
+               404: {"model": ErrorPublic, "description": "No self-evaluation has run yet"},
+               503: {"model": ErrorPublic, "description": "The report cannot be read"}},
 )
 def get_accuracy(settings: SettingsDep) -> AccuracyReportPublic:
     # A plain def (the thread pool): it reads a file.

@@ -9,7 +9,12 @@ the baseline only when it wins beyond noise (`decision`). `run` puts it together
 """
 
 from app.eval.self_eval.decision import Decision, KindComparison, decide, sign_test_p
-from app.eval.self_eval.outcomes import CropOutcome, SummaryRow, summarize, wilson_interval
+from app.eval.self_eval.outcomes import (
+    CropOutcome,
+    SummaryRow,
+    summarize,
+    wilson_interval,
+)
 from app.eval.self_eval.report import SelfEvalReport, write_report
 from app.eval.self_eval.run import SelfEvalConfig, SelfEvaluation, run_self_eval
 from app.eval.self_eval.sampling import (

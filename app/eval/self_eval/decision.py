@@ -113,7 +113,7 @@ def decide(baseline: Sequence[CropOutcome], variant: Sequence[CropOutcome],
            decided_at: dt.datetime | None = None) -> Decision:
     """Use ``variant`` instead of ``baseline``? (the rules: the module docstring). Each list
     holds one variant's outcomes; crops only one of them ranked are left out."""
-    when = (decided_at or dt.datetime.now(dt.timezone.utc)).isoformat(timespec="seconds")
+    when = (decided_at or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
     names = {o.variant for o in baseline}, {o.variant for o in variant}
     base_name = next(iter(names[0]), "baseline")
     var_name = next(iter(names[1]), "variant")

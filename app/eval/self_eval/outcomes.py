@@ -51,7 +51,7 @@ class CropOutcome:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "CropOutcome":
+    def from_dict(cls, data: dict) -> CropOutcome:
         return cls(**data)
 
 

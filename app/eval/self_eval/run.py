@@ -42,7 +42,13 @@ from app.eval.self_eval.crops import WIDTHS_PX, Crop, render_crops
 from app.eval.self_eval.decision import decide
 from app.eval.self_eval.outcomes import CropOutcome, summarize
 from app.eval.self_eval.report import SelfEvalReport
-from app.eval.self_eval.sampling import HeldOut, PanoramaPoint, Truth, auto_radius_m, sample_held_out
+from app.eval.self_eval.sampling import (
+    HeldOut,
+    PanoramaPoint,
+    Truth,
+    auto_radius_m,
+    sample_held_out,
+)
 from app.eval.self_eval.variants import (
     CandidateSource,
     RankingVariant,
@@ -82,12 +88,12 @@ class SelfEvalConfig:
     widths_px: tuple[int, ...] = WIDTHS_PX
 
     @classmethod
-    def from_settings(cls, settings: Settings, **overrides) -> "SelfEvalConfig":
-        values = dict(max_panoramas=settings.self_eval_max_panoramas,
-                      crops_per_size=settings.self_eval_crops_per_size,
-                      seed=settings.self_eval_seed,
-                      neighbour_radius_m=settings.self_eval_neighbour_radius_m,
-                      position_merge_m=settings.position_merge_m)
+    def from_settings(cls, settings: Settings, **overrides) -> SelfEvalConfig:
+        values = {"max_panoramas": settings.self_eval_max_panoramas,
+                  "crops_per_size": settings.self_eval_crops_per_size,
+                  "seed": settings.self_eval_seed,
+                  "neighbour_radius_m": settings.self_eval_neighbour_radius_m,
+                  "position_merge_m": settings.position_merge_m}
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
@@ -199,6 +205,7 @@ class SelfEvaluation:
         data = self.images.read_bytes(row.image_path)
         pano_rgb = decode_image(data, self.settings.max_panorama_pixels,
                                 "PANOLOC_MAX_PANORAMA_PIXELS").rgb
+        rank_fns = [(variant.name, variant.rank_for(held)) for variant in self.variants]
         outcomes = []
         for crop in render_crops(pano_rgb, held.panorama_id, self.config.crops_per_size,
                                  self.config.seed, self.config.widths_px):
@@ -208,9 +215,9 @@ class SelfEvaluation:
                 leaked = truth.dropped & {int(c.key) for c in candidates}
                 if leaked:  # the retrieval's promise; a bug if broken
                     raise AssertionError(f"dropped panoramas {sorted(leaked)} became candidates")
-                for variant in self.variants:
-                    ranked = variant.rank(query, list(candidates))
-                    outcomes.append(score_ranking(held, kind, truth, crop, variant.name, ranked,
+                for name, rank in rank_fns:
+                    ranked = rank(query, list(candidates))
+                    outcomes.append(score_ranking(held, kind, truth, crop, name, ranked,
                                                   rows, self.config.position_merge_m))
         return outcomes
 
@@ -268,4 +275,4 @@ def run_self_eval(settings: Settings, engine: Engine, model: VisionModel, index:
 
 
 def _now_iso() -> str:
-    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")

@@ -23,6 +23,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 from app.core.config import Settings
+from app.eval.self_eval.sampling import HeldOut
 from app.index import PanoramaIndex
 from app.models import Panorama
 from app.services.model import VisionModel
@@ -43,10 +44,22 @@ RankFn = Callable[[QueryFeatures, list[Candidate]], list[RankedCandidate]]
 class RankingVariant:
     """A named ranking: ``rank(query, candidates)`` -> the candidates ranked, best first
     (``RankedCandidate.key`` = panorama id). ``query.search_descriptor`` and the candidates'
-    windows are in the index's space, as the service hands them to ``model.rank``."""
+    windows are in the index's space, as the service hands them to ``model.rank``
+    (``query.descriptor`` is the raw one).
+
+    ``leave_out`` (optional): called once per held-out panorama, before its crops are ranked,
+    with its `sampling.HeldOut` (id, neighbours, each kind's dropped ids); returns the rank
+    function for that panorama's crops: e.g. a ranking whose learned part was fitted without
+    that panorama, so that the self-evaluation does not grade a fit on its own training
+    pairs. None: ``rank`` for every panorama."""
 
     name: str
     rank: RankFn
+    leave_out: Callable[[HeldOut], RankFn] | None = None
+
+    def rank_for(self, held: HeldOut) -> RankFn:
+        """The rank function for ``held``'s crops."""
+        return self.rank if self.leave_out is None else self.leave_out(held)
 
 
 @dataclass(frozen=True)
