@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_eval(sub) -> None:
     """``panoloc eval ...``: the evaluation harness registers its own subcommands."""
-    ev = sub.add_parser("eval", help="evaluation harness (make-queries, make-cross-capture, run)")
+    ev = sub.add_parser("eval", help="evaluation harness (make-queries, make-cross-capture, run, self)")
     try:
         from app.eval import cli as eval_cli
 

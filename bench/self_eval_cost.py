@@ -38,12 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nice", type=int, default=10)
     args, extra = parser.parse_known_args(argv)
 
+    from query_at_scale import (
+        _local_features,  # bench/ is on the path (this script's folder)
+    )
     from sqlalchemy.orm import Session
 
     from app.core.config import Settings
     from app.core.db import get_engine
     from app.models import Panorama
-    from query_at_scale import _local_features  # bench/ is on the path (this script's folder)
     from tests.support import seed_synthetic_panoramas
 
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="panoloc-selfeval-"))
