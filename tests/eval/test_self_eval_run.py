@@ -196,9 +196,11 @@ def test_panoloc_eval_self_writes_the_report(world, monkeypatch, capsys):
         out = capsys.readouterr().out
         assert main(["eval", "self", "--variants", "nope", "--no-progress", "--nice", "0"]) == 2
         assert "unknown ranking variant" in capsys.readouterr().err
+        assert main(["eval", "self", "--crops-per-size", "0", "--no-progress", "--nice", "0"]) == 2
+        assert "crops_per_size must be in [1, 50], got 0" in capsys.readouterr().err
     finally:
         get_settings.cache_clear()
-    assert limited == [3, 0]
+    assert limited == [3]  # the unknown variant was refused before any work
     assert "self-evaluation of 6 panoramas" in out and "| cross-time | 640 | default |" in out
     report = json.loads((settings.data_dir / "stats" / "accuracy.json").read_text())
     assert report["parameters"]["seed"] == 6 and report["parameters"]["neighbour_radius_m"] == 30

@@ -48,6 +48,7 @@ def run_self_command(args: argparse.Namespace) -> int:
     from app.core.db import make_engine
     from app.eval.self_eval.report import write_report
     from app.eval.self_eval.run import SelfEvalConfig, run_self_eval
+    from app.eval.self_eval.variants import variant_names
     from app.services.model import VisionModel
 
     settings = get_settings()
@@ -56,7 +57,11 @@ def run_self_command(args: argparse.Namespace) -> int:
         print(f"error: no database in {where}: run it where the service keeps its data",
               file=sys.stderr)
         return 2
-    limit_cpu(args.nice)
+    unknown = [name for name in args.variants if name not in variant_names()]
+    if unknown:
+        print(f"error: unknown ranking variant(s) {unknown}; known: {variant_names()}",
+              file=sys.stderr)
+        return 2
     try:
         config = SelfEvalConfig.from_settings(
             settings, max_panoramas=args.max_panoramas, crops_per_size=args.crops_per_size,
@@ -64,6 +69,7 @@ def run_self_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    limit_cpu(args.nice)
     engine = make_engine(settings)
     try:
         model = VisionModel.from_settings(settings)
@@ -72,12 +78,8 @@ def run_self_command(args: argparse.Namespace) -> int:
         if index.n_panoramas == 0:
             print(f"error: no ready panorama in {where}: nothing to evaluate", file=sys.stderr)
             return 2
-        try:
-            report = run_self_eval(settings, engine, model, index, config,
-                                   variant_names=args.variants, progress=not args.no_progress)
-        except ValueError as exc:  # an unknown variant
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        report = run_self_eval(settings, engine, model, index, config,
+                               variant_names=args.variants, progress=not args.no_progress)
         paths = write_report(report, settings.data_dir)
     except PanolocError as exc:
         print(f"error: {exc.message}", file=sys.stderr)

@@ -87,6 +87,16 @@ class SelfEvalConfig:
     position_merge_m: float = 3.0
     widths_px: tuple[int, ...] = WIDTHS_PX
 
+    def __post_init__(self) -> None:
+        # The ranges of the self_eval_* settings (app.core.config), for values given otherwise.
+        checks = [("max_panoramas", self.max_panoramas, 1, 100_000),
+                  ("crops_per_size", self.crops_per_size, 1, 50),
+                  ("seed", self.seed, 0, 2**32 - 1),
+                  ("neighbour_radius_m", self.neighbour_radius_m, 0, 1000)]
+        for name, value, lo, hi in checks:
+            if not lo <= value <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value}")
+
     @classmethod
     def from_settings(cls, settings: Settings, **overrides) -> SelfEvalConfig:
         values = {"max_panoramas": settings.self_eval_max_panoramas,
