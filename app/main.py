@@ -40,6 +40,7 @@ from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
 from app.index.refresher import IndexRefresher
 from app.services.admission import QueryGate
+from app.services.learned import LearnedHolder, LearnedStore
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel
 from app.services.reconcile import Reconciler
@@ -94,6 +95,14 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
     state.refresher.start()
     state.reconciler = Reconciler(settings, engine, settings.reconcile_interval_s)
     state.reconciler.start()
+    state.learned = LearnedHolder(LearnedStore(settings.data_dir), settings.learned_whitening)
+    state.learned.refresh()
+    if settings.learned_whitening != "off" and settings.learned_check_s > 0:
+        from app.eval.self_eval.learn import BackgroundLearner
+
+        state.learner = BackgroundLearner(settings, engine, state.model, lambda: state.index,
+                                          state.learned)
+        state.learner.start()
     if with_worker:
         from workers.ingest import Worker
 
@@ -114,6 +123,8 @@ def _shutdown(app: FastAPI) -> None:
         state.worker_thread.join(timeout=60)
     if state.refresher is not None:
         state.refresher.stop()
+    if getattr(state, "learner", None) is not None:
+        state.learner.stop()
     if state.reconciler is not None:
         state.reconciler.stop()
     if state.readiness is not None:

@@ -25,6 +25,7 @@ from app.exceptions import (
     ServiceUnavailableError,
 )
 from app.index import PanoramaIndex
+from app.services.learned import LearnedHolder
 from app.services.metrics import Metrics
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache
@@ -89,6 +90,10 @@ def get_view_cache(request: Request) -> PanoramaCache:
     return _state(request, "view_cache", "view cache")
 
 
+def get_learned(request: Request) -> LearnedHolder:
+    return _state(request, "learned", "learned whitening")
+
+
 def get_searchable_index(request: Request) -> PanoramaIndex:
     """The index, first brought up to date with the DB when the DB's ready set differs from
     the one it last synced (one aggregate query when nothing changed; README, "Ready
@@ -125,6 +130,7 @@ ModelDep = Annotated[VisionModel, Depends(get_model)]
 ImageStoreDep = Annotated[ImageStore, Depends(get_image_store)]
 DescriptorStoreDep = Annotated[DescriptorStore, Depends(get_descriptor_store)]
 ViewCacheDep = Annotated[PanoramaCache, Depends(get_view_cache)]
+LearnedDep = Annotated[LearnedHolder, Depends(get_learned)]
 
 
 # --- API keys --------------------------------------------------------------------------------

@@ -264,6 +264,49 @@ class Settings(BaseSettings):
         "auto: 0.9 x the median nearest-neighbour spacing, within 15-100 m.",
     )
 
+    # --- learned whitening of the database (issue 19; app/services/learned.py) ----------------
+    learned_whitening: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Learned whitening from neighbouring captures: auto = used only when the "
+        "self-evaluation shows it wins (panoloc eval learn, or the background learner); on = "
+        "the latest fit whatever the decision; off = never.",
+    )
+    learned_weight: float = Field(
+        _RANK.learned_weight, ge=0, le=1,
+        description="Weight of the learned cosine in every window score (0-1).",
+    )
+    learned_shrinkage: float = Field(
+        0.1, ge=0, le=1,
+        description="Shrinkage of the pair-difference covariance toward the identity (0-1).",
+    )
+    learned_dim: int = Field(
+        0, ge=0, le=4096, description="Dimensions the learned whitening keeps; 0 = all."
+    )
+    learned_radius_m: float = Field(
+        15.0, gt=0, le=1000,
+        description="Panoramas this close (m) give the learned whitening its pairs (0-1000).",
+    )
+    learned_pairs: Literal["all", "cross-date"] = Field(
+        "all", description="Pairs from all neighbours, or only from captures of other dates."
+    )
+    learned_min_pairs: int = Field(
+        50, ge=1, le=10_000_000,
+        description="Fewer matching window pairs than this: no fit, today's ranking kept.",
+    )
+    learned_max_panorama_pairs: int = Field(
+        2000, ge=1, le=1_000_000,
+        description="Neighbouring panorama pairs read per fit at most (a seeded sample).",
+    )
+    learned_refit_share: float = Field(
+        0.1, gt=0, le=10,
+        description="Learn again when the ready count moved by this share since the last fit.",
+    )
+    learned_check_s: float = Field(
+        60.0, ge=0, le=86_400,
+        description="The API's background learner checks this often whether to learn (and "
+        "only while no upload is queued or processing); 0 = no background learner.",
+    )
+
     # --- worker and index freshness -------------------------------------------------------
     worker_lease_s: float = Field(60.0, gt=0, description="A job not renewed this long is re-claimed.")
     worker_poll_s: float = Field(0.5, gt=0, description="Idle worker polls the queue this often.")

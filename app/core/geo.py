@@ -54,3 +54,24 @@ def median_nearest_neighbour_m(lat, lon, cap_m: float, max_points: int = 500, se
         if len(near):
             nearest[k] = min(float(cap_m), float(haversine_m(lat[i], lon[i], lat[near], lon[near]).min()))
     return float(np.median(nearest))
+
+
+def neighbours_within(lat, lon, radius_m: float) -> list[list[tuple[int, float]]]:
+    """For each point ``i`` (degrees), the OTHER points within ``radius_m``: ``(j,
+    distance_m)`` nearest first (ties by index). Only the points within the radius in
+    latitude (a sorted slice) are measured."""
+    lat, lon = np.asarray(lat, dtype=float), np.asarray(lon, dtype=float)
+    by_lat = np.argsort(lat, kind="stable")
+    sorted_lat = lat[by_lat]
+    dlat_deg = np.degrees(radius_m / EARTH_RADIUS_M)
+    out: list[list[tuple[int, float]]] = []
+    for i in range(len(lat)):
+        lo = np.searchsorted(sorted_lat, lat[i] - dlat_deg, side="left")
+        hi = np.searchsorted(sorted_lat, lat[i] + dlat_deg, side="right")
+        near = by_lat[lo:hi]
+        near = near[near != i]
+        d = haversine_m(lat[i], lon[i], lat[near], lon[near])
+        keep = d <= radius_m
+        out.append(sorted(((int(j), float(dj)) for j, dj in zip(near[keep], d[keep])),
+                          key=lambda t: (t[1], t[0])))
+    return out

@@ -1,5 +1,6 @@
-"""`panoloc eval make-queries | make-cross-capture | run | self` — the evaluation harness on
-the command line (``self``: the database measures itself, `app.eval.self_eval`).
+"""`panoloc eval make-queries | make-cross-capture | run | self | learn` — the evaluation
+harness on the command line (``self``: the database measures itself, `app.eval.self_eval`;
+``learn``: the learned whitening, switched on by that evidence, `app.eval.self_eval.learn`).
 
 `app/cli.py` hooks this in for `panoloc eval ...`: it creates the `eval` command and passes
 that command's subparsers to `add_subparsers`, then calls `run(args)` for it. Standalone:
@@ -118,6 +119,22 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     se.add_argument("--no-progress", action="store_true")
     se.set_defaults(eval_command="self")
 
+    ln = subparsers.add_parser(
+        "learn",
+        help="learn the database's whitening from neighbouring captures; use it only if the "
+        "self-evaluation shows it wins",
+        description="Fit the learned whitening on matching window pairs of neighbouring "
+        "panoramas (PANOLOC_LEARNED_*), run the self-evaluation with and without it on the "
+        "same crops (each held-out panorama's crops ranked with a fit made without it), and "
+        "switch it on only where it wins beyond noise and loses nowhere (the decision, its "
+        "numbers and date in <data_dir>/learned/state.json; a running service picks it up "
+        "within PANOLOC_LEARNED_CHECK_S).",
+    )
+    for action in se._actions:
+        if action.dest not in ("help", "variants"):
+            ln._add_action(action)
+    ln.set_defaults(eval_command="learn")
+
 
 def run(args: argparse.Namespace) -> int:
     """Execute a parsed `eval` command; returns the process exit code."""
@@ -130,6 +147,10 @@ def run(args: argparse.Namespace) -> int:
             return _run(args)
         if args.eval_command == "self":
             return _self(args)
+        if args.eval_command == "learn":
+            from app.eval.self_eval.cli import run_learn_command
+
+            return run_learn_command(args)
     except PanolocError as exc:
         print(f"error: {exc.message}", file=sys.stderr)
         return 2

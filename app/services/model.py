@@ -94,6 +94,7 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
                                    z_min=settings.verify_z_min),
         neighbour_fusion=settings.neighbour_fusion,
         fusion_correlation=settings.fusion_correlation,
+        learned_weight=settings.learned_weight,
         # Panoramas the service merges into one position are not evidence for each other.
         fusion_min_m=settings.position_merge_m,
     )

@@ -45,6 +45,7 @@ from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image, probe_image
 from app.vision.ranking import Candidate, RankedCandidate
 from app.vision.query import choose_fov, query_size_px
+from app.vision.whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
 
@@ -149,8 +150,10 @@ def locate(
     top_n: int,
     fov_deg: float | None = None,
     prior: GpsPrior | None = None,
+    learned_whitening: LearnedWhitening | None = None,
 ) -> QueryResponsePublic:
-    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes)."""
+    """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes);
+    ``learned_whitening``: the database's fit in use (`app.services.learned`), if any."""
     started = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -199,7 +202,8 @@ def locate(
                 query = replace(query, local=local)
                 t = time.perf_counter()  # its own time (overlapping the search) is "verify"
             stage_ms: dict[str, float] = {}
-            ranked = model.rank(query, candidates, options, timings_ms=stage_ms)
+            ranked = model.rank(query, candidates, options, timings_ms=stage_ms,
+                                learned_whitening=learned_whitening)
             t = lap("rank", t)
             if "verify" in stage_ms:  # reported under "verify"; "rank" is the other stages
                 timings["rank"] -= stage_ms["verify"]

@@ -8,6 +8,7 @@ scores stay comparable; it is saved beside the index as an ``.npz``.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 from app.core.files import atomic_write  # stdlib only: keeps the vision core pure
 from app.exceptions import StorageError
 from app.vision.pooling import l2_normalize
+from app.vision.windows import WindowSet
 
 logger = logging.getLogger(__name__)
 
@@ -263,3 +265,39 @@ class LearnedWhitening:
     def apply(self, X: np.ndarray) -> np.ndarray:
         """``(N, D)`` or ``(D,)`` -> L2-normalised ``(N, dim)`` or ``(dim,)`` float32."""
         return l2_normalize(self.project(X), axis=-1).astype(np.float32)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays a file stores (provenance as JSON text)."""
+        return {"mean": self.mean, "projection": self.projection,
+                "provenance": np.array(json.dumps(self.provenance, sort_keys=True))}
+
+    @classmethod
+    def from_arrays(cls, arrays: Any) -> LearnedWhitening:
+        """Inverse of :meth:`to_arrays`; ``ValueError`` when they are not a fit's."""
+        missing = [k for k in ("mean", "projection", "provenance") if k not in arrays]
+        if missing:
+            raise ValueError(f"learned whitening arrays lack {missing}")
+        try:
+            provenance = json.loads(str(np.asarray(arrays["provenance"])))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"learned whitening provenance is not JSON: {exc}") from exc
+        return cls(arrays["mean"], arrays["projection"], provenance)
+
+
+def matching_window_pairs(a: WindowSet, b: WindowSet, min_cosine: float = 0.0
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The windows of two panoramas of one place that match: per window FOV both have, the
+    mutual nearest neighbours (`mutual_nearest_pairs`) -> (``(P, D)`` of ``a``, ``(P, D)`` of
+    ``b``), row k of one matching row k of the other."""
+    rows_a, rows_b = [], []
+    for fov in np.intersect1d(np.unique(a.fov_deg), np.unique(b.fov_deg)):
+        in_a = np.flatnonzero(a.fov_deg == fov)
+        in_b = np.flatnonzero(b.fov_deg == fov)
+        i, j = mutual_nearest_pairs(a.descriptors[in_a], b.descriptors[in_b], min_cosine)
+        rows_a.append(in_a[i])
+        rows_b.append(in_b[j])
+    if not rows_a:
+        d = a.descriptors.shape[1]
+        return np.zeros((0, d), np.float32), np.zeros((0, d), np.float32)
+    ia, ib = np.concatenate(rows_a), np.concatenate(rows_b)
+    return a.descriptors[ia], b.descriptors[ib]

@@ -11,6 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
     MetricsDep,
+    LearnedDep,
     ModelDep,
     QueryKeyDep,
     QuerySlotDep,
@@ -77,6 +78,7 @@ async def query(
     index: SearchableIndexDep,
     cache: ViewCacheDep,
     metrics: MetricsDep,
+    learned: LearnedDep,
     image: Annotated[UploadFile, File(description="Perspective photo (JPEG/PNG/WebP)")],
     top_n: Annotated[
         int, Form(ge=1, le=100, description="Number of positions returned"), PLAIN_INTEGER
@@ -112,7 +114,7 @@ async def query(
     photo = await uploads.read_in_memory(image.read, settings)
     answer = await run_in_threadpool(
         search.locate, session, settings, model, index, cache, photo,
-        top_n=top_n, fov_deg=fov_deg, prior=prior,
+        top_n=top_n, fov_deg=fov_deg, prior=prior, learned_whitening=learned.current(),
     )
     metrics.observe_query_stages(answer.timings_ms.model_dump())
     return answer

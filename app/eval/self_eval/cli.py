@@ -43,11 +43,12 @@ def load_index(settings, engine, fingerprint_hash: str):
     return index
 
 
-def run_self_command(args: argparse.Namespace) -> int:
+def _prepare(args: argparse.Namespace, variants: list[str]):
+    """-> (settings, config, engine, model, index), or an exit code after an error message."""
     from app.core.config import get_settings
     from app.core.db import make_engine
-    from app.eval.self_eval.report import write_report
-    from app.eval.self_eval.run import SelfEvalConfig, run_self_eval
+    from app.eval.self_eval import learn  # noqa: F401 - registers the "learned" variant
+    from app.eval.self_eval.run import SelfEvalConfig
     from app.eval.self_eval.variants import variant_names
     from app.services.model import VisionModel
 
@@ -57,7 +58,7 @@ def run_self_command(args: argparse.Namespace) -> int:
         print(f"error: no database in {where}: run it where the service keeps its data",
               file=sys.stderr)
         return 2
-    unknown = [name for name in args.variants if name not in variant_names()]
+    unknown = [name for name in variants if name not in variant_names()]
     if unknown:
         print(f"error: unknown ranking variant(s) {unknown}; known: {variant_names()}",
               file=sys.stderr)
@@ -71,21 +72,17 @@ def run_self_command(args: argparse.Namespace) -> int:
         return 2
     limit_cpu(args.nice)
     engine = make_engine(settings)
-    try:
-        model = VisionModel.from_settings(settings)
-        model.run(__import__("torch").set_num_threads, 1)  # the model's own thread too
-        index = load_index(settings, engine, model.fingerprint_hash)
-        if index.n_panoramas == 0:
-            print(f"error: no ready panorama in {where}: nothing to evaluate", file=sys.stderr)
-            return 2
-        report = run_self_eval(settings, engine, model, index, config,
-                               variant_names=args.variants, progress=not args.no_progress)
-        paths = write_report(report, settings.data_dir)
-    except PanolocError as exc:
-        print(f"error: {exc.message}", file=sys.stderr)
-        return 2
-    finally:
+    model = VisionModel.from_settings(settings)
+    model.run(__import__("torch").set_num_threads, 1)  # the model's own thread too
+    index = load_index(settings, engine, model.fingerprint_hash)
+    if index.n_panoramas == 0:
         engine.dispose()
+        print(f"error: no ready panorama in {where}: nothing to evaluate", file=sys.stderr)
+        return 2
+    return settings, config, engine, model, index
+
+
+def _print_report(report) -> None:
     db = report.database
     print(f"self-evaluation of {db['n_sampled']} panoramas (of {db['n_with_neighbours']} with a "
           f"neighbour within {report.parameters['neighbour_radius_m_used']:g} m, "
@@ -95,5 +92,53 @@ def run_self_command(args: argparse.Namespace) -> int:
     print(report.table_markdown)
     for decision in report.decisions:
         print(f"decision ({decision.variant} against {decision.baseline}): {decision.reason}")
+
+
+def run_self_command(args: argparse.Namespace) -> int:
+    from app.eval.self_eval.report import write_report
+    from app.eval.self_eval.run import run_self_eval
+
+    prepared = _prepare(args, args.variants)
+    if isinstance(prepared, int):
+        return prepared
+    settings, config, engine, model, index = prepared
+    try:
+        report = run_self_eval(settings, engine, model, index, config,
+                               variant_names=args.variants, progress=not args.no_progress)
+        paths = write_report(report, settings.data_dir)
+    except ValueError as exc:  # a variant that cannot be built (e.g. too few pairs)
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except PanolocError as exc:
+        print(f"error: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    _print_report(report)
     print(f"wrote {paths[0]} and {paths[1]}")
+    return 0
+
+
+def run_learn_command(args: argparse.Namespace) -> int:
+    """``panoloc eval learn``: `app.eval.self_eval.learn.learn` now, whatever is due."""
+    from app.eval.self_eval.learn import learn
+
+    prepared = _prepare(args, [])
+    if isinstance(prepared, int):
+        return prepared
+    settings, config, engine, model, index = prepared
+    try:
+        outcome = learn(settings, engine, model, index, config, progress=not args.no_progress)
+    except PanolocError as exc:
+        print(f"error: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    if outcome.report is not None:
+        _print_report(outcome.report)
+    state = outcome.state
+    print(f"learned whitening: {outcome.n_pairs} matching window pairs; "
+          f"{(state.decision or {}).get('reason')}")
+    in_use = state.active_fit or "none (today's ranking)"
+    print(f"in use: {in_use} (state: {settings.data_dir / 'learned' / 'state.json'})")
     return 0

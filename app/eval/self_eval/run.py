@@ -201,7 +201,9 @@ class SelfEvaluation:
         self.images = ImageStore(settings)
         self.source = CandidateSource(index, PanoramaCache(self.images, max_items=8), self.rows,
                                       model.pano_width_px, self.options, config.position_merge_m)
-        self.key = run_key(config, model.fingerprint_hash, [v.name for v in self.variants])
+        self.key = run_key(config, model.fingerprint_hash,
+                           [f"{v.name}:{v.fingerprint}" if v.fingerprint else v.name
+                            for v in self.variants])
         self.state = StateFile(state_path(settings.data_dir, self.key))
 
     def describe(self, crop: Crop) -> QueryFeatures:

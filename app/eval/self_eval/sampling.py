@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.core.geo import EARTH_RADIUS_M, haversine_m, median_nearest_neighbour_m
+from app.core.geo import median_nearest_neighbour_m
+from app.core.geo import neighbours_within as geo_neighbours_within
 
 SAME_CAPTURE, CROSS_TIME, CROSS_POSITION = "same-capture", "cross-time", "cross-position"
 KINDS = (SAME_CAPTURE, CROSS_TIME, CROSS_POSITION)
@@ -96,24 +97,10 @@ def auto_radius_m(lat: Sequence[float], lon: Sequence[float]) -> float:
 def neighbours_within(points: Sequence[PanoramaPoint], radius_m: float
                       ) -> dict[int, list[tuple[int, float]]]:
     """Each panorama's neighbours ``(id, distance_m)`` within ``radius_m``, nearest first
-    (only panoramas within the radius in latitude are measured: a sorted slice)."""
-    lat = np.array([p.lat for p in points], dtype=float)
-    lon = np.array([p.lon for p in points], dtype=float)
-    by_lat = np.argsort(lat, kind="stable")
-    sorted_lat = lat[by_lat]
-    dlat_deg = np.degrees(radius_m / EARTH_RADIUS_M)
-    out: dict[int, list[tuple[int, float]]] = {}
-    for i, p in enumerate(points):
-        lo = np.searchsorted(sorted_lat, p.lat - dlat_deg, side="left")
-        hi = np.searchsorted(sorted_lat, p.lat + dlat_deg, side="right")
-        near = by_lat[lo:hi]
-        near = near[near != i]
-        d = haversine_m(p.lat, p.lon, lat[near], lon[near])
-        keep = d <= radius_m
-        pairs = sorted(((points[j].id, float(dj)) for j, dj in zip(near[keep], d[keep])),
-                       key=lambda t: (t[1], t[0]))
-        out[p.id] = pairs
-    return out
+    (`app.core.geo.neighbours_within`)."""
+    near = geo_neighbours_within([p.lat for p in points], [p.lon for p in points], radius_m)
+    return {p.id: sorted(((points[j].id, d) for j, d in near[i]), key=lambda t: (t[1], t[0]))
+            for i, p in enumerate(points)}
 
 
 def truths_for(point: PanoramaPoint, neighbours: Iterable[tuple[int, float]],

@@ -56,6 +56,9 @@ class RankingVariant:
     name: str
     rank: RankFn
     leave_out: Callable[[HeldOut], RankFn] | None = None
+    #: What else makes this variant's outcomes (e.g. a fit's training data): part of the
+    #: resume state's key, so outcomes of another fit are never resumed as this one's.
+    fingerprint: str = ""
 
     def rank_for(self, held: HeldOut) -> RankFn:
         """The rank function for ``held``'s crops."""
