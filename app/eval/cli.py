@@ -67,6 +67,10 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     cc.add_argument("--keep-distractor-copies", action="store_true",
                     help="keep distractors that are copies of a series member (left out by "
                     "default: the same capture at a wrong position)")
+    cc.add_argument("--leave-out", choices=("capture", "series"), default="capture",
+                    help="what each query leaves out of the database: its own capture "
+                    "(default), or its whole series (the ABSENT-PLACE variant: every result "
+                    "wrong, its best scores the database's background for confidence)")
     cc.add_argument("--no-progress", action="store_true")
     cc.set_defaults(eval_command="make-cross-capture")
 
@@ -130,7 +134,7 @@ def _make_cross_capture(args: argparse.Namespace) -> int:
     path = make_cross_capture(args.series, args.distractors, args.out, config,
                               threshold_m=threshold_m,
                               keep_distractor_copies=args.keep_distractor_copies,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, leave_out=args.leave_out)
     print(f"wrote {path}")
     return 0
 

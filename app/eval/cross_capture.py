@@ -31,6 +31,12 @@ A distractor that is a copy of a series member (the same Poly Haven asset: five 
 it would be the same capture (a sanity check hidden in a cross-capture set), and for a query
 from another member the right place at a wrong, synthetic position (counted wrong).
 ``keep_distractor_copies=True`` keeps them, scored as ordinary distractors.
+
+``leave_out="series"`` (``--leave-out series``) builds the ABSENT-PLACE variant: each query
+leaves out EVERY member of its series (``exclude_file`` lists them, ``;``-separated), so the
+database does not hold its place and every result is wrong (R@N = 0 by construction). Its
+best scores are the database's background, what ``confidence`` measures a best match against
+(``bench/calibrate.sh``, ``app.vision.confidence.Background``).
 """
 
 from __future__ import annotations
@@ -62,6 +68,8 @@ logger = logging.getLogger(__name__)
 #: Series are >= 1 km apart and members at most ~81 m (cave_site): 100 m = "the same series".
 CROSS_CAPTURE_THRESHOLD_M = 100.0
 SERIES_COLUMNS = ("series", "member", "kind", "position_source")
+#: What each query leaves out of the database: its own capture, or its whole series.
+LEAVE_OUT = ("capture", "series")
 DISTRACTOR_POSITION_SOURCE = "synthetic (distractor grid)"
 
 QUERY_FIELDS = (
@@ -190,10 +198,16 @@ def make_cross_capture(
     threshold_m: float = CROSS_CAPTURE_THRESHOLD_M,
     keep_distractor_copies: bool = False,
     progress: bool = True,
+    leave_out: str = "capture",
 ) -> Path:
     """Write the cross-capture dataset folder (see the module doc); returns its queries.csv.
 
-    ``config.n_per_pano`` queries are rendered from each series member."""
+    ``config.n_per_pano`` queries are rendered from each series member. ``leave_out``: what
+    each query leaves out of the database, ``"capture"`` (its own member) or ``"series"``
+    (every member of its series: the absent-place variant)."""
+    if leave_out not in LEAVE_OUT:
+        raise InvalidInputError(f"leave_out must be one of {', '.join(LEAVE_OUT)}, got {leave_out!r}",
+                                field="leave_out")
     out_dir = Path(out_dir)
     members = load_series(series)
     others = load_distractors(distractors) if distractors is not None else []
@@ -208,6 +222,9 @@ def make_cross_capture(
 
     (out_dir / "queries").mkdir(parents=True, exist_ok=True)
     files = _write_panoramas(database, out_dir)
+    series_files = {}
+    for m in members:
+        series_files.setdefault(m.series, []).append(files[m.record.path.resolve()])
     rows = []
     for i, m in enumerate(tqdm(members, desc="rendering queries", unit="member",
                                disable=not progress)):
@@ -218,7 +235,8 @@ def make_cross_capture(
             row.update(
                 # Members are not aligned to north: no heading to score on another member.
                 heading_deg="",
-                exclude_file=files[m.record.path.resolve()],
+                exclude_file=(files[m.record.path.resolve()] if leave_out == "capture"
+                              else ";".join(series_files[m.series])),
                 kind=m.kind, series=m.series, member=m.member,
                 position_source=m.position_source,
             )
@@ -243,6 +261,7 @@ def make_cross_capture(
         "threshold_m": threshold_m,
         "correct": f"a member of the query's own series (every series member within "
                    f"{threshold_m:g} m of the others, everything else beyond)",
+        "leave_out": leave_out,
         "series_source": str(series),
         "distractors_source": None if distractors is None else str(distractors),
         "n_members": len(members),

@@ -80,6 +80,21 @@ def settings():
     return Settings(backbone="tiny-test", pano_height_px=128, whitening_dim=16)
 
 
+def test_absent_place_variant_leaves_out_the_whole_series(sources, tmp_path):
+    """--leave-out series: each query's exclude_file lists every member of its series (the
+    database does not hold its place), the same rendered queries as the default variant."""
+    path = make_cross_capture(*sources, tmp_path / "absent", CONFIG, progress=False,
+                              leave_out="series")
+    ds = load_dataset(path.parent)
+    series_of = {i: m[3] for i, m in enumerate(MEMBERS)}
+    for q, excluded in zip(ds.queries, ds.excluded_indices()):
+        assert excluded == {i for i, s in series_of.items() if s == q.extra["series"]}
+        assert len(excluded) == 2
+    assert json.loads((path.parent / "dataset.json").read_text())["leave_out"] == "series"
+    with pytest.raises(InvalidInputError, match="leave_out must be one of capture, series"):
+        make_cross_capture(*sources, tmp_path / "bad", CONFIG, progress=False, leave_out="place")
+
+
 def test_dataset_folder_layout_label_and_left_out_copies(dataset, sources, tmp_path):
     text = (dataset / "queries.csv").read_text()
     assert text.startswith(f"# {CROSS_CAPTURE_LABEL}")
