@@ -236,6 +236,8 @@ class QueryResponsePublic(BaseModel):
                     "fov_deg": 90.0,
                     "fov_source": "default",
                     "n_panoramas": 49,
+                    "best_match_above_background": True,
+                    "note": None,
                 }
             ]
         }
@@ -247,6 +249,16 @@ class QueryResponsePublic(BaseModel):
     fov_deg: float = Field(description="Horizontal FOV assumed for the query photo.")
     fov_source: Literal["request", "exif", "default"]
     n_panoramas: int = Field(description="Panoramas in the index when the query ran.")
+    best_match_above_background: bool | None = Field(
+        None, description="Whether the best match's score stands above the database's "
+        "background, the best score of photos of places the database does not hold (beyond "
+        "its one-sided 95 % quantile); false: the place may not be in the database (every "
+        "confidence is then low too); null without results.",
+    )
+    note: str | None = Field(
+        None, description="Set when the answer needs a word of caution, e.g. that the best "
+        "match is no better than the database's background.",
+    )
 
 
 class HealthPublic(BaseModel):

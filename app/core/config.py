@@ -20,6 +20,7 @@ from typing import Annotated, Literal
 from pydantic import AliasChoices, Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from app.vision.confidence import DEFAULT_PRIOR_PRESENT
 from app.vision.ranking import RankOptions
 from app.vision.panorama import ASPECT_TOLERANCE, PanoramaConfig
 from app.vision.pooling import GeM
@@ -242,6 +243,11 @@ class Settings(BaseSettings):
     fusion_correlation: float = Field(
         _RANK.fusion_correlation, ge=0, le=1,
         description="Share of a neighbour's evidence that repeats a candidate's own (0-1).",
+    )
+    confidence_prior_present: float = Field(
+        DEFAULT_PRIOR_PRESENT, gt=0, lt=1,
+        description="Share of queries whose place the database holds, assumed by confidence "
+        "(0-1 exclusive): its P(present | best score) factor, see app/vision/confidence.py.",
     )
 
     # --- worker and index freshness -------------------------------------------------------

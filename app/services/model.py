@@ -24,6 +24,7 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
+from app.vision.confidence import Calibration
 from app.vision.geometry import VerifyConfig
 from app.vision.local_detection import extract_panorama_local, extract_query_local
 from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
@@ -93,6 +94,7 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
                                    z_min=settings.verify_z_min),
         neighbour_fusion=settings.neighbour_fusion,
         fusion_correlation=settings.fusion_correlation,
+        calibration=Calibration(prior_present=settings.confidence_prior_present),
         # Panoramas the service merges into one position are not evidence for each other.
         fusion_min_m=settings.position_merge_m,
     )

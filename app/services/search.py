@@ -48,6 +48,10 @@ from app.vision.query import choose_fov, query_size_px
 
 logger = logging.getLogger(__name__)
 
+#: The answer's ``note`` when its best match is no better than the database's background.
+BACKGROUND_NOTE = ("the best match scores no higher than photos of places this database does "
+                   "not hold usually do: the place may not be in the database")
+
 #: How many times the candidate list is widened when grouping merged too many of them.
 MAX_WIDENINGS = 3
 
@@ -213,6 +217,9 @@ def locate(
         local_job.cancel()  # not needed after all (nothing to rank) and not started yet
     timings.setdefault("search", 0.0)
     results = [_result(p, prior, fov) for p in positions[:top_n]]
+    # Whether the best match beats an absent place's best (app.vision.confidence.Background).
+    above = (model.rank_options.calibration.background.above(positions[0].best.score)
+             if positions else None)
     timings["total"] = (time.perf_counter() - started) * 1000.0
     return QueryResponsePublic(
         results=results,
@@ -221,6 +228,8 @@ def locate(
         fov_deg=fov,
         fov_source=fov_source,
         n_panoramas=index.n_panoramas,
+        best_match_above_background=above,
+        note=None if above is not False else BACKGROUND_NOTE,
     )
 
 

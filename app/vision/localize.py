@@ -211,6 +211,7 @@ def rank_candidates(
     p_right = confidence.confidences(
         [w.score for w in work], [w.verified for w in work],
         [w.stages.get("fusion", 0.0) for w in work],
+        calibration=options.calibration,
     )
     return [
         RankedCandidate(

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from app.vision import heading
+from app.vision.confidence import DEFAULT_CALIBRATION, Calibration
 from app.vision.geometry import VerifyConfig
 from app.vision.heading import HeadingEstimate
 from app.vision.local_features import PanoramaLocalFeatures
@@ -85,6 +86,9 @@ class RankOptions:
     #: rho: how much of a neighbour's evidence repeats the candidate's own (0 = independent
     #: captures, 1 = copies; measured 0.91-0.98 on cc0-series, see ``app.vision.fusion``).
     fusion_correlation: float = 0.9
+    #: The confidence's coefficients and the database's background (``app.vision.confidence``;
+    #: a database's own: ``app.vision.confidence_fit.refit``).
+    calibration: Calibration = DEFAULT_CALIBRATION
 
     def scoring_fov_deg(self, query: QueryFeatures) -> float | None:
         """The FOV whose windows alone are scored for ``query`` (the search may look at those

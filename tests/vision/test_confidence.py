@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 
 from app.vision.confidence import (
+    ABOVE_BACKGROUND_Z,
+    DEFAULT_CALIBRATION,
     DEFAULT_MODEL,
     FEATURES,
+    STANDING_CAP,
+    Background,
+    Calibration,
     ConfidenceModel,
     confidences,
     features,
@@ -63,6 +68,51 @@ def test_the_fitted_model_falls_down_an_unverified_answer():
         scores = np.sort(rng.uniform(0.3, 0.9, size=rng.integers(2, 15)))[::-1]
         p = confidences(scores, [False] * len(scores), [0.0] * len(scores))
         assert np.all((0 <= p) & (p <= 1)) and np.all(np.diff(p) <= 1e-12), (scores, p)
-    clear = confidences([0.85, 0.60, 0.58, 0.57, 0.55], [False] * 5, [0.0] * 5)[0]
-    marginal = confidences([0.62, 0.61, 0.60, 0.59, 0.58], [False] * 5, [0.0] * 5)[0]
+    # The relative factor, P(right | the place is held):
+    clear = probability(features([0.85, 0.60, 0.58, 0.57, 0.55], [False] * 5, [0.0] * 5))[0]
+    marginal = probability(features([0.62, 0.61, 0.60, 0.59, 0.58], [False] * 5, [0.0] * 5))[0]
     assert clear > 0.9 and marginal < 0.6
+
+
+def test_background_standing_above_and_shrinkage():
+    bg = Background(median=0.6, spread=0.1, n=50, source="test")
+    np.testing.assert_allclose(bg.standing([0.5, 0.6, 0.75, 5.0]), [-1.0, 0.0, 1.5, STANDING_CAP])
+    assert bg.above(0.6 + 0.1 * (ABOVE_BACKGROUND_Z + 0.01)) and not bg.above(0.6 + 0.1 * 1.6)
+    own = Background.from_scores([0.7, 0.8, 0.9], "db")  # no prior: its own median and MAD
+    assert (own.median, own.n) == (0.8, 3) and own.spread == pytest.approx(1.4826 * 0.1)
+    shrunk = Background.from_scores([0.7, 0.8, 0.9], "db", prior=bg, prior_queries=7)
+    assert shrunk.median == pytest.approx(0.3 * 0.8 + 0.7 * 0.6)
+    assert Background.from_scores([], "db", prior=bg) is bg
+    with pytest.raises(ValueError, match="at least 2 scores"):
+        Background.from_scores([0.7], "db")
+    with pytest.raises(ValueError, match="spread > 0"):
+        Background(median=0.6, spread=0.0, n=1, source="test")
+
+
+def test_presence_falls_with_the_best_score_and_rises_with_the_prior():
+    cal = DEFAULT_CALIBRATION
+    bg = cal.background
+    best = bg.median + bg.spread * np.linspace(-4, 4, 17)
+    p = [cal.p_present(s) for s in best]
+    assert np.all(np.diff(p) > 0)  # the fitted hinge: higher best score, likelier held
+    likelier = Calibration(prior_present=0.9)
+    assert all(likelier.p_present(s) > cal.p_present(s) for s in best)
+    with pytest.raises(ValueError, match=r"prior_present must be in \(0, 1\)"):
+        Calibration(prior_present=1.0)
+
+
+def test_an_answer_far_below_the_background_gets_a_low_confidence():
+    """The relative features alone cannot tell: the same answer shape, shifted below the
+    database's background (a black frame, noise), keeps its high relative factor, but its
+    confidence falls below 0.2 and never rises down the list."""
+    bg = DEFAULT_CALIBRATION.background
+    shape = np.array([0.0, -0.15, -0.17, -0.18, -0.2])  # the first far above the others
+    held = confidences(bg.median + 3 * bg.spread + shape, [False] * 5, [0.0] * 5)
+    below = confidences(bg.median - 2.5 * bg.spread + shape, [False] * 5, [0.0] * 5)
+    relative = probability(features(bg.median - 2.5 * bg.spread + shape, [False] * 5, [0.0] * 5))
+    assert relative[0] > 0.9 and held[0] > 0.5 and below[0] < 0.2
+    assert np.all(np.diff(below) <= 1e-12)
+    # A model handed in replaces the calibration's logistic, the presence factor stays.
+    zero = ConfidenceModel(*([0.0] * (1 + len(FEATURES))))
+    assert confidences([bg.median], [False], [0.0], model=zero)[0] == pytest.approx(
+        0.5 * DEFAULT_CALIBRATION.p_present(bg.median))
