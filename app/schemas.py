@@ -191,9 +191,11 @@ class QueryResultPublic(BaseModel):
     heading_deg: float = Field(description="Compass heading of the match, [0, 360), 0 = north.")
     fov_deg: float = Field(description="Horizontal FOV of the matching window.")
     confidence: float = Field(
-        description="Calibrated probability, [0, 1], that this position is the right place "
-        "(from the score's margin over the other top-10 scores, the verification and the "
-        "neighbour evidence; calibrated on the cross-capture and sanity benchmarks)."
+        description="Calibrated probability, [0, 1], that this position is the right place: "
+        "P(the database holds the photo's place | the best score against the database's "
+        "background) x P(right | held; from the score's margin over the other top-10 scores, "
+        "the verification and the neighbour evidence); calibrated on the cross-capture and "
+        "sanity benchmarks and their absent-place variant."
     )
     heading_margin: float = Field(
         description="How much the best heading's window score beats the best one >= 30 deg "

@@ -54,6 +54,7 @@ def test_empty_database_gives_empty_results(client):
     body = r.json()
     assert body["results"] == []
     assert body["n_panoramas"] == 0
+    assert body["best_match_above_background"] is None and body["note"] is None
     assert {"decode", "cnn", "search", "total"} <= set(body["timings_ms"])
 
 
@@ -80,6 +81,9 @@ def test_view_of_one_panorama_finds_it_first_with_its_heading(client, three_pano
     assert best["member_panorama_ids"] == [target_id]
     assert results[0]["score"] >= results[1]["score"] >= results[2]["score"]
     assert body["fov_source"] == "request"
+    # Whether the best match beats the background, and the note exactly when it does not.
+    assert isinstance(body["best_match_above_background"], bool)
+    assert (body["note"] is None) == body["best_match_above_background"]
     assert body["model"].startswith("tiny-test")
     assert {"decode", "cnn", "search", "total"} <= set(body["timings_ms"])
     # The view URL renders.
