@@ -3,16 +3,16 @@ outcomes, their reliability table, and the neighbour-fusion correlation from its
 Plain lists of dicts in, numbers out (the self-evaluation makes the records; nothing here
 reads a database).
 
-A RECORD is one ranked result of one query whose truth is known, as
-``app.eval.ranker.result_records`` writes it plus a label: ``{"features": {name: value},
-"score": float, "right": bool}`` (``features`` holds the model's ``FEATURES``; ``score``, the
-result's score, is what ``standing`` is recomputed from when the background changes; without
-it the stored ``standing`` is used). Records of queries whose place the database does not
-hold (held-out panoramas without a neighbour) belong in them too, every one ``right=False``,
-and their FIRST results' scores are the ``absent_best_scores`` that make the background.
+A RECORD is one ranked result of one query whose place the database HOLDS and whose truth is
+known, as ``app.eval.ranker.result_records`` writes it plus a label: ``{"features": {name:
+value}, "score": float, "right": bool}`` (``features`` holds the model's ``FEATURES``;
+``score`` the result's score: the first results' scores are the present class of the
+presence refit). Queries whose place the database does not hold (held-out panoramas without
+a neighbour) come in apart, as ``absent_best_scores``: their FIRST results' scores, which make
+the database's background and the absent class of the presence refit.
 
-``refit``: MAP logistic regression with a Gaussian prior centred on the current coefficients
-(``DEFAULT_MODEL``): it minimises
+``refit``: the logistic P(right | present) by MAP logistic regression with a Gaussian prior
+centred on the current coefficients (``DEFAULT_MODEL``): it minimises
 
     sum_r NLL(record r) + 1/2 (w - w0)' (prior_records * F0) (w - w0)
 
@@ -20,7 +20,9 @@ where ``F0`` is the Fisher information of ONE record at the prior's coefficients
 over the given records: the prior weighs as much as ``prior_records`` records like these
 would, in every direction the data can move (a direction none of them informs, e.g.
 ``verified`` on a database without a verified result, stays at the prior). A database of a
-few dozen records thus keeps the global fit; one of thousands gets its own.
+few dozen records thus keeps the global fit; one of thousands gets its own. The presence
+factor (``refit_presence``) the same way: its hinge refit on present against absent first
+results (the classes weighted equally), the prior worth ``presence_prior_queries`` queries.
 
 ``reliability_table``: bins of the predicted probability with n, mean predicted and observed
 rate (the table ``bench/calibrate_confidence.py`` prints, as data).
@@ -42,32 +44,33 @@ from app.core.geo import haversine_m
 from app.vision.confidence import (
     DEFAULT_CALIBRATION,
     FEATURES,
+    PRESENCE_FEATURES,
     Background,
     Calibration,
     ConfidenceModel,
+    PresenceModel,
+    presence_features,
     probability,
 )
 
 #: ``refit``'s default prior strength: the global fit weighs as much as this many records.
 DEFAULT_PRIOR_RECORDS = 2000.0
+#: ``refit``'s presence prior: the global presence fit weighs as much as this many queries.
+DEFAULT_PRESENCE_PRIOR_QUERIES = 200.0
+#: The presence factor is refit only with at least this many present and absent queries.
+MIN_PRESENCE_QUERIES = 5
 #: ``fusion_correlation_from_answers`` needs at least this many (query, pair) samples.
 MIN_FUSION_SAMPLES = 20
 #: The fusion background: the median of the top this many scores (``app.vision.fusion``).
 FUSION_TOP_K = 10
 
 
-def _design(records: Sequence[Mapping], background: Background) -> tuple[np.ndarray, np.ndarray]:
-    """(X with an intercept column, y) of the records, ``standing`` against ``background``."""
+def _design(records: Sequence[Mapping]) -> tuple[np.ndarray, np.ndarray]:
+    """(X with an intercept column, y) of the records."""
     X = np.ones((len(records), 1 + len(FEATURES)))
     y = np.zeros(len(records))
     for i, r in enumerate(records):
-        feats = r["features"]
-        for k, name in enumerate(FEATURES, start=1):
-            if name in ("standing", "below_background") and "score" in r:
-                z = background.standing([r["score"]])[0]
-                X[i, k] = z if name == "standing" else min(z, 0.0)
-            else:
-                X[i, k] = float(feats[name])
+        X[i, 1:] = [float(r["features"][name]) for name in FEATURES]
         y[i] = float(bool(r["right"]))
     return X, y
 
@@ -76,28 +79,26 @@ def _vector(model: ConfidenceModel) -> np.ndarray:
     return np.array([model.intercept, *(getattr(model, k) for k in FEATURES)], dtype=np.float64)
 
 
-def _nll(X: np.ndarray, y: np.ndarray, w: np.ndarray) -> float:
-    z = np.clip(X @ w, -50, 50)
-    return float(np.sum(np.logaddexp(0.0, z) - y * z))
-
-
 def map_fit(X: np.ndarray, y: np.ndarray, w0: np.ndarray, prior_records: float,
-            iters: int = 100) -> np.ndarray:
+            iters: int = 100, weights: np.ndarray | None = None) -> np.ndarray:
     """MAP logistic coefficients (Newton with step halving) under the prior of the module
-    docstring; ``X`` with its intercept column, ``w0`` the prior's coefficients."""
+    docstring; ``X`` with its intercept column, ``w0`` the prior's coefficients, rows weighted
+    by ``weights`` (default 1; the prior then weighs ``prior_records`` of their mean weight)."""
+    c = np.ones(len(y)) if weights is None else np.asarray(weights, dtype=np.float64)
     p0 = 1.0 / (1.0 + np.exp(-np.clip(X @ w0, -50, 50)))
-    fisher = (X * (p0 * (1 - p0))[:, None]).T @ X / max(len(y), 1)
+    fisher = (X * (c * p0 * (1 - p0))[:, None]).T @ X / max(float(c.sum()), 1e-12)
     precision = prior_records * fisher + 1e-6 * np.eye(len(w0))
 
     def objective(w: np.ndarray) -> float:
         d = w - w0
-        return _nll(X, y, w) + 0.5 * float(d @ precision @ d)
+        z = np.clip(X @ w, -50, 50)
+        return float(np.sum(c * (np.logaddexp(0.0, z) - y * z))) + 0.5 * float(d @ precision @ d)
 
     w, f = w0.copy(), objective(w0)
     for _ in range(iters):
         p = 1.0 / (1.0 + np.exp(-np.clip(X @ w, -50, 50)))
-        grad = X.T @ (p - y) + precision @ (w - w0)
-        hess = (X * (p * (1 - p))[:, None]).T @ X + precision
+        grad = X.T @ (c * (p - y)) + precision @ (w - w0)
+        hess = (X * (c * p * (1 - p))[:, None]).T @ X + precision
         step = np.linalg.solve(hess, grad)
         t = 1.0
         while t > 1e-4:
@@ -113,19 +114,38 @@ def map_fit(X: np.ndarray, y: np.ndarray, w0: np.ndarray, prior_records: float,
     return w
 
 
+def refit_presence(present_best: np.ndarray, absent_best: np.ndarray, background: Background,
+                   prior: PresenceModel, prior_queries: float) -> PresenceModel:
+    """The presence factor's hinge refit on the database's best scores (present: label 1,
+    absent: 0, the classes weighted equally as in ``bench/calibrate_confidence.py``) toward
+    ``prior`` (worth ``prior_queries`` queries)."""
+    z = background.standing(np.r_[present_best, absent_best])
+    f = presence_features(z)
+    X = np.column_stack([np.ones(len(z))] + [f[k] for k in PRESENCE_FEATURES])
+    y = np.r_[np.ones(len(present_best)), np.zeros(len(absent_best))]
+    weights = np.where(y == 1, len(y) / (2 * len(present_best)), len(y) / (2 * len(absent_best)))
+    w0 = np.array([prior.intercept, *(getattr(prior, k) for k in PRESENCE_FEATURES)])
+    w = map_fit(X, y, w0, prior_queries, weights=weights)
+    return PresenceModel(*(round(float(v), 4) for v in w))
+
+
 def refit(
     records: Sequence[Mapping],
     absent_best_scores: Sequence[float] = (),
     prior: Calibration = DEFAULT_CALIBRATION,
     prior_records: float = DEFAULT_PRIOR_RECORDS,
     source: str = "refit on the database's outcomes",
+    presence_prior_queries: float = DEFAULT_PRESENCE_PRIOR_QUERIES,
 ) -> Calibration:
     """The database's own calibration: its background from ``absent_best_scores`` (shrunk
-    toward the prior's, ``Background.from_scores``; none: the prior's), then the coefficients
-    refit on ``records`` toward ``prior.model`` (module docstring). No records: the prior's
-    coefficients with the new background."""
-    if prior_records < 0:
-        raise ValueError(f"prior_records must be >= 0, got {prior_records}")
+    toward the prior's, ``Background.from_scores``; none: the prior's); the coefficients
+    refit on ``records`` (of queries whose place the database holds) toward ``prior.model``
+    (module docstring); and, with at least ``MIN_PRESENCE_QUERIES`` first results and absent
+    scores, the presence factor refit on the first results' scores against the absent ones
+    (``refit_presence``). No records: the prior's coefficients with the new background."""
+    if prior_records < 0 or presence_prior_queries < 0:
+        raise ValueError(f"prior_records and presence_prior_queries must be >= 0, got "
+                         f"{prior_records}, {presence_prior_queries}")
     background = prior.background
     if len(absent_best_scores):
         background = Background.from_scores(
@@ -133,21 +153,28 @@ def refit(
             prior=prior.background)
     if not records:
         return replace(prior, background=background, source=source)
-    X, y = _design(records, background)
+    X, y = _design(records)
     w = map_fit(X, y, _vector(prior.model), prior_records)
     model = ConfidenceModel(*(round(float(v), 4) for v in w))
-    return replace(prior, model=model, background=background,
+    presence = prior.presence
+    present_best = np.array([float(r["score"]) for r in records
+                             if "score" in r and float(r["features"]["top1"]) == 1.0])
+    absent_best = np.asarray(absent_best_scores, dtype=np.float64)
+    if min(len(present_best), len(absent_best)) >= MIN_PRESENCE_QUERIES:
+        presence = refit_presence(present_best, absent_best, background, prior.presence,
+                                  presence_prior_queries)
+    return replace(prior, model=model, background=background, presence=presence,
                    source=f"{source} ({len(records)} records, {int(y.sum())} right, prior "
                    f"worth {prior_records:g})")
 
 
 def predict(records: Sequence[Mapping], calibration: Calibration = DEFAULT_CALIBRATION) -> np.ndarray:
-    """P(right) of each record under ``calibration`` (the logistic per record: for first
-    results the answer's reported confidence; below them the answer's running minimum may
-    report less)."""
+    """P(right | present) of each record under ``calibration``: the logistic factor, what
+    ``refit`` fits on records of held places (the reported confidence multiplies it by the
+    answer's ``Calibration.p_present``, and takes the running minimum down the answer)."""
     if not records:
         return np.zeros(0)
-    X, _ = _design(records, calibration.background)
+    X, _ = _design(records)
     return probability({k: X[:, i] for i, k in enumerate(FEATURES, start=1)}, calibration.model)
 
 

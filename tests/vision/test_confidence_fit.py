@@ -63,7 +63,7 @@ def test_few_records_stay_near_the_prior():
     # Without the prior the same 30 records move it far (the prior is what keeps it sane).
     loose = refit(few, prior_records=0.0)
     assert np.abs(predict(grid, loose) - predict(grid, DEFAULT_CALIBRATION)).max() > 0.2
-    with pytest.raises(ValueError, match="prior_records must be >= 0"):
+    with pytest.raises(ValueError, match="prior_records and presence_prior_queries must be >= 0"):
         refit(few, prior_records=-1)
 
 
@@ -128,3 +128,23 @@ def test_fusion_correlation_needs_enough_pairs():
 def test_records_features_are_the_models():
     rec = _records(1, DEFAULT_MODEL, seed=0)[0]
     assert set(rec["features"]) == set(FEATURES)
+
+
+def test_presence_is_refit_on_the_databases_present_and_absent_best_scores():
+    """A database whose absent places' best matches score as high as its present ones: its
+    own background and presence no longer trust a high best score; too few absent queries
+    keep the prior's presence."""
+    prior = DEFAULT_CALIBRATION
+    records = _records(300, DEFAULT_MODEL, seed=4)  # first results' scores ~0.8-0.9
+    present_best = np.array([r["score"] for r in records if r["features"]["top1"] == 1.0])
+    rng = np.random.default_rng(5)
+    absent_best = rng.choice(present_best, 300)  # the same distribution: no evidence at all
+    fitted = refit(records, absent_best_scores=absent_best)
+    s = float(np.median(present_best))
+    assert prior.p_present(s) > 0.7
+    assert fitted.p_present(s) == pytest.approx(0.5, abs=0.1)  # LR ~ 1: the prior share
+    assert not fitted.background.above(s)
+    few = refit(records, absent_best_scores=absent_best[:4])
+    assert few.presence == prior.presence
+    with pytest.raises(ValueError, match="must be >= 0, got 2000.0, -1"):
+        refit(records, presence_prior_queries=-1)
