@@ -207,7 +207,7 @@ def write_presence(background: Background, presence: PresenceModel) -> None:
         f"{k}={getattr(presence, k)}" for k in ("intercept", *PRESENCE_FEATURES)) + ")"
     for pattern, line in ((r"^DEFAULT_BACKGROUND = Background\(.*?\)$", bline),
                           (r"^DEFAULT_PRESENCE = PresenceModel\(.*?\)$", pline)):
-        text, n = re.subn(pattern, lambda _: line, text, flags=re.M | re.S)
+        text, n = re.subn(pattern, lambda _, line=line: line, text, flags=re.M | re.S)
         if n != 1:
             raise SystemExit(f"{pattern} not found in {MODULE}")
         print(f"wrote {line}")

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import importlib.util
-
 from pathlib import Path
 
 import numpy as np
-
-from app.eval.report import QueryOutcome, score_method, write_json
 import pytest
 
+from app.eval.report import QueryOutcome, score_method, write_json
 from app.vision.confidence import (
     FEATURES,
     Background,

@@ -8,7 +8,13 @@ from dataclasses import asdict, replace
 import numpy as np
 import pytest
 
-from app.vision.confidence import DEFAULT_CALIBRATION, DEFAULT_MODEL, FEATURES, features, probability
+from app.vision.confidence import (
+    DEFAULT_CALIBRATION,
+    DEFAULT_MODEL,
+    FEATURES,
+    features,
+    probability,
+)
 from app.vision.confidence_fit import (
     MIN_FUSION_SAMPLES,
     fusion_correlation_from_answers,
