@@ -249,6 +249,26 @@ def presence_report(args, rows: dict[str, np.ndarray], model: ConfidenceModel) -
     sets = [("present files", rows), ("absent files", absent)] + ([("blank files", blank)] if blank else [])
     for name, r in sets:
         report(f"confidence with presence, {name}", combined(r), r)
+    # The product is calibrated for a MIX: present and absent queries in the proportion
+    # prior_present : 1 - prior_present (absent and blank files together as the absent part).
+    present_p, present_y = combined(rows)[rows["rank"] == 0], rows["correct"][rows["rank"] == 0]
+    others = [r for _, r in sets[1:]]
+    absent_p = np.concatenate([combined(r)[r["rank"] == 0] for r in others])
+    p_mix = np.r_[present_p, absent_p]
+    y_mix = np.r_[present_y, np.zeros(len(absent_p))]
+    w_mix = np.r_[np.full(len(present_p), args.prior_present / len(present_p)),
+                  np.full(len(absent_p), (1 - args.prior_present) / len(absent_p))]
+    print(f"  the product on the mix it assumes: first results of {len(present_p)} present and "
+          f"{len(absent_p)} absent queries weighted {args.prior_present:g} : "
+          f"{1 - args.prior_present:g}; Brier {np.average((p_mix - y_mix) ** 2, weights=w_mix):.4f}")
+    edges = np.linspace(0, 1, 11)
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (p_mix >= a) & ((p_mix < b) if b < 1 else (p_mix <= b))
+        if m.any():
+            print(f"    [{a:.1f}, {b:.1f}{']' if b >= 1 else ')'}  present {int(m[:len(present_p)].sum()):4d} "
+                  f"absent {int(m[len(present_p):].sum()):4d}  predicted "
+                  f"{np.average(p_mix[m], weights=w_mix[m]) * 100:5.1f}  observed "
+                  f"{np.average(y_mix[m], weights=w_mix[m]) * 100:5.1f}")
     for name, r in sets:
         top1 = r["rank"] == 0
         p_new, p_old = combined(r)[top1], predict(model, r)[top1]
