@@ -24,6 +24,7 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
+from app.vision.confidence import Calibration
 from app.vision.geometry import VerifyConfig
 from app.vision.local_detection import extract_panorama_local, extract_query_local
 from app.vision.local_features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
@@ -95,6 +96,7 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
         neighbour_fusion=settings.neighbour_fusion,
         fusion_correlation=settings.fusion_correlation,
         learned_weight=settings.learned_weight,
+        calibration=Calibration(prior_present=settings.confidence_prior_present),
         # Panoramas the service merges into one position are not evidence for each other.
         fusion_min_m=settings.position_merge_m,
     )

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from app.vision import heading
+from app.vision.confidence import DEFAULT_CALIBRATION, Calibration
 from app.vision.geometry import VerifyConfig
 from app.vision.heading import HeadingEstimate
 from app.vision.local_features import PanoramaLocalFeatures
@@ -89,6 +90,9 @@ class RankOptions:
     #: window cosine alone; w = ``(1 - w) * cosine + w * learned cosine`` where the caller
     #: hands a fit (``rank_candidates(learned_whitening=...)``; none: the cosine alone).
     learned_weight: float = 0.5
+    #: The confidence's coefficients and the database's background (``app.vision.confidence``;
+    #: a database's own: ``app.vision.confidence_fit.refit``).
+    calibration: Calibration = DEFAULT_CALIBRATION
 
     def scoring_fov_deg(self, query: QueryFeatures) -> float | None:
         """The FOV whose windows alone are scored for ``query`` (the search may look at those
