@@ -281,6 +281,8 @@ class ReadinessPublic(BaseModel):
 
     status: Literal["ready", "not ready"]
     checks: dict[str, str] = Field(description='Each part: "ok" or what is wrong.')
+    learned_whitening: LearnedWhiteningPublic | None = Field(
+        None, description="Detail, not a check: the learned whitening in use, if any.")
 
 
 class ErrorPublic(BaseModel):
@@ -368,6 +370,20 @@ class AccuracyDecisionPublic(BaseModel):
     kinds: list[AccuracyKindComparisonPublic]
 
 
+class LearnedWhiteningPublic(BaseModel):
+    """The database's learned whitening (`PANOLOC_LEARNED_WHITENING`): whether a fit is in
+    use, what it was learned from, and the self-evaluation's decision that put it there or
+    kept it out."""
+
+    mode: Literal["auto", "on", "off"]
+    in_use: bool = Field(description="A fit is blended into the ranking's window scores now.")
+    fit: str | None = Field(None, description="The fit in use (auto) or the latest (on).")
+    provenance: dict | None = Field(
+        None, description="What the fit in use was learned from: pairs, panoramas, date.")
+    decision: str | None = Field(None, description="The latest decision, with its numbers.")
+    decided_at: str | None = None
+
+
 class AccuracyReportPublic(BaseModel):
     """The latest self-evaluation (``panoloc eval self``): crops of held-out panoramas queried
     against the rest of the database, per kind (same-capture: the stored panorama must be
@@ -384,3 +400,5 @@ class AccuracyReportPublic(BaseModel):
         default_factory=list, description="Each variant after the first against the first.")
     outcomes_file: str | None = Field(
         None, description="The per-crop outcomes, relative to the data directory.")
+    learned_whitening: LearnedWhiteningPublic | None = Field(
+        None, description="The learned whitening's state now (filled by the service).")

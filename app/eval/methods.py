@@ -38,7 +38,7 @@ logger = logging.getLogger(__name__)
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
     "heading-verify", "spatial-verify", "geometric", "default", "default-no-geometric",
-    "default-no-fusion", "rerank",
+    "default-no-fusion", "rerank", "learned",
 )
 
 #: The paper's window is 14-16 cells of VGG16's 62-column map: about 90° of the panorama.
@@ -59,6 +59,9 @@ class MethodSpec:
     n_views: int = 0
     window_config: WindowConfig | None = None
     whitening: bool = False
+    #: The database's learned whitening (`app.services.learned`) blended into the window
+    #: stage, fitted without each query's left-out panoramas.
+    learned: bool = False
     rank_options: RankOptions = field(default_factory=RankOptions)
     notes: str = ""
 
@@ -132,6 +135,13 @@ def method_specs(model: VisionModel, whitening_default: bool,
                    rank_options=replace(model.rank_options, rerank_blend=0.5),
                    notes="the optional re-ranking switched on: score = mean of window and "
                    "rendered-view scores for the top rerank_k"),
+        MethodSpec("learned", "default pipeline + learned whitening (forced on)", "sliding",
+                   window_config=wc, whitening=whitening_default, learned=True,
+                   rank_options=model.rank_options,
+                   notes="the database's learned whitening (pairs of neighbouring panoramas, "
+                   "PANOLOC_LEARNED_*) blended into every window score, fitted WITHOUT the "
+                   "query's left-out panoramas; the service uses it only where its "
+                   "self-evaluation shows it wins"),
     ]
     if keys is None:
         return specs

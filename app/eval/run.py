@@ -36,6 +36,7 @@ from app.eval.report import (
     score_method,
     write_json,
 )
+from app.services.learned import PairSet, PanoramaPosition, mine_pairs
 from app.services.model import VisionModel
 from app.vision.imageio import decode_image
 from app.vision.panorama import resize_panorama
@@ -164,6 +165,25 @@ def run_evaluation(
     return EvalSummary(results, table, table_path, json_path, plot_path, wall_s)
 
 
+def learned_pairs(ds: Dataset, sets: list, settings: Settings) -> PairSet | None:
+    """The learned whitening's pairs of the dataset's panoramas (owners = panorama indices),
+    mined as the service mines its database's (`app.services.learned.mine_pairs`)."""
+    points = [PanoramaPosition(i, p.lat, p.lon, _date(p.captured_at))
+              for i, p in enumerate(ds.panoramas)]
+    return mine_pairs(points, lambda i: sets[i], settings.learned_radius_m, settings.learned_pairs,
+                      settings.learned_max_panorama_pairs, settings.self_eval_seed)
+
+
+def _date(text: str | None):
+    """A manifest's ``captured_at`` (a date or a date and time) -> its date, None if absent."""
+    if not text:
+        return None
+    try:
+        return datetime.fromisoformat(text.strip()).date()
+    except ValueError:
+        return None
+
+
 def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, query_latlon,
                      truth_heading, excluded, groups) -> tuple[list[MethodResult], str]:
     model = VisionModel.from_settings(settings)
@@ -221,12 +241,13 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
         if verifies:
             extract_s += local.seconds_per_pano
         rankers: dict[frozenset[int], Ranker] = {}
+        pairs = learned_pairs(ds, sets, settings) if spec.learned else None
 
         def ranker_for(exclude: frozenset[int]) -> Ranker:
             # Whitening is learned from the database, so a left-out panorama must not shape
             # it: one whitening (and ranker) per distinct left-out set. Without whitening one
             # ranker serves every query (its exclusions are applied at ranking).
-            key = exclude if spec.whitening else frozenset()
+            key = exclude if spec.whitening or spec.learned else frozenset()
             if key not in rankers:
                 whitening = None
                 if spec.whitening:
@@ -236,9 +257,12 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
                             [s.descriptors for i, s in enumerate(sets) if i not in key]),
                             settings.whitening_dim)
                     whitening = whitenings[wkey]
+                learned = None if pairs is None else pairs.fit(
+                    settings.learned_shrinkage, settings.learned_dim or None,
+                    settings.learned_min_pairs, without=key)
                 rankers[key] = Ranker(model, spec, sets, sliding, images, headings, whitening,
                                         local=local if verifies else None,
-                                        pano_latlon=pano_latlon)
+                                        pano_latlon=pano_latlon, learned_whitening=learned)
             return rankers[key]
 
         outcomes = []

@@ -23,7 +23,11 @@ def test_readyz_ok_when_started(client):
     assert r.status_code == 200
     assert r.json() == {"status": "ready",
                         "checks": {"database": "ok", "model": "ok", "index": "ok",
-                                   "storage": "ok"}}
+                                   "storage": "ok"},
+                        # Detail, not a check: no fit learned on a new database.
+                        "learned_whitening": {"mode": "auto", "in_use": False, "fit": None,
+                                              "provenance": None, "decision": None,
+                                              "decided_at": None}}
 
 
 def test_readyz_503_names_the_failing_part(client):

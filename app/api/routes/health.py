@@ -44,7 +44,9 @@ async def readyz(request: Request) -> JSONResponse:
     checks["model"] = "ok" if getattr(state, "model", None) is not None else "not loaded"
     checks["index"] = "ok" if getattr(state, "index", None) is not None else "not loaded"
     ready = all(v == "ok" for v in checks.values())
-    body = ReadinessPublic(status="ready" if ready else "not ready", checks=checks)
+    learned = getattr(state, "learned", None)
+    body = ReadinessPublic(status="ready" if ready else "not ready", checks=checks,
+                           learned_whitening=None if learned is None else learned.status())
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.api.deps import AnyKeyDep, SettingsDep
+from app.api.deps import AnyKeyDep, LearnedDep, SettingsDep
 from app.schemas import AccuracyReportPublic, ErrorPublic
 from app.services.accuracy import latest_accuracy
 
@@ -21,6 +21,7 @@ router = APIRouter(prefix="/stats", tags=["stats"])
                404: {"model": ErrorPublic, "description": "No self-evaluation has run yet"},
                503: {"model": ErrorPublic, "description": "The report cannot be read"}},
 )
-def get_accuracy(settings: SettingsDep) -> AccuracyReportPublic:
+def get_accuracy(settings: SettingsDep, learned: LearnedDep) -> AccuracyReportPublic:
     # A plain def (the thread pool): it reads a file.
-    return latest_accuracy(settings)
+    report = latest_accuracy(settings)
+    return report.model_copy(update={"learned_whitening": learned.status()})
