@@ -116,7 +116,6 @@ def score_windows(
     that of ``query_descriptor``); its best window and heading follow that score.
     """
     use_learned = learned is not None and learned_weight > 0
-    q_learned = learned.apply(query_descriptor) if use_learned else None
     work = []
     for cand in candidates:
         if fov_deg is not None:
@@ -126,7 +125,8 @@ def score_windows(
             continue
         scores = heading.window_scores(query_descriptor, cand.windows)
         if use_learned:
-            learned_scores = learned.apply(cand.windows.descriptors) @ q_learned
+            learned_scores = learned.window_scores(query_descriptor, cand.windows.descriptors,
+                                                   key=(cand.key, fov_deg))
             scores = ((1.0 - learned_weight) * scores + learned_weight * learned_scores
                       ).astype(np.float32)
         est = heading.estimate_heading(scores, cand.windows, min_sep_deg)

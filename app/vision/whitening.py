@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -178,6 +180,10 @@ def mutual_nearest_pairs(a: np.ndarray, b: np.ndarray, min_cosine: float = 0.0
     return i[keep].astype(np.int64), j[keep].astype(np.int64)
 
 
+#: Candidates' window norms a `LearnedWhitening` remembers (~0.6 KB each at 144 windows).
+NORM_CACHE_ITEMS = 20_000
+
+
 class LearnedWhitening:
     """Learned discriminative whitening (Radenović et al., TPAMI 2018, "Lw"): the pair
     differences of MATCHING descriptors (two captures of one place) are whitened away, then
@@ -202,6 +208,12 @@ class LearnedWhitening:
                              f"projection {self.projection.shape}")
         self.provenance = dict(provenance or {})
         self._matrix = self.projection.T  # D x dim
+        # float32 copies for the ranking's window scores (`window_scores`).
+        self._matrix32 = self._matrix.astype(np.float32)
+        self._mean32 = self.mean.astype(np.float32)
+        self._offset32 = (self.mean @ self._matrix).astype(np.float32)  # (dim,)
+        self._norms: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._norms_lock = threading.Lock()
 
     @property
     def input_dim(self) -> int:
@@ -265,6 +277,48 @@ class LearnedWhitening:
     def apply(self, X: np.ndarray) -> np.ndarray:
         """``(N, D)`` or ``(D,)`` -> L2-normalised ``(N, dim)`` or ``(dim,)`` float32."""
         return l2_normalize(self.project(X), axis=-1).astype(np.float32)
+
+    def window_scores(self, query: np.ndarray, windows: np.ndarray, key: Any = None
+                      ) -> np.ndarray:
+        """Cosine of ``query (D,)`` with every row of ``windows (N, D)`` in the learned space,
+        ``(N,)`` float32: ``apply(windows) @ apply(query)``, computed as ``(windows @ a - mean
+        . a) / (|P(w - mean)| |P(q - mean)|)`` with ``a = P.T P (q - mean)``, so a query costs
+        one product with the windows, as the plain cosine does. The windows' norms in the
+        learned space are the only projection of the windows: with a ``key`` (e.g. the
+        panorama and FOV) they are remembered (``NORM_CACHE_ITEMS``, least recently used out;
+        keyed with the windows' shape and first and last rows, so other windows under the same
+        key are never served another's norms)."""
+        q = np.asarray(query, dtype=np.float32).reshape(-1)
+        X = np.asarray(windows, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.input_dim or len(q) != self.input_dim:
+            raise ValueError(f"learned scores need (N, {self.input_dim}) windows and a "
+                             f"({self.input_dim},) query, got {X.shape} and {q.shape}")
+        if len(X) == 0:
+            return np.zeros(0, dtype=np.float32)
+        q_proj = q @ self._matrix32 - self._offset32  # (dim,)
+        q_norm = float(np.linalg.norm(q_proj))
+        if q_norm == 0.0:
+            return np.zeros(len(X), dtype=np.float32)
+        a = self._matrix32 @ q_proj  # (D,)
+        norms = self._window_norms(X, key)
+        scores = (X @ a - float(self._mean32 @ a)) / (np.maximum(norms, 1e-12) * q_norm)
+        return np.where(norms > 0, scores, 0.0).astype(np.float32)
+
+    def _window_norms(self, X: np.ndarray, key: Any) -> np.ndarray:
+        if key is None:
+            return np.linalg.norm(X @ self._matrix32 - self._offset32, axis=1)
+        full_key = (key, X.shape, X[0].tobytes(), X[-1].tobytes())
+        with self._norms_lock:
+            norms = self._norms.get(full_key)
+            if norms is not None:
+                self._norms.move_to_end(full_key)
+                return norms
+        norms = np.linalg.norm(X @ self._matrix32 - self._offset32, axis=1)
+        with self._norms_lock:
+            self._norms[full_key] = norms
+            while len(self._norms) > NORM_CACHE_ITEMS:
+                self._norms.popitem(last=False)
+        return norms
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The arrays a file stores (provenance as JSON text)."""

@@ -199,3 +199,19 @@ def test_matching_window_pairs_pairs_within_each_fov_only():
     same = WindowSet(base, np.zeros(4), fov, np.ones(4), np.arange(4))
     xa, xb = matching_window_pairs(ws_a, same)
     assert len(xa) == 4 and np.allclose(xa, xb)
+
+
+def test_window_scores_are_the_learned_cosines_and_remembered_norms_match():
+    _, first, second, _ = _planted()
+    lw = LearnedWhitening.fit(np.concatenate([first, second]), first, second, 0.1, dim=10)
+    query = second[3]
+    expected = lw.apply(first) @ lw.apply(query)
+    np.testing.assert_allclose(lw.window_scores(query, first), expected, atol=1e-5)
+    np.testing.assert_allclose(lw.window_scores(query, first, key=7), expected, atol=1e-5)
+    np.testing.assert_allclose(lw.window_scores(query, first, key=7), expected, atol=1e-5)
+    # Other windows under the same key: their own norms, not the remembered ones.
+    np.testing.assert_allclose(lw.window_scores(query, second, key=7),
+                               lw.apply(second) @ lw.apply(query), atol=1e-5)
+    assert lw.window_scores(query, first[:0]).shape == (0,)
+    with pytest.raises(ValueError, match="learned scores"):
+        lw.window_scores(query[:5], first)
