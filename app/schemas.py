@@ -377,6 +377,9 @@ class LearnedWhiteningPublic(BaseModel):
 
     mode: Literal["auto", "on", "off"]
     in_use: bool = Field(description="A fit is blended into the ranking's window scores now.")
+    confidence_calibration: str | None = Field(
+        None, description="Where `confidence`'s calibration comes from when it is this "
+        "database's own (its self-evaluation); null: the built-in one.")
     fit: str | None = Field(None, description="The fit in use (auto) or the latest (on).")
     provenance: dict | None = Field(
         None, description="What the fit in use was learned from: pairs, panoramas, date.")

@@ -13,7 +13,8 @@ stage with ``learned_weight`` (`app.vision.localize`); the index itself stays as
 
 Files, under ``<data_dir>/learned/``: ``fit-<id>.npz`` (a fit and its provenance: pairs,
 panoramas, date) and ``state.json`` (which fit is in use, if any, the decision that put it
-there, with its numbers and date), each written atomically, the fit before the state that
+there, with its numbers and date, and the confidence calibrated on the same
+self-evaluation), each written atomically, the fit before the state that
 names it. The previous fit stays in use until a new one wins (`LearnedStore.commit`).
 
 `LearnedHolder` is what queries read: one reference swapped whole (``current()``), reloaded
@@ -37,6 +38,7 @@ import numpy as np
 from app.core.files import atomic_write
 from app.core.geo import neighbours_within
 from app.exceptions import StorageError
+from app.vision.confidence import Calibration, calibration_from_dict
 from app.vision.whitening import LearnedWhitening, matching_window_pairs
 from app.vision.windows import WindowSet
 
@@ -186,6 +188,9 @@ class LearnedState:
     decision: dict[str, Any] | None = None
     n_ready_at_fit: int = 0
     updated_at: str | None = None
+    #: The confidence calibrated on this database's self-evaluation
+    #: (`app.vision.confidence.calibration_to_dict`), None = the built-in one.
+    calibration: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -235,14 +240,16 @@ class LearnedStore:
             raise StorageError(f"cannot read the learned whitening fit {fit_id}: {exc}") from exc
 
     def commit(self, new_fit: str | None, decision: dict[str, Any], use_new: bool,
-               n_ready: int) -> LearnedState:
+               n_ready: int, calibration: dict[str, Any] | None = None) -> LearnedState:
         """Record a decision about ``new_fit``: it becomes the fit in use when ``use_new``;
         else the fit in use stays (today's ranking if none). Old fit files but the two named
         are removed."""
         old = self.state()
         state = LearnedState(active_fit=new_fit if use_new else old.active_fit,
                              latest_fit=new_fit, decision=decision, n_ready_at_fit=n_ready,
-                             updated_at=_now_iso())
+                             updated_at=_now_iso(),
+                             calibration=calibration if calibration is not None
+                             else old.calibration)
         try:
             with atomic_write(self.state_path) as f:
                 f.write(json.dumps(state.to_json(), indent=2, sort_keys=True).encode())
@@ -265,12 +272,16 @@ class LearnedHolder:
             raise ValueError(f"learned whitening mode must be one of {MODES}, got {mode!r}")
         self.store, self.mode = store, mode
         self._lock = threading.Lock()
-        self._loaded: tuple[float | None, LearnedState, LearnedWhitening | None] = (
-            None, LearnedState(), None)
+        self._loaded: tuple[float | None, LearnedState, LearnedWhitening | None,
+                            Calibration | None] = (None, LearnedState(), None, None)
 
     def current(self) -> LearnedWhitening | None:
         """The fit in use now (None: today's ranking)."""
         return self._loaded[2]
+
+    def calibration(self) -> Calibration | None:
+        """The confidence calibrated on this database (None: the built-in one)."""
+        return self._loaded[3]
 
     @property
     def state(self) -> LearnedState:
@@ -293,11 +304,16 @@ class LearnedHolder:
                 state = self.store.state()
                 fit_id = {"auto": state.active_fit, "on": state.latest_fit}.get(self.mode)
                 fit = self.store.load_fit(fit_id) if fit_id else None
+                calibration = (calibration_from_dict(state.calibration)
+                               if state.calibration else None)
+            except ValueError as exc:
+                logger.warning("learned calibration not reloaded, keeping the current: %s", exc)
+                return False
             except StorageError as exc:
                 logger.warning("learned whitening not reloaded, keeping the current: %s",
                                exc.message)
                 return False
-            self._loaded = (mtime, state, fit)
+            self._loaded = (mtime, state, fit, calibration)
         logger.info("learned whitening: %s (mode %s)",
                     f"fit {fit_id} in use" if fit is not None else "none in use", self.mode)
         return True
@@ -306,7 +322,9 @@ class LearnedHolder:
         """For `/readyz` and `/stats/accuracy`: the mode, the fit in use and the decision."""
         state, fit = self.state, self.current()
         decision = state.decision or {}
+        calibration = self.calibration()
         return {"mode": self.mode, "in_use": fit is not None,
+                "confidence_calibration": None if calibration is None else calibration.source,
                 "fit": state.active_fit if self.mode == "auto" else state.latest_fit,
                 "provenance": None if fit is None else fit.provenance,
                 "decision": decision.get("reason"), "decided_at": decision.get("decided_at")}

@@ -45,6 +45,7 @@ from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import decode_image, probe_image
 from app.vision.ranking import Candidate, RankedCandidate
 from app.vision.query import choose_fov, query_size_px
+from app.vision.confidence import Calibration
 from app.vision.whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
@@ -155,9 +156,11 @@ def locate(
     fov_deg: float | None = None,
     prior: GpsPrior | None = None,
     learned_whitening: LearnedWhitening | None = None,
+    calibration: Calibration | None = None,
 ) -> QueryResponsePublic:
     """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes);
-    ``learned_whitening``: the database's fit in use (`app.services.learned`), if any."""
+    ``learned_whitening``: the database's fit in use (`app.services.learned`), if any;
+    ``calibration``: the confidence calibrated on this database, if any (else the built-in)."""
     started = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -188,6 +191,9 @@ def locate(
         # The ranking scores only the windows of this FOV (when known): search only those.
         scoring_fov_deg = model.rank_options.scoring_fov_deg(query)
         options = model.rank_options
+        if calibration is not None:
+            options = replace(options, calibration=replace(
+                calibration, prior_present=options.calibration.prior_present))
         if options.neighbour_fusion:  # the neighbour radius follows the database's spacing
             options = replace(options, fusion_radius_m=fusion_radius_m(session))
         for _ in range(MAX_WIDENINGS + 1):
@@ -222,8 +228,8 @@ def locate(
     timings.setdefault("search", 0.0)
     results = [_result(p, prior, fov) for p in positions[:top_n]]
     # Whether the best match beats an absent place's best (app.vision.confidence.Background).
-    above = (model.rank_options.calibration.background.above(positions[0].best.score)
-             if positions else None)
+    background = (calibration or model.rank_options.calibration).background
+    above = background.above(positions[0].best.score) if positions else None
     timings["total"] = (time.perf_counter() - started) * 1000.0
     return QueryResponsePublic(
         results=results,

@@ -73,7 +73,7 @@ right place.)
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -230,6 +230,22 @@ class Calibration:
 
 
 DEFAULT_CALIBRATION = Calibration()
+
+
+def calibration_to_dict(calibration: Calibration) -> dict:
+    """A `Calibration` as plain JSON values (a database's own, stored with its state)."""
+    return asdict(calibration)
+
+
+def calibration_from_dict(data: dict) -> Calibration:
+    """Inverse of `calibration_to_dict`; ``ValueError`` when it is not one."""
+    try:
+        return Calibration(model=ConfidenceModel(**data["model"]),
+                           background=Background(**data["background"]),
+                           presence=PresenceModel(**data["presence"]),
+                           prior_present=float(data["prior_present"]), source=str(data["source"]))
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"not a confidence calibration: {exc}") from exc
 
 
 def features(

@@ -25,7 +25,8 @@ def test_readyz_ok_when_started(client):
                         "checks": {"database": "ok", "model": "ok", "index": "ok",
                                    "storage": "ok"},
                         # Detail, not a check: no fit learned on a new database.
-                        "learned_whitening": {"mode": "auto", "in_use": False, "fit": None,
+                        "learned_whitening": {"mode": "auto", "in_use": False,
+                                              "confidence_calibration": None, "fit": None,
                                               "provenance": None, "decision": None,
                                               "decided_at": None}}
 

@@ -52,7 +52,8 @@ def test_too_few_pairs_keeps_todays_ranking(world, fresh):  # noqa: F811
     settings = _settings(world, learned_min_pairs=10_000_000)
     _, engine, model, index, _ = world
     outcome = learn(settings, engine, model, index, CONFIG)
-    assert outcome.report is None and outcome.state.active_fit is None
+    # No fit; the self-evaluation still ran (baseline only: the confidence's calibration).
+    assert outcome.state.active_fit is None and outcome.report.variants == ["default"]
     state = json.loads((fresh / "learned" / "state.json").read_text())
     assert "fewer than 10000000" in state["decision"]["reason"]
     assert state["decision"]["use_learned"] is False
@@ -129,3 +130,22 @@ def test_background_learner_learns_when_due_and_settled(world, fresh, monkeypatc
     # Learned at 7 ready panoramas: not due again until the count moves by half.
     assert not due(settings, store, 9) and due(settings, store, 11)
     assert learner.step() is False and len(calls) == 1
+
+
+def test_learn_calibrates_the_confidence_on_the_database(world, fresh):  # noqa: F811
+    """The same run refits the confidence (absent-place crops: held-out panoramas without a
+    neighbour); the holder serves it and /readyz names it."""
+    settings = _settings(world, learned_min_pairs=10_000_000)
+    _, engine, model, index, ids = world
+    outcome = learn(settings, engine, model, index, CONFIG)
+    absent = [o for o in outcome.report.outcomes if o.kind == "absent-place"]
+    # Panorama 7 is the one without a neighbour; its crops had no positive to find.
+    assert {o.panorama_id for o in absent} == {ids[6]}
+    assert all(o.n_positives == 0 and o.first_positive_rank is None for o in absent)
+    assert ids[6] not in {r["panorama"] for o in absent for r in o.results}
+    holder = LearnedHolder(LearnedStore(fresh))
+    holder.refresh()
+    calibration = holder.calibration()
+    assert calibration is not None and "self-evaluation" in calibration.source
+    assert calibration.background.n == len(absent)
+    assert holder.status()["confidence_calibration"] == calibration.source

@@ -16,7 +16,7 @@ from app.core.db import dispose_engines, make_engine, run_migrations
 from app.core.geo import EARTH_RADIUS_M
 from app.eval.self_eval.crops import render_crops
 from app.eval.self_eval.run import SelfEvalConfig, SelfEvaluation, state_path
-from app.eval.self_eval.sampling import CROSS_POSITION, CROSS_TIME, SAME_CAPTURE
+from app.eval.self_eval.sampling import ABSENT_PLACE, CROSS_POSITION, CROSS_TIME, SAME_CAPTURE
 from app.eval.self_eval.variants import RankingVariant, VariantContext, service_variant
 from app.index import PanoramaIndex
 from app.models import Panorama
@@ -113,8 +113,12 @@ def test_kinds_hidden_neighbours_and_the_held_out_panorama(world):
     _, _, _, _, ids = world
     seen: list[set[int]] = []
     ev = _evaluation(world, seed=2, variants=[_spy(world, seen)])
-    held = {h.panorama_id: h for h in ev.sample}
-    assert set(held) == set(ids[:6])  # 7 has no neighbour
+    held = {h.panorama_id: h for h in ev.sample + ev.absent}
+    assert {h.panorama_id for h in ev.sample} == set(ids[:6])  # 7 has no neighbour ...
+    # ... and is held out as a photo of a place the database does not hold.
+    assert [h.panorama_id for h in ev.absent] == [ids[6]]
+    assert set(held[ids[6]].truths) == {ABSENT_PLACE}
+    assert held[ids[6]].truths[ABSENT_PLACE].positives == frozenset()
     outcomes = ev.run().outcomes
     p1, p3, p4, p5 = ids[0], ids[2], ids[3], ids[4]
     kinds_of = {pid: {o.kind for o in outcomes if o.panorama_id == pid} for pid in held}
@@ -135,7 +139,7 @@ def test_kinds_hidden_neighbours_and_the_held_out_panorama(world):
     assert all(p3 in {r["panorama"] for r in o.results} for o in cp1)
     assert all(p4 not in {r["panorama"] for r in o.results} for o in cp1)  # merged with 1
     # one ranking per crop, kind and variant: 2 widths x 1 crop x the panorama's kinds
-    assert len(seen) == 2 * sum(len(h.truths) for h in ev.sample) == len(outcomes)
+    assert len(seen) == 2 * sum(len(h.truths) for h in ev.sample + ev.absent) == len(outcomes)
 
 
 def test_every_variant_ranks_the_same_crops_and_is_decided(world):
@@ -158,7 +162,8 @@ def test_the_state_file_resumes(world):
     ev = _evaluation(world, seed=4, max_panoramas=3)
     first = ev.run()
     lines = ev.state.path.read_text().splitlines()
-    assert len(lines) == 3 and first.database["n_evaluated_now"] == 3
+    # 3 with a neighbour + 1 without (absent-place): one line each.
+    assert len(lines) == 4 and first.database["n_evaluated_now"] == 4
 
     def refuse(query, candidates):
         raise AssertionError("a done panorama was evaluated again")
@@ -166,13 +171,13 @@ def test_the_state_file_resumes(world):
     again = _evaluation(world, seed=4, max_panoramas=3, variants=[RankingVariant("default", refuse)])
     assert again.state.path == ev.state.path
     report = again.run()
-    assert report.database["n_resumed"] == 3 and report.database["n_evaluated_now"] == 0
+    assert report.database["n_resumed"] == 4 and report.database["n_evaluated_now"] == 0
     assert [o.to_dict() for o in report.outcomes] == [o.to_dict() for o in first.outcomes]
     # a line cut short by a crash: that panorama alone is done again
-    ev.state.path.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    ev.state.path.write_text("\n".join(lines[:3]) + "\n" + lines[3][: len(lines[3]) // 2])
     redo = _evaluation(world, seed=4, max_panoramas=3).run()
     assert redo.database["n_evaluated_now"] == 1
-    assert len(ev.state.path.read_text().splitlines()) == 4  # the torn line, then a whole one
+    assert len(ev.state.path.read_text().splitlines()) == 5  # the torn line, then a whole one
     # other parameters: another state file
     assert _evaluation(world, seed=5, max_panoramas=3).state.path != ev.state.path
 
@@ -201,12 +206,15 @@ def test_panoloc_eval_self_writes_the_report(world, monkeypatch, capsys):
     finally:
         get_settings.cache_clear()
     assert limited == [3]  # the unknown variant was refused before any work
-    assert "self-evaluation of 6 panoramas" in out and "| cross-time | 640 | default |" in out
+    assert "self-evaluation of 6 panoramas" in out and "1 without one (absent-place)" in out
+    assert "| cross-time | 640 | default |" in out
     report = json.loads((settings.data_dir / "stats" / "accuracy.json").read_text())
     assert report["parameters"]["seed"] == 6 and report["parameters"]["neighbour_radius_m"] == 30
     assert {r["kind"] for r in report["rows"]} == {SAME_CAPTURE, CROSS_TIME, CROSS_POSITION}
     outcomes = json.loads((settings.data_dir / report["outcomes_file"]).read_text())["outcomes"]
-    assert sum(r["n_crops"] for r in report["rows"]) == len(outcomes)
+    # The table's rows: every crop but the absent-place ones (no recall to report).
+    assert sum(r["n_crops"] for r in report["rows"]) == len(
+        [o for o in outcomes if o["kind"] != ABSENT_PLACE])
     key = report["parameters"]["state_key"]
     assert state_path(settings.data_dir, key).is_file()
 
@@ -231,5 +239,6 @@ def test_a_variant_may_rank_each_held_out_panorama_with_its_own_fit(world):
     ev = _evaluation(world, seed=7, max_panoramas=2,
                      variants=[default, RankingVariant("fit-without-it", never, leave_out)])
     report = ev.run()
-    assert prepared == [h.panorama_id for h in ev.sample]  # once each, in sample order
+    # once each, in sample order (the absent-place ones last)
+    assert prepared == [h.panorama_id for h in ev.sample + ev.absent]
     assert ranked_for == [o.panorama_id for o in report.outcomes if o.variant == "fit-without-it"]

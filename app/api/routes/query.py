@@ -115,6 +115,7 @@ async def query(
     answer = await run_in_threadpool(
         search.locate, session, settings, model, index, cache, photo,
         top_n=top_n, fov_deg=fov_deg, prior=prior, learned_whitening=learned.current(),
+        calibration=learned.calibration(),
     )
     metrics.observe_query_stages(answer.timings_ms.model_dump())
     return answer

@@ -86,7 +86,8 @@ def _print_report(report) -> None:
     db = report.database
     print(f"self-evaluation of {db['n_sampled']} panoramas (of {db['n_with_neighbours']} with a "
           f"neighbour within {report.parameters['neighbour_radius_m_used']:g} m, "
-          f"{report.parameters['neighbour_radius_source']}; {db['n_indexed']} indexed), "
+          f"{report.parameters['neighbour_radius_source']}; {db['n_indexed']} indexed) and "
+          f"{db.get('n_absent_sampled', 0)} without one (absent-place), "
           f"{db['n_evaluated_now']} evaluated now, {db['n_resumed']} resumed, "
           f"{report.wall_s:.1f} s")
     print(report.table_markdown)
@@ -134,8 +135,7 @@ def run_learn_command(args: argparse.Namespace) -> int:
         return 2
     finally:
         engine.dispose()
-    if outcome.report is not None:
-        _print_report(outcome.report)
+    _print_report(outcome.report)
     state = outcome.state
     print(f"learned whitening: {outcome.n_pairs} matching window pairs; "
           f"{(state.decision or {}).get('reason')}")

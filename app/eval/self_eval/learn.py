@@ -1,6 +1,7 @@
 """Learn the database's whitening and let the self-evaluation decide whether it is used
 (issue 19): ``panoloc eval learn`` and the API's background learner call `learn`.
 
+0. Also: the confidence calibrated on the database (`calibrate`), from the same run.
 1. Mine matching window pairs of neighbouring panoramas from the stored descriptors
    (`app.services.learned.mine_pairs`, in the index's search space) and fit
    `LearnedWhitening` (``learned_shrinkage``, ``learned_dim``). Fewer than
@@ -31,7 +32,7 @@ from sqlalchemy.orm import Session
 from app.core.config import Settings
 from app.eval.self_eval.report import SelfEvalReport, write_report
 from app.eval.self_eval.run import SelfEvalConfig, run_self_eval
-from app.eval.self_eval.sampling import HeldOut
+from app.eval.self_eval.sampling import ABSENT_PLACE, HeldOut
 from app.eval.self_eval.variants import (
     RankingVariant,
     VariantContext,
@@ -43,6 +44,8 @@ from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.services.learned import LearnedState, LearnedStore, PairSet, PanoramaPosition, mine_pairs
 from app.services.model import VisionModel
+from app.vision.confidence import DEFAULT_CALIBRATION, Calibration, calibration_to_dict
+from app.vision.confidence_fit import refit
 from app.vision.whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
@@ -116,10 +119,11 @@ register_variant(LEARNED_VARIANT, _learned_factory)
 
 @dataclass
 class LearnOutcome:
-    """What `learn` did: the state written, the report (None when nothing was evaluated)."""
+    """What `learn` did: the state written, the self-evaluation's report (the baseline
+    alone when there was no fit to compare)."""
 
     state: LearnedState
-    report: SelfEvalReport | None
+    report: SelfEvalReport
     n_pairs: int
 
 
@@ -138,9 +142,13 @@ def learn(settings: Settings, engine: Engine, model: VisionModel, index: Panoram
                   f"{settings.learned_radius_m:g} m, {settings.learned_pairs}), fewer than "
                   f"{settings.learned_min_pairs}: today's ranking kept")
         logger.info("learned whitening: %s", reason)
+        report = run_self_eval(settings, engine, model, index, config, progress=progress)
+        write_report(report, settings.data_dir)
+        calibration = calibrate(report, report.variants[0], settings.confidence_prior_present)
         state = store.commit(None, {"reason": reason, "use_learned": False, "n_pairs": n_pairs,
-                                    "decided_at": _now()}, use_new=False, n_ready=n_ready)
-        return LearnOutcome(state, None, n_pairs)
+                                    "decided_at": _now()}, use_new=False, n_ready=n_ready,
+                             calibration=calibration_to_dict(calibration))
+        return LearnOutcome(state, report, n_pairs)
     with Session(engine) as session:
         from app.eval.self_eval.variants import service_rank_options
 
@@ -154,10 +162,27 @@ def learn(settings: Settings, engine: Engine, model: VisionModel, index: Panoram
     fit_id = store.save_fit(fit)
     record = {**asdict(decision), "use_learned": bool(decision.use_variant), "n_pairs": n_pairs,
               "fit_provenance": fit.provenance}
-    state = store.commit(fit_id, record, use_new=bool(decision.use_variant), n_ready=n_ready)
+    in_use = LEARNED_VARIANT if decision.use_variant else report.variants[0]
+    calibration = calibrate(report, in_use, settings.confidence_prior_present)
+    state = store.commit(fit_id, record, use_new=bool(decision.use_variant), n_ready=n_ready,
+                         calibration=calibration_to_dict(calibration))
     logger.info("learned whitening decision: %s (fit %s %s)", decision.reason, fit_id,
                 "in use" if state.active_fit == fit_id else "not used")
     return LearnOutcome(state, report, n_pairs)
+
+
+def calibrate(report: SelfEvalReport, variant: str, prior_present: float) -> Calibration:
+    """The confidence calibrated on this database (`app.vision.confidence_fit.refit`, the
+    built-in fit as the prior): the coefficients on the top results of ``variant``'s crops of
+    places the database holds (every kind but absent-place), the background and presence
+    factor on the best scores of its absent-place crops (held-out panoramas without a
+    neighbour: photos of places the database does not hold)."""
+    mine = [o for o in report.outcomes if o.variant == variant]
+    records = [r for o in mine if o.kind != ABSENT_PLACE for r in o.results]
+    absent = [o.top1_score for o in mine if o.kind == ABSENT_PLACE and o.top1_score is not None]
+    prior = replace(DEFAULT_CALIBRATION, prior_present=prior_present)
+    return refit(records, absent, prior,
+                 source=f"refit on this database's self-evaluation of {report.created_at}")
 
 
 def due(settings: Settings, store: LearnedStore, n_ready: int) -> bool:

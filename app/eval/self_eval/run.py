@@ -44,9 +44,12 @@ from app.eval.self_eval.outcomes import CropOutcome, summarize
 from app.eval.self_eval.report import SelfEvalReport
 from app.eval.self_eval.sampling import (
     HeldOut,
+    ABSENT_PLACE,
+    KINDS,
     PanoramaPoint,
     Truth,
     auto_radius_m,
+    sample_absent,
     sample_held_out,
 )
 from app.eval.self_eval.variants import (
@@ -70,7 +73,7 @@ from app.vision.ranking import RankedCandidate
 logger = logging.getLogger(__name__)
 
 #: Bumped when what a state line means changes (old state files are then not resumed).
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: absent-place held-outs too
 #: Per-result records kept per outcome (as `app.eval.report.RESULTS_KEPT`).
 RESULTS_KEPT = 10
 
@@ -198,6 +201,8 @@ class SelfEvaluation:
             self.radius_source = "auto"
         self.sample, self.n_with_neighbours = sample_held_out(
             points, config.max_panoramas, config.seed, self.radius_m, config.position_merge_m)
+        # And photos of places the database does not hold (the confidence's background).
+        self.absent = sample_absent(points, config.max_panoramas, config.seed, self.radius_m)
         self.images = ImageStore(settings)
         self.source = CandidateSource(index, PanoramaCache(self.images, max_items=8), self.rows,
                                       model.pano_width_px, self.options, config.position_merge_m)
@@ -236,11 +241,12 @@ class SelfEvaluation:
     def run(self, progress: bool = False) -> SelfEvalReport:
         started = time.perf_counter()
         done = self.state.load()
-        todo = [h for h in self.sample if h.panorama_id not in done]
-        resumed = len(self.sample) - len(todo)
+        everyone = self.sample + self.absent
+        todo = [h for h in everyone if h.panorama_id not in done]
+        resumed = len(everyone) - len(todo)
         if resumed:
             logger.info("self-evaluation: %d of %d panoramas done in an earlier run (%s)",
-                        resumed, len(self.sample), self.state.path)
+                        resumed, len(everyone), self.state.path)
         for held in tqdm(todo, desc="self-evaluation", unit="pano", disable=not progress):
             try:
                 outcomes, note = self.evaluate(held), None
@@ -251,7 +257,7 @@ class SelfEvaluation:
                 outcomes, note = [], f"skipped: {message}"
             self.state.append(held.panorama_id, outcomes, note)
             done[held.panorama_id] = outcomes
-        outcomes = [o for h in self.sample for o in done.get(h.panorama_id, [])]
+        outcomes = [o for h in everyone for o in done.get(h.panorama_id, [])]
         names = [v.name for v in self.variants]
         by_variant = {n: [o for o in outcomes if o.variant == n] for n in names}
         decisions = [decide(by_variant[names[0]], by_variant[n]) for n in names[1:]]
@@ -265,10 +271,11 @@ class SelfEvaluation:
                         "model": self.model.name, "model_fingerprint": self.model.fingerprint_hash,
                         "state_key": self.key},
             database={"n_indexed": self.n_ready, "n_with_neighbours": self.n_with_neighbours,
-                      "n_sampled": len(self.sample), "n_evaluated_now": len(todo),
+                      "n_sampled": len(self.sample), "n_absent_sampled": len(self.absent),
+                      "n_evaluated_now": len(todo),
                       "n_resumed": resumed,
-                      "n_kinds": {k: sum(k in h.truths for h in self.sample)
-                                  for k in ("same-capture", "cross-time", "cross-position")}},
+                      "n_kinds": {k: sum(k in h.truths for h in everyone)
+                                  for k in (*KINDS, ABSENT_PLACE)}},
             variants=names, rows=summarize(outcomes, names, self.config.widths_px),
             decisions=decisions, outcomes=outcomes,
         )

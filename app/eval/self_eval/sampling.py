@@ -35,6 +35,12 @@ from app.core.geo import median_nearest_neighbour_m
 from app.core.geo import neighbours_within as geo_neighbours_within
 
 SAME_CAPTURE, CROSS_TIME, CROSS_POSITION = "same-capture", "cross-time", "cross-position"
+#: A held-out panorama WITHOUT a neighbour, left out: a photo of a place the database does not
+#: hold (no positive). Not a recall kind: its best scores are the database's background for
+#: the confidence (`app.eval.self_eval.learn.calibrate`).
+ABSENT_PLACE = "absent-place"
+#: Absent-place panoramas sampled, as a share of the held-out sample's size.
+ABSENT_SHARE = 0.25
 KINDS = (SAME_CAPTURE, CROSS_TIME, CROSS_POSITION)
 CROSS_KINDS = (CROSS_TIME, CROSS_POSITION)
 
@@ -137,3 +143,16 @@ def sample_held_out(points: Sequence[PanoramaPoint], max_panoramas: int, seed: i
         near = tuple(neighbours[pid])
         sample.append(HeldOut(pid, near, truths_for(by_id[pid], near, by_id, merge_m)))
     return sample, len(eligible)
+
+
+def sample_absent(points: Sequence[PanoramaPoint], max_panoramas: int, seed: int,
+                  radius_m: float) -> list[HeldOut]:
+    """Up to ``ABSENT_SHARE x max_panoramas`` panoramas with NO neighbour within ``radius_m``
+    (seeded), each to be left out: `ABSENT_PLACE`."""
+    neighbours = neighbours_within(points, radius_m)
+    alone = sorted(pid for pid, near in neighbours.items() if not near)
+    n = min(len(alone), max(1, int(ABSENT_SHARE * max_panoramas)))
+    order = np.random.default_rng(seed + 1).permutation(len(alone))[:n]
+    return [HeldOut(alone[int(k)], (), {ABSENT_PLACE: Truth(positives=frozenset(),
+                                                             dropped=frozenset({alone[int(k)]}))})
+            for k in order]
