@@ -191,9 +191,11 @@ class QueryResultPublic(BaseModel):
     heading_deg: float = Field(description="Compass heading of the match, [0, 360), 0 = north.")
     fov_deg: float = Field(description="Horizontal FOV of the matching window.")
     confidence: float = Field(
-        description="Calibrated probability, [0, 1], that this position is the right place "
-        "(from the score's margin over the other top-10 scores, the verification and the "
-        "neighbour evidence; calibrated on the cross-capture and sanity benchmarks)."
+        description="Calibrated probability, [0, 1], that this position is the right place: "
+        "P(the database holds the photo's place | the best score against the database's "
+        "background) x P(right | held; from the score's margin over the other top-10 scores, "
+        "the verification and the neighbour evidence); calibrated on the cross-capture and "
+        "sanity benchmarks and their absent-place variant."
     )
     heading_margin: float = Field(
         description="How much the best heading's window score beats the best one >= 30 deg "
@@ -236,6 +238,8 @@ class QueryResponsePublic(BaseModel):
                     "fov_deg": 90.0,
                     "fov_source": "default",
                     "n_panoramas": 49,
+                    "best_match_above_background": True,
+                    "note": None,
                 }
             ]
         }
@@ -247,6 +251,16 @@ class QueryResponsePublic(BaseModel):
     fov_deg: float = Field(description="Horizontal FOV assumed for the query photo.")
     fov_source: Literal["request", "exif", "default"]
     n_panoramas: int = Field(description="Panoramas in the index when the query ran.")
+    best_match_above_background: bool | None = Field(
+        None, description="Whether the best match's score stands above the database's "
+        "background, the best score of photos of places the database does not hold (beyond "
+        "its one-sided 95 % quantile); false: the place may not be in the database (every "
+        "confidence is then low too); null without results.",
+    )
+    note: str | None = Field(
+        None, description="Set when the answer needs a word of caution, e.g. that the best "
+        "match is no better than the database's background.",
+    )
 
 
 class HealthPublic(BaseModel):
@@ -267,6 +281,8 @@ class ReadinessPublic(BaseModel):
 
     status: Literal["ready", "not ready"]
     checks: dict[str, str] = Field(description='Each part: "ok" or what is wrong.')
+    learned_whitening: LearnedWhiteningPublic | None = Field(
+        None, description="Detail, not a check: the learned whitening in use, if any.")
 
 
 class ErrorPublic(BaseModel):
@@ -306,3 +322,86 @@ class ValidationErrorPublic(ErrorPublic):
     )
 
     errors: list[FieldErrorPublic] | None = None
+
+
+# --- the self-evaluation (GET /stats/accuracy) -------------------------------------------------
+
+
+class AccuracyRowPublic(BaseModel):
+    """One kind of the self-evaluation at one crop width under one ranking variant."""
+
+    kind: Literal["same-capture", "cross-time", "cross-position"]
+    width_px: int = Field(description="Width of the query crops (px).")
+    variant: str = Field(description='The ranking compared ("default": the service\'s own).')
+    n_crops: int
+    n_panoramas: int = Field(description="Held-out panoramas the crops came from.")
+    r_at_1: float = Field(description="Share of crops whose first position is right (0-1).")
+    r_at_1_ci95: tuple[float, float] = Field(description="Wilson 95% interval of r_at_1.")
+    r_at_5: float = Field(description="Share of crops with a right position in the first 5.")
+    r_at_5_ci95: tuple[float, float]
+
+
+class AccuracyKindComparisonPublic(BaseModel):
+    """A decision's paired numbers on one kind: crops ranked by both, R@1 of each, the crops
+    only the variant got right (``wins``) or only the baseline (``losses``), and the exact
+    one-sided sign test's p of "better" and "worse"."""
+
+    kind: str
+    n_crops: int
+    baseline_r_at_1: float
+    variant_r_at_1: float
+    wins: int
+    losses: int
+    discordant: int
+    p_better: float
+    p_worse: float
+    wins_beyond_noise: bool
+    loses_beyond_noise: bool
+
+
+class AccuracyDecisionPublic(BaseModel):
+    """Whether a ranking variant beat the baseline on this database, why, and when."""
+
+    baseline: str
+    variant: str
+    use_variant: bool
+    reason: str
+    decided_at: datetime
+    kinds: list[AccuracyKindComparisonPublic]
+
+
+class LearnedWhiteningPublic(BaseModel):
+    """The database's learned whitening (`PANOLOC_LEARNED_WHITENING`): whether a fit is in
+    use, what it was learned from, and the self-evaluation's decision that put it there or
+    kept it out."""
+
+    mode: Literal["auto", "on", "off"]
+    in_use: bool = Field(description="A fit is blended into the ranking's window scores now.")
+    confidence_calibration: str | None = Field(
+        None, description="Where `confidence`'s calibration comes from when it is this "
+        "database's own (its self-evaluation); null: the built-in one.")
+    fit: str | None = Field(None, description="The fit in use (auto) or the latest (on).")
+    provenance: dict | None = Field(
+        None, description="What the fit in use was learned from: pairs, panoramas, date.")
+    decision: str | None = Field(None, description="The latest decision, with its numbers.")
+    decided_at: str | None = None
+
+
+class AccuracyReportPublic(BaseModel):
+    """The latest self-evaluation (``panoloc eval self``): crops of held-out panoramas queried
+    against the rest of the database, per kind (same-capture: the stored panorama must be
+    found; cross-time: another date's capture of its place, same-date ones hidden;
+    cross-position: a capture at least the merge radius away), crop width and variant."""
+
+    created_at: datetime
+    wall_s: float = Field(description="Seconds the run that wrote this took.")
+    parameters: dict = Field(description="Seed, sample size, crops, radius, model.")
+    database: dict = Field(description="Panoramas indexed, with neighbours, sampled.")
+    variants: list[str]
+    rows: list[AccuracyRowPublic]
+    decisions: list[AccuracyDecisionPublic] = Field(
+        default_factory=list, description="Each variant after the first against the first.")
+    outcomes_file: str | None = Field(
+        None, description="The per-crop outcomes, relative to the data directory.")
+    learned_whitening: LearnedWhiteningPublic | None = Field(
+        None, description="The learned whitening's state now (filled by the service).")

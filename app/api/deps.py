@@ -26,6 +26,7 @@ from app.exceptions import (
 )
 from app.index import PanoramaIndex
 from app.services.admission import MemoryBudget, QueryGate
+from app.services.learned import LearnedHolder
 from app.services.metrics import Metrics
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache, RenderSlots
@@ -90,6 +91,10 @@ def get_view_cache(request: Request) -> PanoramaCache:
     return _state(request, "view_cache", "view cache")
 
 
+def get_learned(request: Request) -> LearnedHolder:
+    return _state(request, "learned", "learned whitening")
+
+
 def get_searchable_index(request: Request) -> PanoramaIndex:
     """The index, first brought up to date with the DB when the DB's ready set differs from
     the one it last synced (one aggregate query when nothing changed; README, "Ready
@@ -141,6 +146,7 @@ ViewCacheDep = Annotated[PanoramaCache, Depends(get_view_cache)]
 MemoryBudgetDep = Annotated[MemoryBudget, Depends(get_memory_budget)]
 QueryGateDep = Annotated[QueryGate, Depends(get_query_gate)]
 ViewSlotsDep = Annotated[RenderSlots, Depends(get_view_slots)]
+LearnedDep = Annotated[LearnedHolder, Depends(get_learned)]
 
 
 # --- API keys --------------------------------------------------------------------------------
@@ -204,6 +210,19 @@ def require_read_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) -
     _check_key(x_api_key, accepted, "PANOLOC_READ_API_KEY")
 
 
+def require_any_key(settings: SettingsDep, x_api_key: ApiKeyHeaderDep = None) -> None:
+    """Statistics about the database (GET /stats/accuracy): anonymous only when no key is set;
+    else any of them (read, query or write)."""
+    accepted = [key.get_secret_value()
+                for key in (settings.read_api_key, settings.query_api_key, settings.api_key)
+                if key is not None]
+    if not accepted:
+        return
+    _check_key(x_api_key, accepted,
+               "PANOLOC_READ_API_KEY, PANOLOC_QUERY_API_KEY or PANOLOC_API_KEY")
+
+
 WriteKeyDep = Depends(require_write_key)
 QueryKeyDep = Depends(require_query_key)
 ReadKeyDep = Depends(require_read_key)
+AnyKeyDep = Depends(require_any_key)

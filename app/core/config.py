@@ -24,6 +24,7 @@ from app.vision.panorama import ASPECT_TOLERANCE, PanoramaConfig
 from app.vision.pooling import GeM
 from app.vision.query import DEFAULT_QUERY_FOV_DEG
 from app.vision.ranking.candidates import RankOptions
+from app.vision.ranking.confidence import DEFAULT_PRIOR_PRESENT
 from app.vision.whitening import DEFAULT_DIM as DEFAULT_WHITENING_DIM
 from app.vision.windows import WindowConfig
 
@@ -218,6 +219,74 @@ class Settings(BaseSettings):
     fusion_correlation: float = Field(
         _RANK.fusion_correlation, ge=0, le=1,
         description="Share of a neighbour's evidence that repeats a candidate's own (0-1).",
+    )
+    confidence_prior_present: float = Field(
+        DEFAULT_PRIOR_PRESENT, gt=0, lt=1,
+        description="Share of queries whose place the database holds, assumed by confidence "
+        "(0-1 exclusive): its P(present | best score) factor, see app/vision/ranking/confidence.py.",
+    )
+
+    # --- self-evaluation (`panoloc eval self`, GET /stats/accuracy) ---------------------------
+    self_eval_max_panoramas: int = Field(
+        200, ge=1, le=100_000,
+        description="Self-evaluation: panoramas held out (sampled among those with a "
+        "neighbour), 1-100000.",
+    )
+    self_eval_crops_per_size: int = Field(
+        2, ge=1, le=50,
+        description="Self-evaluation: query crops per held-out panorama at each width (250 "
+        "and 640 px), 1-50.",
+    )
+    self_eval_seed: int = Field(
+        0, ge=0, le=2**32 - 1, description="Self-evaluation: seed of the sample and the crops."
+    )
+    self_eval_neighbour_radius_m: float = Field(
+        0.0, ge=0, le=1000,
+        description="Self-evaluation: panoramas this close (m) are neighbours, 0-1000; 0 = "
+        "auto: 0.9 x the median nearest-neighbour spacing, within 15-100 m.",
+    )
+
+    # --- learned whitening of the database (issue 19; app/services/learned.py) ----------------
+    learned_whitening: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Learned whitening from neighbouring captures: auto = used only when the "
+        "self-evaluation shows it wins (panoloc eval learn, or the background learner); on = "
+        "the latest fit whatever the decision; off = never.",
+    )
+    learned_weight: float = Field(
+        _RANK.learned_weight, ge=0, le=1,
+        description="Weight of the learned cosine in every window score (0-1).",
+    )
+    learned_shrinkage: float = Field(
+        0.1, ge=0, le=1,
+        description="Shrinkage of the pair-difference covariance toward the identity (0-1).",
+    )
+    learned_dim: int = Field(
+        0, ge=0, le=4096, description="Dimensions the learned whitening keeps; 0 = all."
+    )
+    learned_radius_m: float = Field(
+        15.0, gt=0, le=1000,
+        description="Panoramas this close (m) give the learned whitening its pairs (0-1000).",
+    )
+    learned_pairs: Literal["all", "cross-date"] = Field(
+        "all", description="Pairs from all neighbours, or only from captures of other dates."
+    )
+    learned_min_pairs: int = Field(
+        50, ge=1, le=10_000_000,
+        description="Fewer matching window pairs than this: no fit, today's ranking kept.",
+    )
+    learned_max_panorama_pairs: int = Field(
+        2000, ge=1, le=1_000_000,
+        description="Neighbouring panorama pairs read per fit at most (a seeded sample).",
+    )
+    learned_refit_share: float = Field(
+        0.1, gt=0, le=10,
+        description="Learn again when the ready count moved by this share since the last fit.",
+    )
+    learned_check_s: float = Field(
+        60.0, ge=0, le=86_400,
+        description="The API's background learner checks this often whether to learn (and "
+        "only while no upload is queued or processing); 0 = no background learner.",
     )
 
     # --- index -------------------------------------------------------------------------

@@ -57,6 +57,9 @@ class MethodSpec:
     n_views: int = 0
     window_config: WindowConfig | None = None
     whitening: bool = False
+    #: The database's learned whitening (`app.services.learned`) blended into the window
+    #: stage, fitted without each query's left-out panoramas.
+    learned: bool = False
     rank_options: RankOptions = field(default_factory=RankOptions)
     notes: str = ""
 
@@ -130,6 +133,13 @@ def method_specs(model: VisionModel, whitening_default: bool,
                    rank_options=replace(model.rank_options, rerank_blend=0.5),
                    notes="the optional re-ranking switched on: score = mean of window and "
                    "rendered-view scores for the top rerank_k"),
+        MethodSpec("learned", "default pipeline + learned whitening (forced on)", "sliding",
+                   window_config=wc, whitening=whitening_default, learned=True,
+                   rank_options=model.rank_options,
+                   notes="the database's learned whitening (pairs of neighbouring panoramas, "
+                   "PANOLOC_LEARNED_*) blended into every window score, fitted WITHOUT the "
+                   "query's left-out panoramas; the service uses it only where its "
+                   "self-evaluation shows it wins"),
     ]
     if keys is None:
         return specs

@@ -31,6 +31,7 @@ from app.vision.local.detection import (
 )
 from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
 from app.vision.local.verify_config import VerifyConfig
+from app.vision.ranking.confidence import Calibration
 from app.vision.panorama import (
     ASPECT_TOLERANCE,
     PanoramaConfig,
@@ -42,6 +43,7 @@ from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOptions
 from app.vision.ranking.localize import rank_candidates
+from app.vision.whitening import LearnedWhitening
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)
@@ -97,6 +99,8 @@ def rank_options_from_settings(settings: Settings) -> RankOptions:
                                    z_min=settings.verify_z_min),
         neighbour_fusion=settings.neighbour_fusion,
         fusion_correlation=settings.fusion_correlation,
+        learned_weight=settings.learned_weight,
+        calibration=Calibration(prior_present=settings.confidence_prior_present),
         # Panoramas the service merges into one position are not evidence for each other.
         fusion_min_m=settings.position_merge_m,
     )
@@ -281,6 +285,7 @@ class VisionModel:
         candidates: Sequence[Candidate],
         options: RankOptions | None = None,
         timings_ms: dict[str, float] | None = None,
+        learned_whitening: LearnedWhitening | None = None,
     ) -> list[RankedCandidate]:
         """`app.vision.ranking.localize.rank_candidates` with this model's backbone, pooling and
         panorama width, and its rank options unless ``options`` are given, on the torch
@@ -288,4 +293,5 @@ class VisionModel:
         return self.run(
             rank_candidates, query, candidates, self.rank_options if options is None else options,
             self.backbone, self.pooling, self.pano_width_px, timings_ms=timings_ms,
+            learned_whitening=learned_whitening,
         )

@@ -50,8 +50,14 @@ from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import ImageInfo, check_pixels, decode_image, probe_image
 from app.vision.query import choose_fov, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
+from app.vision.ranking.confidence import Calibration
+from app.vision.whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
+
+#: The answer's ``note`` when its best match is no better than the database's background.
+BACKGROUND_NOTE = ("the best match scores no higher than photos of places this database does "
+                   "not hold usually do: the place may not be in the database")
 
 #: How many times the candidate list is widened when grouping merged too many of them.
 MAX_WIDENINGS = 3
@@ -187,10 +193,14 @@ def locate(
     fov_deg: float | None = None,
     prior: GpsPrior | None = None,
     gate: QueryGate | None = None,
+    learned_whitening: LearnedWhitening | None = None,
+    calibration: Calibration | None = None,
 ) -> QueryResponsePublic:
     """Answer ``POST /query`` for the ``photo`` (the uploaded file's bytes). With ``gate``,
     the bytes the query will hold are reserved from its memory budget first, estimated from
-    the header (`OverloadedError`, a 503, when they do not fit)."""
+    the header (`OverloadedError`, a 503, when they do not fit). ``learned_whitening``: the
+    database's fit in use (`app.services.learned`), if any; ``calibration``: the confidence
+    calibrated on this database, if any (else the built-in)."""
     times = StageTimes()
     info = probe_image(photo)  # the header: size, mode, EXIF orientation and FOV
     check_pixels(info.width, info.height, settings.max_query_pixels, "PANOLOC_MAX_QUERY_PIXELS")
@@ -210,7 +220,8 @@ def locate(
                                min_size_px=decode_size)
         times.lap("decode")
         return _rank_query(session, settings, model, index, cache, decoded.rgb, times,
-                           top_n=top_n, fov=fov, fov_source=fov_source, prior=prior)
+                           top_n=top_n, fov=fov, fov_source=fov_source, prior=prior,
+                           learned_whitening=learned_whitening, calibration=calibration)
 
 
 def check_decode_bytes(settings: Settings, info: ImageInfo, decode_bytes: int) -> None:
@@ -253,6 +264,8 @@ def _rank_query(
     fov: float,
     fov_source: str,
     prior: GpsPrior | None,
+    learned_whitening: LearnedWhitening | None,
+    calibration: Calibration | None,
 ) -> QueryResponsePublic:
     """The decoded photo -> the answer: CNN, search, the ranking, positions."""
     query = model.describe_query(rgb, fov, fov_source, with_local=False)
@@ -270,6 +283,9 @@ def _rank_query(
         # The ranking scores only the windows of this FOV (when known): search only those.
         scoring_fov_deg = model.rank_options.scoring_fov_deg(query)
         options = model.rank_options
+        if calibration is not None:
+            options = replace(options, calibration=replace(
+                calibration, prior_present=options.calibration.prior_present))
         if options.neighbour_fusion:  # the neighbour radius follows the database's spacing
             options = replace(options, fusion_radius_m=fusion_radius_m(session))
         for _ in range(MAX_WIDENINGS + 1):
@@ -286,7 +302,8 @@ def _rank_query(
                 query = replace(query, local=local)
                 times.restart()  # its own time (overlapping the search) is "verify"
             stage_ms: dict[str, float] = {}
-            ranked = model.rank(query, candidates, options, timings_ms=stage_ms)
+            ranked = model.rank(query, candidates, options, timings_ms=stage_ms,
+                                learned_whitening=learned_whitening)
             times.lap("rank")
             if "verify" in stage_ms:  # reported under "verify"; "rank" is the other stages
                 times.move(stage_ms["verify"], "rank", "verify")
@@ -297,6 +314,9 @@ def _rank_query(
             n_candidates *= 4
     if local_job is not None:
         local_job.cancel()  # not needed after all (nothing to rank) and not started yet
+    # Whether the best match beats an absent place's best (app.vision.ranking.confidence).
+    background = (calibration or model.rank_options.calibration).background
+    above = background.above(positions[0].best.score) if positions else None
     return QueryResponsePublic(
         results=[_result(p, prior, fov) for p in positions[:top_n]],
         timings_ms=times.public(),
@@ -304,6 +324,8 @@ def _rank_query(
         fov_deg=fov,
         fov_source=fov_source,
         n_panoramas=index.n_panoramas,
+        best_match_above_background=above,
+        note=None if above is not False else BACKGROUND_NOTE,
     )
 
 

@@ -11,6 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
     MetricsDep,
+    LearnedDep,
     ModelDep,
     QueryGateDep,
     QueryKeyDep,
@@ -83,6 +84,7 @@ async def query(
     cache: ViewCacheDep,
     metrics: MetricsDep,
     gate: QueryGateDep,
+    learned: LearnedDep,
     image: Annotated[UploadFile, File(description="Perspective photo (JPEG/PNG/WebP)")],
     top_n: Annotated[
         int, Form(ge=1, le=100, description="Number of positions returned"), PLAIN_INTEGER
@@ -119,6 +121,7 @@ async def query(
     answer = await run_in_threadpool(
         search.locate, session, settings, model, index, cache, photo,
         top_n=top_n, fov_deg=fov_deg, prior=prior, gate=gate,
+        learned_whitening=learned.current(), calibration=learned.calibration(),
     )
     metrics.observe_query_stages(answer.timings_ms.model_dump())
     return answer
