@@ -67,6 +67,7 @@ def test_all_rows_in_one_run(dataset, settings, tmp_path, monkeypatch):
         "default pipeline without geometric verification",
         "default pipeline without neighbour fusion",
         "default pipeline + re-ranking by rendered views (blend 0.5)",
+        "default pipeline + learned whitening (forced on)",
     ]
     for r in summary.results:
         assert r.n_queries == 3 and r.extraction_s_per_pano > 0 and r.query_ms > 0

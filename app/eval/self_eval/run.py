@@ -204,8 +204,9 @@ class SelfEvaluation:
         # And photos of places the database does not hold (the confidence's background).
         self.absent = sample_absent(points, config.max_panoramas, config.seed, self.radius_m)
         self.images = ImageStore(settings.data_dir)
-        self.source = CandidateSource(index, PanoramaCache(self.images, max_pixels=settings.max_panorama_pixels), self.rows,
-                                      model.pano_width_px, self.options, config.position_merge_m)
+        cache = PanoramaCache(self.images, max_pixels=settings.max_panorama_pixels)
+        self.source = CandidateSource(index, cache, self.rows, model.pano_width_px, self.options,
+                                      config.position_merge_m)
         self.key = run_key(config, model.fingerprint_hash,
                            [f"{v.name}:{v.fingerprint}" if v.fingerprint else v.name
                             for v in self.variants])
