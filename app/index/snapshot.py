@@ -35,6 +35,7 @@ from typing import Any
 from app.core.files import atomic_write_bytes, fsync_file, sha256_file
 from app.exceptions import StorageError
 from app.index.backend import BackendKind, IndexBackend, StagedFile
+from app.index.whitening_file import load_whitening, save_whitening
 from app.vision.whitening import PCAWhitening
 
 logger = logging.getLogger(__name__)
@@ -112,7 +113,7 @@ def commit(index_dir: Path, staged: StagedSnapshot) -> None:
                 file.entry["sha256"] = sha256_file(file.part)
                 os.replace(file.part, file.final)
         if staged.whitening is not None:
-            staged.whitening.save(index_dir / WHITENING_NAME)  # atomic itself
+            save_whitening(staged.whitening, index_dir / WHITENING_NAME)  # atomic itself
             manifest["whitening_sha256"] = sha256_file(index_dir / WHITENING_NAME)
         atomic_write_bytes(index_dir / MANIFEST_NAME, json.dumps(manifest).encode())
     except OSError as exc:
@@ -159,7 +160,7 @@ def load(index_dir: Path, key: SnapshotKey, usable: list[int],
         try:
             if sha256_file(path) != manifest["whitening_sha256"]:
                 return "whitening file checksum mismatch"
-            whitening = PCAWhitening.load(path)
+            whitening = load_whitening(path)
         except (OSError, ValueError, KeyError) as exc:
             return f"unreadable whitening file ({exc})"
     try:

@@ -3,7 +3,8 @@
 ``apply(x) = normalize(diag(1 / sqrt(eigenvalues + eps)) @ V.T @ (x - mean))`` with ``V`` the
 top ``dim`` principal directions of the training descriptors (plain PCA when ``whiten`` is
 off). The same transform is applied to the database windows and to queries, so cosine
-scores stay comparable; it is saved beside the index as an ``.npz``.
+scores stay comparable; the index snapshot stores it as an ``.npz``
+(`app.index.whitening_file`: the file I/O stays out of the vision core).
 """
 
 from __future__ import annotations
@@ -12,13 +13,10 @@ import json
 import logging
 import threading
 from collections import OrderedDict
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from app.core.files import atomic_write  # stdlib only: keeps the vision core pure
-from app.exceptions import StorageError
 from app.vision.pooling import l2_normalize
 from app.vision.windows import WindowSet
 
@@ -135,29 +133,6 @@ class PCAWhitening:
             whiten=bool(np.asarray(arrays["whiten"])),
             eps=float(np.asarray(arrays["eps"])),
         )
-
-    def save(self, path: str | Path) -> Path:
-        """Write an ``.npz`` atomically (`app.core.files.atomic_write`: a temporary file in
-        the same folder, then rename); ``StorageError`` when it cannot be written."""
-        path = Path(path)
-        try:
-            with atomic_write(path) as f:
-                np.savez(f, **self.to_arrays())
-        except OSError as exc:
-            raise StorageError(f"cannot write whitening file {str(path)!r}: {exc}") from exc
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> PCAWhitening:
-        """Read a file written by :meth:`save`; ``ValueError`` when it is not one."""
-        path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as arrays:
-                return cls.from_arrays(arrays)
-        except FileNotFoundError:
-            raise
-        except (OSError, ValueError, KeyError) as exc:
-            raise ValueError(f"{str(path)!r} is not a whitening file: {exc}") from exc
 
 
 # --- Learned discriminative whitening from matching pairs ("Lw") ---------------------------

@@ -3,7 +3,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.exceptions import StorageError
 from app.vision.pooling import l2_normalize
 from app.vision.whitening import (
     LearnedWhitening,
@@ -62,22 +61,15 @@ def test_fit_is_deterministic_in_sign():
     np.testing.assert_allclose(a.apply(X), b.apply(X), atol=1e-5)
 
 
-def test_round_trip_arrays_and_file(tmp_path):
+def test_round_trip_arrays():
     X = _data()
     pca = PCAWhitening.fit(X, dim=12, whiten=True, eps=1e-7)
     again = PCAWhitening.from_arrays(pca.to_arrays())
     np.testing.assert_array_equal(again.apply(X), pca.apply(X))
-    path = pca.save(tmp_path / "sub" / "whitening.npz")
-    assert path.exists() and not list(path.parent.glob("*.tmp"))
-    loaded = PCAWhitening.load(path)
-    assert loaded.whiten and loaded.eps == 1e-7 and loaded.dim == 12
-    np.testing.assert_array_equal(loaded.apply(X), pca.apply(X))
-    # Saving again replaces the file.
-    PCAWhitening.fit(X, dim=3).save(path)
-    assert PCAWhitening.load(path).dim == 3
+    assert again.whiten and again.eps == 1e-7 and again.dim == 12
 
 
-def test_errors(tmp_path):
+def test_errors():
     with pytest.raises(ValueError, match="N >= 2"):
         PCAWhitening.fit(np.ones((1, 4)), dim=2)
     with pytest.raises(ValueError, match="NaN"):
@@ -87,16 +79,6 @@ def test_errors(tmp_path):
         pca.apply(np.ones((2, 5)))
     with pytest.raises(ValueError, match="lack"):
         PCAWhitening.from_arrays({"mean": np.zeros(3)})
-    bad = tmp_path / "bad.npz"
-    bad.write_bytes(b"not a zip file")
-    with pytest.raises(ValueError, match="not a whitening file"):
-        PCAWhitening.load(bad)
-    with pytest.raises(FileNotFoundError):
-        PCAWhitening.load(tmp_path / "missing.npz")
-    blocker = tmp_path / "file"
-    blocker.write_text("x")
-    with pytest.raises(StorageError, match="cannot write"):
-        pca.save(blocker / "w.npz")
 
 
 # --- learned whitening (Lw) ----------------------------------------------------------------
