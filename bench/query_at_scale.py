@@ -61,6 +61,29 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _install_learned_fit(settings, n_pairs: int = 200) -> None:
+    """A learned whitening of the seeded database in its data directory, in use: matching
+    window pairs of panoramas ``i`` and ``i + 1`` (the seeded copies are perturbations of one
+    extraction, so every pair matches), the mean and rotation from their windows. For its
+    COST in the ranking; its accuracy is measured by ``panoloc eval learn`` on real data."""
+    import numpy as np
+
+    from app.services.learned import LearnedStore
+    from app.storage import DescriptorStore
+    from app.vision.whitening import LearnedWhitening, matching_window_pairs
+
+    store = DescriptorStore(settings.data_dir)
+    windows = [store.load(pid).windows for pid in range(1, n_pairs + 2)]
+    pairs = [matching_window_pairs(a, b) for a, b in zip(windows, windows[1:])]
+    fit = LearnedWhitening.fit(np.concatenate([w.descriptors for w in windows]),
+                               np.concatenate([a for a, _ in pairs]),
+                               np.concatenate([b for _, b in pairs]), settings.learned_shrinkage,
+                               provenance={"source": "bench/query_at_scale.py --learned"})
+    learned = LearnedStore(settings.data_dir)
+    learned.commit(learned.save_fit(fit), {"reason": "bench: in use for its cost"}, use_new=True,
+                   n_ready=0)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--panoramas", type=int, default=10_000)
@@ -68,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-dir", type=Path, default=None, help="reuse a seeded directory")
     parser.add_argument("--local-features", choices=["real", "same", "none"], default="real",
                         help="local features stored with the seeded panoramas (see above)")
+    parser.add_argument("--learned", action="store_true",
+                        help="rank with a learned whitening in place (PANOLOC_LEARNED_WHITENING=on; "
+                        "a fit of the seeded windows, see _install_learned_fit): its cost")
     args = parser.parse_args(argv)
 
     import cv2
@@ -88,7 +114,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{time.perf_counter() - t0:.0f} s ({data_dir})")
 
     port = _free_port()
-    env = {**os.environ, "PANOLOC_DATA_DIR": str(data_dir)}
+    env = {**os.environ, "PANOLOC_DATA_DIR": str(data_dir), "PANOLOC_LEARNED_CHECK_S": "0"}
+    if args.learned:
+        _install_learned_fit(settings)
+        env["PANOLOC_LEARNED_WHITENING"] = "on"
+    else:
+        env["PANOLOC_LEARNED_WHITENING"] = "off"
     server = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -106,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit("server did not become ready")
             time.sleep(1)
         print(f"server ready in {time.perf_counter() - t0:.0f} s")
+        learned = httpx.get(f"{url}/readyz", timeout=5).json().get("learned_whitening") or {}
+        if bool(learned.get("in_use")) != args.learned:
+            raise SystemExit(f"the learned whitening is not as asked: {learned}")
         pano = cv2.imread(str(SHARED / "ph_potsdamer_platz.jpg"))[:, :, ::-1]
         rng = np.random.default_rng(0)
         photos = [encode_jpeg(render_perspective(pano, float(rng.uniform(-180, 180)), 0.0, 90.0, 640, 480))
@@ -136,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in rows.items():
             print(f"| {k} | {np.percentile(v, 50):.1f} | {np.percentile(v, 95):.1f} |")
         print(f"\nserver CPU time per query (all threads): {cpu_ms:.0f} ms")
-        suffix = "" if verifying else "_noverify"
+        suffix = ("" if verifying else "_noverify") + ("_learned" if args.learned else "")
         out = REPO / "bench" / "results" / f"query_at_scale_{n}{suffix}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         result = {k: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}

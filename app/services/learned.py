@@ -39,7 +39,7 @@ from app.core.files import atomic_write
 from app.common.geo import neighbours_within
 from app.exceptions import StorageError
 from app.vision.ranking.confidence import Calibration, calibration_from_dict
-from app.vision.whitening import LearnedWhitening, matching_window_pairs
+from app.vision.whitening import FitStatistics, LearnedWhitening, matching_window_pairs
 from app.vision.windows import WindowSet
 
 logger = logging.getLogger(__name__)
@@ -88,11 +88,12 @@ def neighbour_panorama_pairs(points: Sequence[PanoramaPosition], radius_m: float
 
 @dataclass
 class PairSet:
-    """Mined training data: matching window pairs ``a[k] ~ b[k]`` of panoramas ``owner_a[k]``
-    and ``owner_b[k]``; ``sample`` windows (of ``sample_owner``) for the mean and rotation."""
+    """Mined training data: the differences of matching window pairs (``diffs[k]`` = a window
+    of panorama ``owner_a[k]`` minus its match in ``owner_b[k]``, float32), the ``sample``
+    windows (of ``sample_owner``) for the mean and rotation, and their sums (`stats`), so a
+    fit without some panoramas subtracts only theirs."""
 
-    a: np.ndarray
-    b: np.ndarray
+    diffs: np.ndarray
     owner_a: np.ndarray
     owner_b: np.ndarray
     sample: np.ndarray
@@ -100,9 +101,12 @@ class PairSet:
     n_panorama_pairs: int
     settings: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        self.stats = FitStatistics.of(self.sample, self.diffs)
+
     @property
     def n_pairs(self) -> int:
-        return len(self.a)
+        return len(self.diffs)
 
     @property
     def panoramas(self) -> set[int]:
@@ -113,11 +117,13 @@ class PairSet:
         """The fit of these pairs, ``without`` panoramas' pairs and windows (a held-out
         panorama must not shape the fit it is evaluated on); None with fewer than
         ``min_pairs`` pairs left."""
-        keep = ~(np.isin(self.owner_a, list(without)) | np.isin(self.owner_b, list(without)))
-        if int(keep.sum()) < max(min_pairs, 1):
-            return None
-        rows = ~np.isin(self.sample_owner, list(without))
-        if int(rows.sum()) < 2:
+        gone = list(without)
+        pairs_out = np.isin(self.owner_a, gone) | np.isin(self.owner_b, gone)
+        rows_out = np.isin(self.sample_owner, gone)
+        stats = self.stats
+        if pairs_out.any() or rows_out.any():
+            stats = stats.minus(FitStatistics.of(self.sample[rows_out], self.diffs[pairs_out]))
+        if stats.n_pairs < max(min_pairs, 1) or stats.n_windows < 2:
             return None
         left = self.panoramas - set(without)
         provenance = {"n_panorama_pairs_read": self.n_panorama_pairs,
@@ -125,15 +131,17 @@ class PairSet:
                       "fitted_at": _now_iso(), **self.settings}
         if without:
             provenance["left_out"] = sorted(int(x) for x in without)
-        return LearnedWhitening.fit(self.sample[rows], self.a[keep], self.b[keep], shrinkage,
-                                    dim, provenance)
+        return LearnedWhitening.from_statistics(stats, shrinkage, dim, provenance)
 
 
 def mine_pairs(points: Sequence[PanoramaPosition], load_windows: Callable[[int], WindowSet | None],
                radius_m: float, pair_kind: str = "all", max_panorama_pairs: int = 2000,
                seed: int = 0) -> PairSet | None:
     """Mine `PairSet` from the ready panoramas ``points``; ``load_windows(id)`` gives a
-    panorama's windows in the search space (None: gone). None when no two are neighbours."""
+    panorama's windows in the search space (None: gone; a cache in front of the store is
+    the caller's: each panorama is asked for once per pair it is in). None when no two are
+    neighbours. Memory: the pair differences (float32) and at most ``SAMPLE_WINDOWS_MAX``
+    sample windows, never the panoramas' windows all at once."""
     pairs = neighbour_panorama_pairs(points, radius_m, pair_kind)
     if not pairs:
         return None
@@ -141,36 +149,39 @@ def mine_pairs(points: Sequence[PanoramaPosition], load_windows: Callable[[int],
     if len(pairs) > max_panorama_pairs:
         chosen = np.sort(rng.choice(len(pairs), max_panorama_pairs, replace=False))
         pairs = [pairs[k] for k in chosen]
-    cache: dict[int, WindowSet | None] = {}
+    paired = {pid for a, b, _ in pairs for pid in (a, b)}
+    others = [p.id for p in points if p.id not in paired]
+    extra = [others[int(k)] for k in rng.permutation(len(others))[:SAMPLE_PANORAMAS]]
+    # Each sampled panorama gives at most this many windows (a seeded choice) to the sample.
+    per_panorama = max(1, SAMPLE_WINDOWS_MAX // max(len(paired) + len(extra), 1))
+    sample, sample_owner, sampled = [], [], set()
 
     def windows(pid: int) -> WindowSet | None:
-        if pid not in cache:
-            cache[pid] = load_windows(pid)
-        return cache[pid]
+        ws = load_windows(pid)
+        if ws is not None and len(ws) and pid not in sampled:
+            sampled.add(pid)
+            rows = ws.descriptors
+            if len(rows) > per_panorama:
+                rows = rows[np.sort(rng.choice(len(rows), per_panorama, replace=False))]
+            sample.append(np.asarray(rows, dtype=np.float32))
+            sample_owner.append(np.full(len(rows), pid))
+        return ws
 
-    a, b, owner_a, owner_b = [], [], [], []
+    diffs, owner_a, owner_b = [], [], []
     for id_a, id_b, _ in pairs:
         wa, wb = windows(id_a), windows(id_b)
         if wa is None or wb is None:
             continue
         xa, xb = matching_window_pairs(wa, wb)
-        a.append(xa)
-        b.append(xb)
+        diffs.append((xa - xb).astype(np.float32))
         owner_a.append(np.full(len(xa), id_a))
         owner_b.append(np.full(len(xb), id_b))
-    others = [p.id for p in points if p.id not in cache]
-    for k in rng.permutation(len(others))[:SAMPLE_PANORAMAS]:
-        windows(others[int(k)])
-    loaded = [(pid, ws) for pid, ws in cache.items() if ws is not None and len(ws)]
-    if not a or not loaded:
+    for pid in extra:
+        windows(pid)
+    if not diffs or not sample:
         return None
-    sample = np.concatenate([ws.descriptors for _, ws in loaded]).astype(np.float32)
-    sample_owner = np.concatenate([np.full(len(ws), pid) for pid, ws in loaded])
-    if len(sample) > SAMPLE_WINDOWS_MAX:
-        keep = np.sort(rng.choice(len(sample), SAMPLE_WINDOWS_MAX, replace=False))
-        sample, sample_owner = sample[keep], sample_owner[keep]
-    return PairSet(np.concatenate(a), np.concatenate(b), np.concatenate(owner_a),
-                   np.concatenate(owner_b), sample, sample_owner, len(pairs),
+    return PairSet(np.concatenate(diffs), np.concatenate(owner_a), np.concatenate(owner_b),
+                   np.concatenate(sample), np.concatenate(sample_owner), len(pairs),
                    {"radius_m": float(radius_m), "pairs": pair_kind})
 
 

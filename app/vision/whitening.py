@@ -13,6 +13,7 @@ import json
 import logging
 import threading
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -155,6 +156,31 @@ def mutual_nearest_pairs(a: np.ndarray, b: np.ndarray, min_cosine: float = 0.0
     return i[keep].astype(np.int64), j[keep].astype(np.int64)
 
 
+@dataclass(frozen=True)
+class FitStatistics:
+    """What a `LearnedWhitening` is learned from, as sums (so a panorama's part can be taken
+    out without the rest: `minus`): the pair differences' outer products and count, the
+    descriptors' sum, outer products and count (float64)."""
+
+    diff_outer: np.ndarray  # D x D: sum of d d^T over the pairs' differences
+    n_pairs: int
+    window_sum: np.ndarray  # D
+    window_outer: np.ndarray  # D x D: sum of x x^T
+    n_windows: int
+
+    @classmethod
+    def of(cls, windows: np.ndarray, diffs: np.ndarray) -> FitStatistics:
+        X = np.asarray(windows, dtype=np.float64)
+        dd = np.asarray(diffs, dtype=np.float64)
+        return cls(dd.T @ dd, len(dd), X.sum(axis=0), X.T @ X, len(X))
+
+    def minus(self, other: FitStatistics) -> FitStatistics:
+        return FitStatistics(self.diff_outer - other.diff_outer, self.n_pairs - other.n_pairs,
+                             self.window_sum - other.window_sum,
+                             self.window_outer - other.window_outer,
+                             self.n_windows - other.n_windows)
+
+
 #: Candidates' window norms a `LearnedWhitening` remembers (~0.6 KB each at 144 windows).
 NORM_CACHE_ITEMS = 20_000
 
@@ -218,19 +244,31 @@ class LearnedWhitening:
                              f"got {A.shape} and {B.shape}")
         if not (np.isfinite(X).all() and np.isfinite(A).all() and np.isfinite(B).all()):
             raise ValueError("learned whitening training descriptors contain NaN or inf")
+        stats = FitStatistics.of(X, A - B)
+        return cls.from_statistics(stats, shrinkage, dim, provenance)
+
+    @classmethod
+    def from_statistics(cls, stats: FitStatistics, shrinkage: float = 0.1,
+                        dim: int | None = None, provenance: dict[str, Any] | None = None
+                        ) -> LearnedWhitening:
+        """The fit of `FitStatistics` (what `fit` computes from its arrays; a caller that
+        leaves panoramas out subtracts theirs: `FitStatistics.minus`)."""
         if not 0.0 <= shrinkage <= 1.0:
             raise ValueError(f"shrinkage must be in [0, 1], got {shrinkage!r}")
         if dim is not None and not 1 <= dim:
             raise ValueError(f"dim must be >= 1, got {dim}")
-        diff = A - B
-        c_s = diff.T @ diff / len(diff)
+        if stats.n_pairs < 1 or stats.n_windows < 2:
+            raise ValueError(f"learned whitening needs a pair and 2 descriptors, got "
+                             f"{stats.n_pairs} and {stats.n_windows}")
+        d = len(stats.window_sum)
+        c_s = stats.diff_outer / stats.n_pairs
         scale = max(float(np.trace(c_s)) / d, 1e-12)
         c_s = (1.0 - shrinkage) * c_s + shrinkage * scale * np.eye(d)
         val, vec = np.linalg.eigh((c_s + c_s.T) / 2)
         inv_sqrt = vec @ np.diag(1.0 / np.sqrt(np.maximum(val, 1e-12 * scale))) @ vec.T
-        mean = X.mean(axis=0)
-        Y = (X - mean) @ inv_sqrt  # inv_sqrt is symmetric
-        c_d = Y.T @ Y / max(len(Y) - 1, 1)
+        mean = stats.window_sum / stats.n_windows
+        cov = (stats.window_outer - stats.n_windows * np.outer(mean, mean)) / (stats.n_windows - 1)
+        c_d = inv_sqrt @ cov @ inv_sqrt  # the covariance of (x - mean) in the C_S'^-1/2 space
         val_d, vec_d = np.linalg.eigh((c_d + c_d.T) / 2)
         order = np.argsort(val_d)[::-1]
         out_dim = d if dim is None else min(int(dim), d)
@@ -238,7 +276,7 @@ class LearnedWhitening:
         # Deterministic signs: each direction's largest component is positive.
         signs = np.sign(rot[np.argmax(np.abs(rot), axis=0), np.arange(out_dim)])
         rot = rot * np.where(signs == 0, 1.0, signs)[None, :]
-        prov = {"n_pairs": int(len(A)), "shrinkage": float(shrinkage), "dim": int(out_dim)}
+        prov = {"n_pairs": int(stats.n_pairs), "shrinkage": float(shrinkage), "dim": int(out_dim)}
         prov.update(provenance or {})
         return cls(mean, rot.T @ inv_sqrt, prov)
 

@@ -45,7 +45,7 @@ def test_pairs_come_from_neighbours_in_the_search_space(world):  # noqa: F811
     # 1-2 (10 m), 1-3 (5 m), 1-4 (1 m), 2-4, 3-4, 2-3 and 5-6 (8 m) are within 15 m; 7 alone.
     assert pairs.panoramas == set(ids[:6])
     assert pairs.n_panorama_pairs == 7
-    assert pairs.a.shape == pairs.b.shape and pairs.n_pairs > 0
+    assert pairs.diffs.shape == (pairs.n_pairs, pairs.sample.shape[1]) and pairs.n_pairs > 0
 
 
 def test_too_few_pairs_keeps_todays_ranking(world, fresh):  # noqa: F811

@@ -78,6 +78,13 @@ def test_mine_pairs_reads_neighbours_and_fits_without_a_held_out_panorama():
     assert without.provenance["n_pairs"] == 24 and without.provenance["left_out"] == [2]
     assert without.provenance["n_panoramas_paired"] == 4
     assert not np.allclose(without.mean, fit.mean)
+    # Leaving a panorama out subtracts its sums: the same fit as from the arrays left.
+    keep = (pairs.owner_a != 2) & (pairs.owner_b != 2)
+    rows = pairs.sample_owner != 2
+    direct = LearnedWhitening.fit(pairs.sample[rows], pairs.diffs[keep],
+                                  np.zeros_like(pairs.diffs[keep]), 0.1)
+    np.testing.assert_allclose(without.projection, direct.projection, atol=1e-6)
+    np.testing.assert_allclose(without.mean, direct.mean, atol=1e-9)
     # Too few pairs left: no fit.
     assert pairs.fit(0.1, None, min_pairs=49) is None
     # No neighbours at all: nothing to learn from.

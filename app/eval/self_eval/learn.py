@@ -94,7 +94,7 @@ def learned_variant(model: VisionModel, options, pairs: PairSet, settings: Setti
         return ranking(pairs.fit(shrinkage, dim, min_pairs, frozenset({held.panorama_id})))
 
     blob = repr((pairs.n_pairs, pairs.n_panorama_pairs, sorted(pairs.panoramas),
-                 float(np.sum(pairs.a, dtype=np.float64)), shrinkage, dim, min_pairs,
+                 float(np.sum(pairs.diffs, dtype=np.float64)), shrinkage, dim, min_pairs,
                  options.learned_weight)).encode()
     return RankingVariant(LEARNED_VARIANT, ranking(fit), leave_out,
                           fingerprint=hashlib.sha256(blob).hexdigest()[:12])
