@@ -6,5 +6,5 @@ or the vision core (`panoloc --help` starts in a fraction of a second)."""
 METHOD_KEYS = (
     "views4", "views8", "paper-s2", "paper-s3", "wrap", "multi-fov", "whitening", "spatial",
     "heading-verify", "spatial-verify", "geometric", "default", "default-no-geometric",
-    "default-no-fusion", "rerank",
+    "default-no-fusion", "rerank", "learned",
 )
