@@ -85,6 +85,8 @@ def test_panoloc_serve_refuses_a_key_with_a_newline_with_a_clear_message(monkeyp
     finally:
         get_settings.cache_clear()
     assert not (tmp_path / "data").exists()
+
+
 @pytest.mark.parametrize("name, bad, bound", [
     ("self_eval_max_panoramas", 0, "greater than or equal to 1"),
     ("self_eval_max_panoramas", 100_001, "less than or equal to 100000"),
@@ -94,6 +96,24 @@ def test_panoloc_serve_refuses_a_key_with_a_newline_with_a_clear_message(monkeyp
     ("self_eval_neighbour_radius_m", 1e4, "less than or equal to 1000"),
 ])
 def test_self_evaluation_settings_are_refused_outside_their_range(name, bad, bound):
+    with pytest.raises(ValidationError, match=name) as info:
+        Settings(_env_file=None, **{name: bad})
+    assert bound in str(info.value)
+
+
+@pytest.mark.parametrize("name, bad, bound", [
+    ("learned_weight", 1.5, "less than or equal to 1"),
+    ("learned_shrinkage", -0.1, "greater than or equal to 0"),
+    ("learned_dim", -1, "greater than or equal to 0"),
+    ("learned_radius_m", 0.0, "greater than 0"),
+    ("learned_min_pairs", 0, "greater than or equal to 1"),
+    ("learned_max_panorama_pairs", 0, "greater than or equal to 1"),
+    ("learned_refit_share", 0.0, "greater than 0"),
+    ("learned_check_s", -1.0, "greater than or equal to 0"),
+    ("learned_whitening", "sometimes", "'auto', 'on' or 'off'"),
+    ("learned_pairs", "some", "'all' or 'cross-date'"),
+])
+def test_learned_whitening_settings_are_refused_outside_their_range(name, bad, bound):
     with pytest.raises(ValidationError, match=name) as info:
         Settings(_env_file=None, **{name: bad})
     assert bound in str(info.value)
