@@ -43,7 +43,7 @@ from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
 from app.services.admission import MIB, MemoryBudget, QueryGate
 from app.services.index_refresher import IndexRefresher
-from app.services.learned import LearnedHolder, LearnedStore
+from app.services.learned_state import LearnedHolder, LearnedStore
 from app.services.metrics import Metrics, status_counts
 from app.services.model import VisionModel
 from app.services.readiness import ReadinessMonitor

@@ -68,9 +68,9 @@ def _install_learned_fit(settings, n_pairs: int = 200) -> None:
     COST in the ranking; its accuracy is measured by ``panoloc eval learn`` on real data."""
     import numpy as np
 
-    from app.services.learned import LearnedStore
+    from app.services.learned_state import LearnedStore
     from app.storage import DescriptorStore
-    from app.vision.whitening import LearnedWhitening, matching_window_pairs
+    from app.vision.learned_whitening import LearnedWhitening, matching_window_pairs
 
     store = DescriptorStore(settings.data_dir)
     windows = [store.load(pid).windows for pid in range(1, n_pairs + 2)]

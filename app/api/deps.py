@@ -26,7 +26,7 @@ from app.exceptions import (
 )
 from app.index import PanoramaIndex
 from app.services.admission import MemoryBudget, QueryGate
-from app.services.learned import LearnedHolder
+from app.services.learned_state import LearnedHolder
 from app.services.metrics import Metrics
 from app.services.model import VisionModel
 from app.services.views import PanoramaCache, RenderSlots

@@ -1,2 +1,3 @@
 """What every layer may use, standing below both `app.core` and `app.vision`: `geo` (the one
-haversine, the database's spacing). Imports nothing from `app`."""
+haversine, the database's spacing), `clock` (the one UTC timestamp). Imports nothing from
+`app`."""

@@ -15,7 +15,8 @@ from app.vision.query import QueryFeatures
 from app.vision.ranking import confidence
 from app.vision.ranking.candidates import RankedCandidate, candidate_from
 from app.vision.ranking.fusion import fusion_radius_from_positions
-from app.vision.whitening import LearnedWhitening, PCAWhitening
+from app.vision.learned_whitening import LearnedWhitening
+from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowSet, nearest_fov
 
 

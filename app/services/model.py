@@ -43,7 +43,7 @@ from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOptions
 from app.vision.ranking.localize import rank_candidates
-from app.vision.whitening import LearnedWhitening
+from app.vision.learned_whitening import LearnedWhitening
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)

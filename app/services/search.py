@@ -51,7 +51,7 @@ from app.vision.imageio import ImageInfo, check_pixels, decode_image, probe_imag
 from app.vision.query import choose_fov, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
 from app.vision.ranking.confidence import Calibration
-from app.vision.whitening import LearnedWhitening
+from app.vision.learned_whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
 

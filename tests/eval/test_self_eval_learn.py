@@ -17,7 +17,7 @@ from app.eval.self_eval import learn as learn_mod
 from app.eval.self_eval.learn import BackgroundLearner, due, learn, mine_database_pairs
 from app.eval.self_eval.run import SelfEvalConfig
 from app.models import Panorama
-from app.services.learned import LearnedHolder, LearnedStore
+from app.services.learned_state import LearnedHolder, LearnedStore
 from tests.eval.test_self_eval_run import world  # noqa: F401 - the shared fixture
 
 CONFIG = SelfEvalConfig(max_panoramas=4, crops_per_size=1, seed=0, widths_px=(250,))

@@ -1,5 +1,6 @@
 """The database's learned whitening: pairs of neighbouring panoramas, the fit without a
-held-out panorama, the files and the switch (app/services/learned.py)."""
+held-out panorama (app/services/learned.py), the files and the switch
+(app/services/learned_state.py)."""
 
 from __future__ import annotations
 
@@ -9,15 +10,10 @@ import threading
 import numpy as np
 import pytest
 
-from app.services.learned import (
-    LearnedHolder,
-    LearnedStore,
-    PanoramaPosition,
-    mine_pairs,
-    neighbour_panorama_pairs,
-)
+from app.services.learned import PanoramaPosition, mine_pairs, neighbour_panorama_pairs
+from app.services.learned_state import LearnedHolder, LearnedStore
+from app.vision.learned_whitening import LearnedWhitening
 from app.vision.pooling import l2_normalize
-from app.vision.whitening import LearnedWhitening
 from app.vision.windows import WindowSet
 
 DAY1, DAY2 = dt.date(2020, 5, 1), dt.date(2021, 5, 1)

@@ -29,6 +29,7 @@ import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
+from app.common.clock import utc_now_iso
 from app.core.config import Settings
 from app.eval.self_eval.report import SelfEvalReport, write_report
 from app.eval.self_eval.run import SelfEvalConfig, run_self_eval
@@ -42,11 +43,12 @@ from app.eval.self_eval.variants import (
 from app.exceptions import StorageError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
-from app.services.learned import LearnedState, LearnedStore, PairSet, PanoramaPosition, mine_pairs
+from app.services.learned import PairSet, PanoramaPosition, mine_pairs
+from app.services.learned_state import LearnedState, LearnedStore
 from app.services.model import VisionModel
 from app.vision.ranking.confidence import DEFAULT_CALIBRATION, Calibration, calibration_to_dict
 from app.vision.ranking.confidence_fit import refit
-from app.vision.whitening import LearnedWhitening
+from app.vision.learned_whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
 
@@ -146,7 +148,7 @@ def learn(settings: Settings, engine: Engine, model: VisionModel, index: Panoram
         write_report(report, settings.data_dir)
         calibration = calibrate(report, report.variants[0], settings.confidence_prior_present)
         state = store.commit(None, {"reason": reason, "use_learned": False, "n_pairs": n_pairs,
-                                    "decided_at": _now()}, use_new=False, n_ready=n_ready,
+                                    "decided_at": utc_now_iso()}, use_new=False, n_ready=n_ready,
                              calibration=calibration_to_dict(calibration))
         return LearnOutcome(state, report, n_pairs)
     with Session(engine) as session:
@@ -195,12 +197,6 @@ def due(settings: Settings, store: LearnedStore, n_ready: int) -> bool:
         return True
     base = max(state.n_ready_at_fit, 1)
     return abs(n_ready - state.n_ready_at_fit) / base >= settings.learned_refit_share
-
-
-def _now() -> str:
-    import datetime as dt
-
-    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
 class BackgroundLearner:

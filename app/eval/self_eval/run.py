@@ -22,7 +22,6 @@ Bounded CPU: the work runs on the calling thread and the model's one torch threa
 
 from __future__ import annotations
 
-import datetime as dt
 import hashlib
 import json
 import logging
@@ -36,6 +35,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 from tqdm import tqdm
 
+from app.common.clock import utc_now_iso
 from app.core.config import Settings
 from app.eval.ranker import result_records
 from app.eval.self_eval.crops import WIDTHS_PX, Crop, render_crops
@@ -266,7 +266,7 @@ class SelfEvaluation:
             logger.info("self-evaluation decision, %s against %s: %s", d.variant, d.baseline,
                         d.reason)
         return SelfEvalReport(
-            created_at=_now_iso(), wall_s=round(time.perf_counter() - started, 2),
+            created_at=utc_now_iso(), wall_s=round(time.perf_counter() - started, 2),
             parameters={**asdict(self.config), "neighbour_radius_m_used": round(self.radius_m, 3),
                         "neighbour_radius_source": self.radius_source,
                         "model": self.model.name, "model_fingerprint": self.model.fingerprint_hash,
@@ -292,7 +292,3 @@ def run_self_eval(settings: Settings, engine: Engine, model: VisionModel, index:
     what ranks every crop; the first is the baseline every other is `decide`-d against."""
     config = config or SelfEvalConfig.from_settings(settings)
     return SelfEvaluation(settings, engine, model, index, config, variant_names, variants).run(progress)
-
-
-def _now_iso() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")

@@ -82,7 +82,7 @@ from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOption
 from app.vision.ranking.fusion import fusion_gains
 from app.vision.ranking.geometric_stage import geometric_verify_stage
 from app.vision.ranking.rendered_stages import Renderer, blend_stage, heading_verify_stage
-from app.vision.whitening import LearnedWhitening
+from app.vision.learned_whitening import LearnedWhitening
 from app.vision.windows import WindowSet, nearest_fov
 
 if TYPE_CHECKING:  # a type only: the backbones load torch
