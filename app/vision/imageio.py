@@ -24,10 +24,7 @@ from __future__ import annotations
 
 import io
 import logging
-import math
-import struct
 import warnings
-import zlib
 from dataclasses import dataclass
 
 import cv2
@@ -36,6 +33,19 @@ import simplejpeg
 from PIL import Image, UnidentifiedImageError
 
 from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
+from app.vision.exif import exif_fov_deg, header_exif
+from app.vision.exif import orientation as exif_orientation
+from app.vision.png_strips import (
+    ALPHA_BACKGROUND,
+    STRIP_BYTES_PER_PX,
+    STRIP_PIXELS,
+    PngHeader,
+    Reducer,
+    composite_on_background,
+    decode_png_strips,
+    read_png_header,
+    strip_rows,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -46,72 +56,12 @@ Image.MAX_IMAGE_PIXELS = HARD_MAX_PIXELS // 2
 #: PIL format names we accept -> the name we report.
 SUPPORTED_FORMATS = {"JPEG": "JPEG", "MPO": "JPEG", "PNG": "PNG", "WEBP": "WEBP"}
 
-#: Diagonal of the 36 x 24 mm film frame; "35 mm equivalent" focal lengths refer to it.
-FILM_35MM_DIAGONAL_MM = math.hypot(36.0, 24.0)
-
-# EXIF tags (numbers from the EXIF 2.32 standard).
-_TAG_ORIENTATION = 0x0112
-_IFD_EXIF = 0x8769
-_TAG_FOCAL_LENGTH = 0x920A
-_TAG_FOCAL_LENGTH_35MM = 0xA405
-_TAG_FOCAL_PLANE_X_RES = 0xA20E
-_TAG_FOCAL_PLANE_Y_RES = 0xA20F
-_TAG_FOCAL_PLANE_UNIT = 0xA210
-#: FocalPlaneResolutionUnit -> millimetres per unit (2 = inch is the default of the standard).
-_UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 1e-3}
-
-#: Background that transparent pixels are composited on (RGB).
-ALPHA_BACKGROUND = (255, 255, 255)
-
-#: Pixels (of the stored image) converted at once by the strip decoders: bounds their
-#: transient buffers (raw rows, 8-bit RGB, the composite's wider integers) to a few MB.
-STRIP_PIXELS = 1 << 18
-#: Bytes per pixel of a strip's transient buffers, at most (the estimate of `decode_bytes`).
-STRIP_BYTES_PER_PX = 48
 #: Bytes per stored pixel of PIL's full-size decode (PIL keeps RGB in 4 bytes a pixel) and
 #: of OpenCV's WebP decode (measured on 6000 x 6000: +111 MB lossy and opaque, reduced on the
 #: way out; +250 to +276 MB with alpha or lossless: libwebp's ARGB frame beside the BGRA copy).
 _PIL_BYTES_PER_PX = {"1": 1, "L": 1, "P": 1, "I;16": 2, "I;16B": 2, "I;16L": 2}
 _WEBP_LOSSY_OPAQUE_BYTES_PER_PX = 3.5
 _WEBP_BYTES_PER_PX = 8
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-#: PNG colour type -> channels (0 grey, 2 RGB, 3 palette, 4 grey + alpha, 6 RGBA).
-_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
-#: Bytes per pixel of a PNG's filter (1, 2, 3, 4) -> the 8-bit colour type with the same
-#: filter unit, which PIL decodes losslessly: the strips are unfiltered as that type.
-_PNG_PROXY_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}
-
-
-@dataclass(frozen=True)
-class PngHeader:
-    """What the strip decoder needs of a PNG: IHDR, the palette and transparency chunks,
-    the eXIf payload and the IDAT payloads (views into the upload, not copies)."""
-
-    width: int
-    height: int
-    bit_depth: int
-    color_type: int
-    interlaced: bool
-    palette: bytes | None
-    transparency: bytes | None
-    exif: bytes | None
-    idat: tuple[memoryview, ...]
-
-    @property
-    def filter_bytes_per_px(self) -> int:
-        return max(1, _PNG_CHANNELS[self.color_type] * self.bit_depth // 8)
-
-    @property
-    def row_bytes(self) -> int:
-        return (self.width * _PNG_CHANNELS[self.color_type] * self.bit_depth + 7) // 8
-
-    @property
-    def strip_decodable(self) -> bool:
-        """Non-interlaced, and its filter unit is that of an 8-bit type (all but 16-bit RGB
-        and RGBA, 6 and 8 bytes a pixel)."""
-        return not self.interlaced and self.filter_bytes_per_px in _PNG_PROXY_TYPE
-
 
 def _webp_lossy_opaque(data: bytes) -> bool:
     """A WebP whose image is a lossy VP8 frame without an alpha chunk (RIFF chunks)."""
@@ -123,42 +73,6 @@ def _webp_lossy_opaque(data: bytes) -> bool:
             break
         pos += 8 + ((int.from_bytes(data[pos + 4:pos + 8], "little") + 1) & ~1)
     return b"VP8 " in kinds and b"ALPH" not in kinds and b"ANMF" not in kinds
-
-
-def _png_header(data: bytes) -> PngHeader | None:
-    """Walk a PNG's chunks (no pixel is inflated); None where it is not a well-formed PNG of
-    a known colour type and depth (PIL then decodes it, or says why not)."""
-    view = memoryview(data)
-    if bytes(view[:8]) != _PNG_SIGNATURE:
-        return None
-    pos, ihdr, palette, transparency, exif, idat = 8, None, None, None, None, []
-    while pos + 8 <= len(data):
-        length, kind = struct.unpack(">I4s", view[pos:pos + 8])
-        payload = view[pos + 8:pos + 8 + length]
-        if len(payload) < length:
-            break  # truncated: the IDATs so far are what there is
-        if kind == b"IHDR" and length >= 13:
-            ihdr = struct.unpack(">IIBBBBB", payload[:13])
-        elif kind == b"PLTE":
-            palette = bytes(payload)
-        elif kind == b"tRNS":
-            transparency = bytes(payload)
-        elif kind == b"eXIf":
-            exif = bytes(payload)
-        elif kind == b"IDAT":
-            idat.append(payload)
-        elif kind == b"IEND":
-            break
-        pos += 12 + length
-    if ihdr is None:
-        return None
-    width, height, depth, color_type, _compression, _filter, interlace = ihdr
-    if color_type not in _PNG_CHANNELS or depth not in (1, 2, 4, 8, 16) or width < 1 or height < 1:
-        return None
-    if (color_type in (2, 4, 6) and depth < 8) or (color_type == 3 and depth == 16):
-        return None
-    return PngHeader(width, height, depth, color_type, bool(interlace), palette, transparency,
-                     exif, tuple(idat))
 
 
 @dataclass(frozen=True)
@@ -270,29 +184,6 @@ def _open(data: bytes) -> Image.Image:
     return img
 
 
-def _header_exif(img: Image.Image, png: PngHeader | None) -> Image.Exif:
-    """The EXIF block from the header (for a PNG, its eXIf chunk wherever it stands), or an
-    empty one. (Not a PNG's ``getexif()``: without the block in its header it decodes the
-    whole image.)"""
-    raw = png.exif if png is not None and png.exif else img.info.get("exif")
-    exif = Image.Exif()
-    if not raw:
-        return exif
-    try:
-        exif.load(raw)
-    except Exception:  # noqa: BLE001 - a malformed EXIF block is ignored, not fatal
-        return Image.Exif()
-    return exif
-
-
-def _orientation(exif: Image.Exif) -> int:
-    try:
-        orientation = int(exif.get(_TAG_ORIENTATION, 1) or 1)
-    except Exception:  # noqa: BLE001 - a malformed EXIF value is ignored
-        return 1
-    return orientation if 1 <= orientation <= 8 else 1
-
-
 @dataclass(frozen=True)
 class _Header:
     img: Image.Image
@@ -304,9 +195,9 @@ class _Header:
 def _read_header(data: bytes) -> _Header:
     img = _open(data)
     fmt = SUPPORTED_FORMATS[img.format]
-    png = _png_header(data) if fmt == "PNG" else None
-    exif = _header_exif(img, png)
-    orientation = _orientation(exif)
+    png = read_png_header(data) if fmt == "PNG" else None
+    exif = header_exif(img, png)
+    orientation = exif_orientation(exif)
     fov = exif_fov_deg(exif, img.width, img.height, orientation)
     if fov is not None and not 1.0 <= fov < 179.0:
         logger.info("ignoring implausible EXIF FOV %.1f°", fov)
@@ -390,42 +281,6 @@ def _decode_jpeg_reduced(data: bytes, img: Image.Image, want: tuple[int, int]) -
         return None
 
 
-class _Reducer:
-    """Averages ``factor x factor`` blocks of RGB strips (rows a multiple of ``factor``,
-    but the last) into one ``ceil(H / factor) x ceil(W / factor)`` image, strip by strip:
-    INTER_AREA on whole blocks, so the result does not depend on where the strips end."""
-
-    def __init__(self, width: int, height: int, factor: int):
-        self.factor = factor
-        self.out_w = -(-width // factor)
-        self.out = np.empty((-(-height // factor), self.out_w, 3), np.uint8)  # HxWx3
-        self.row = 0
-
-    def add(self, rgb: np.ndarray) -> None:
-        rows = -(-rgb.shape[0] // self.factor)
-        if self.factor == 1:
-            self.out[self.row:self.row + rows] = rgb
-        else:
-            self.out[self.row:self.row + rows] = cv2.resize(
-                rgb, (self.out_w, rows), interpolation=cv2.INTER_AREA)
-        self.row += rows
-
-
-def _strip_rows(width: int, factor: int) -> int:
-    return max(factor, STRIP_PIXELS // max(1, width) // factor * factor)
-
-
-def _composite(rgb: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
-    """``rgb`` (HxWx3 uint8) over `ALPHA_BACKGROUND` by ``alpha`` (HxW uint8, or None)."""
-    if alpha is None or alpha.min(initial=255) == 255:
-        return rgb
-    # At most 255 * 255 + 127 < 2 ** 16: uint16 holds it.
-    a = alpha.astype(np.uint16)[:, :, None]
-    background = np.array(ALPHA_BACKGROUND, np.uint16)
-    out = (rgb.astype(np.uint16) * a + background * (255 - a) + 127) // 255
-    return out.astype(np.uint8)
-
-
 def _to_rgb(img: Image.Image, grey_scale: float | None = None) -> np.ndarray:
     """Any PIL mode -> ``H x W x 3`` uint8 RGB. ``grey_scale`` divides 32-bit integer or
     float grey (decided once for the whole image, not per strip)."""
@@ -442,7 +297,7 @@ def _to_rgb(img: Image.Image, grey_scale: float | None = None) -> np.ndarray:
     if has_alpha:
         rgba = img.convert("RGBA")
         background = Image.new("RGBA", rgba.size, (*ALPHA_BACKGROUND, 255))
-        img = Image.alpha_composite(background, rgba)
+        img = Image.alphacomposite_on_background(background, rgba)
     rgb = np.asarray(img if img.mode == "RGB" else img.convert("RGB"), dtype=np.uint8)
     return np.ascontiguousarray(rgb)
 
@@ -457,8 +312,8 @@ def _decode_pil_strips(img: Image.Image, factor: int) -> np.ndarray:
         grey_scale = (257.0 if top > 255 else 1.0) if img.mode == "I" else (
             1 / 255.0 if top <= 1.0 else 1.0)
     width, height = img.size
-    reducer = _Reducer(width, height, factor)
-    step = _strip_rows(width, factor)
+    reducer = Reducer(width, height, factor)
+    step = strip_rows(width, factor)
     for top_row in range(0, height, step):
         strip = img.crop((0, top_row, width, min(height, top_row + step)))
         reducer.add(_to_rgb(strip, grey_scale))
@@ -485,184 +340,13 @@ def _decode_webp(data: bytes, img: Image.Image, factor: int) -> np.ndarray | Non
         return None
     factor = factor if flag == cv2.IMREAD_UNCHANGED else max(1, factor // power)
     height, width = bgr.shape[:2]
-    reducer = _Reducer(width, height, factor)
-    step = _strip_rows(width, factor)
+    reducer = Reducer(width, height, factor)
+    step = strip_rows(width, factor)
     for top_row in range(0, height, step):
         strip = bgr[top_row:top_row + step]
         rgb = np.ascontiguousarray(strip[:, :, 2::-1])
-        reducer.add(_composite(rgb, strip[:, :, 3] if strip.shape[2] == 4 else None))
+        reducer.add(composite_on_background(rgb, strip[:, :, 3] if strip.shape[2] == 4 else None))
     return reducer.out
-
-
-def _png_chunk(kind: bytes, payload: bytes) -> bytes:
-    return (struct.pack(">I", len(payload)) + kind + payload
-            + struct.pack(">I", zlib.crc32(payload, zlib.crc32(kind)) & 0xFFFFFFFF))
-
-
-class _PngRows:
-    """The PNG's filtered rows (filter byte + row bytes), inflated a strip at a time: a
-    small file that inflates to gigabytes never does all at once."""
-
-    def __init__(self, png: PngHeader):
-        self.stride = 1 + png.row_bytes
-        self._chunks = iter(png.idat)
-        self._inflate = zlib.decompressobj()
-        self._pending = b""
-        self._buffer = bytearray()
-
-    def take(self, rows: int) -> bytes:
-        need = rows * self.stride
-        while len(self._buffer) < need:
-            if not self._pending:
-                if self._inflate.eof:
-                    break
-                self._pending = next(self._chunks, None)
-                if self._pending is None:
-                    break
-            try:
-                self._buffer += self._inflate.decompress(self._pending, need - len(self._buffer))
-            except zlib.error as exc:
-                raise ValueError(f"corrupt image data ({exc})") from exc
-            self._pending = self._inflate.unconsumed_tail
-        if len(self._buffer) < need:
-            raise ValueError("image file is truncated")
-        out = bytes(self._buffer[:need])
-        del self._buffer[:need]
-        return out
-
-
-def _png_pixels(png: PngHeader, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Unfiltered PNG rows (``rows x row_bytes`` uint8) -> 8-bit RGB and alpha (None: opaque),
-    16-bit samples rounded to 8 bits (``v / 257``), 1-4 bit grey scaled to 0..255."""
-    rows, width, depth = raw.shape[0], png.width, png.bit_depth
-    ct, trns = png.color_type, png.transparency
-
-    def samples(channels: int) -> np.ndarray:  # rows x width x channels, as integers
-        if depth == 16:
-            pairs = raw.reshape(rows, width, channels, 2).astype(np.uint16)
-            return (pairs[..., 0] << 8) | pairs[..., 1]
-        if depth == 8:
-            return raw.reshape(rows, width, channels)
-        bits = np.unpackbits(raw, axis=1)[:, :width * depth].reshape(rows, width, depth)
-        weights = (1 << np.arange(depth - 1, -1, -1)).astype(np.uint8)
-        return (bits * weights).sum(axis=2, dtype=np.uint8)[:, :, None]
-
-    def to8(values: np.ndarray) -> np.ndarray:
-        if depth == 16:
-            return ((values.astype(np.uint32) + 128) // 257).astype(np.uint8)
-        if depth < 8:
-            return (values * (255 // ((1 << depth) - 1))).astype(np.uint8)
-        return values.astype(np.uint8)
-
-    if ct == 3:
-        index = samples(1)[:, :, 0]
-        table = np.zeros((256, 3), np.uint8)
-        if png.palette:
-            entries = np.frombuffer(png.palette[:768], np.uint8)
-            entries = entries[:len(entries) // 3 * 3].reshape(-1, 3)
-            table[:len(entries)] = entries
-        rgb = table[index]
-        if not trns:
-            return rgb, None
-        alpha_table = np.full(256, 255, np.uint8)
-        alpha_table[:min(256, len(trns))] = np.frombuffer(trns[:256], np.uint8)
-        return rgb, alpha_table[index]
-    channels = _PNG_CHANNELS[ct]
-    values = samples(channels)
-    colour = values[:, :, :3] if ct in (2, 6) else values[:, :, :1]
-    alpha = None
-    if ct in (4, 6):
-        alpha = to8(values[:, :, -1])
-    elif trns and len(trns) >= 2 * colour.shape[2]:
-        key = np.array(struct.unpack(f">{colour.shape[2]}H", trns[:2 * colour.shape[2]]))
-        alpha = np.where((colour == key).all(axis=2), 0, 255).astype(np.uint8)
-    rgb = to8(colour)
-    if rgb.shape[2] == 1:
-        rgb = np.repeat(rgb, 3, axis=2)
-    return np.ascontiguousarray(rgb), alpha
-
-
-def _decode_png_strips(png: PngHeader, factor: int) -> np.ndarray:
-    """A non-interlaced PNG, a strip of rows at a time: its filtered rows are inflated
-    (`_PngRows`) and wrapped, behind the previous strip's last row (unfiltered, filter
-    type 0), into a small PNG of the 8-bit colour type with the same filter unit
-    (`_PNG_PROXY_TYPE`), which PIL unfilters; its bytes are the original rows, turned into
-    8-bit RGB (`_png_pixels`), composited and reduced (`_Reducer`) before the next strip."""
-    proxy_type = _PNG_PROXY_TYPE[png.filter_bytes_per_px]
-    proxy_width = png.row_bytes // _PNG_CHANNELS[proxy_type]
-    rows_in = _PngRows(png)
-    reducer = _Reducer(png.width, png.height, factor)
-    step = _strip_rows(png.width, factor)
-    previous: bytes | None = None
-    for top_row in range(0, png.height, step):
-        rows = min(step, png.height - top_row)
-        filtered = rows_in.take(rows)
-        prefix = b"" if previous is None else b"\x00" + previous
-        ihdr = struct.pack(">IIBBBBB", proxy_width, rows + (previous is not None), 8,
-                           proxy_type, 0, 0, 0)
-        strip_png = (_PNG_SIGNATURE + _png_chunk(b"IHDR", ihdr)
-                     + _png_chunk(b"IDAT", zlib.compress(prefix + filtered, 0))
-                     + _png_chunk(b"IEND", b""))
-        with Image.open(io.BytesIO(strip_png)) as strip:
-            raw = np.asarray(strip).reshape(strip.height, png.row_bytes)
-        if previous is not None:
-            raw = raw[1:]
-        previous = raw[-1].tobytes()
-        rgb, alpha = _png_pixels(png, raw)
-        reducer.add(_composite(rgb, alpha))
-    return reducer.out
-
-
-def _ratio(value) -> float | None:
-    try:
-        out = float(value)
-    except (TypeError, ValueError, ZeroDivisionError):
-        return None
-    return out if math.isfinite(out) and out > 0 else None
-
-
-def exif_fov_deg(
-    exif: Image.Exif, stored_width: int, stored_height: int, orientation: int = 1
-) -> float | None:
-    """Horizontal FOV (degrees) of the UPRIGHT image from its EXIF, or None.
-
-    ``stored_width/height`` are the pixel dimensions as stored in the file (before the EXIF
-    orientation); orientations 5-8 swap the axes, so the upright image's horizontal axis is
-    the sensor's vertical one.
-
-    1. FocalLengthIn35mmFilm ``f35``: the 35 mm equivalent is defined by the diagonal (the
-       crop factor is a ratio of diagonals), so the horizontal extent of the equivalent frame
-       is ``43.27 mm * w / hypot(w, h)`` for the upright image of ``w x h`` pixels: 36 mm for a
-       3:2 landscape photo, 24 mm for a 3:2 portrait one, 34.6 mm for 4:3 landscape. Then
-       ``hfov = 2 atan(extent / (2 f35))``.
-    2. Else FocalLength ``f`` (mm) and FocalPlaneX/YResolution (pixels per unit of the sensor
-       plane, unit from FocalPlaneResolutionUnit): the sensor extent along the upright image's
-       horizontal axis is ``pixels / resolution``; ``hfov = 2 atan(extent / (2 f))``.
-       (The resolution refers to the sensor readout, so an image resized after capture gives
-       a wrong result; nothing in EXIF tells, and that is rare for uploads.)
-    """
-    try:
-        ifd = exif.get_ifd(_IFD_EXIF)
-    except Exception:  # noqa: BLE001 - a malformed EXIF block must not fail the upload
-        logger.info("unreadable EXIF sub-IFD; ignoring the FOV")
-        return None
-    transposed = orientation in (5, 6, 7, 8)
-    up_w, up_h = (stored_height, stored_width) if transposed else (stored_width, stored_height)
-    f35 = _ratio(ifd.get(_TAG_FOCAL_LENGTH_35MM))
-    if f35 is not None:
-        extent_mm = FILM_35MM_DIAGONAL_MM * up_w / math.hypot(up_w, up_h)
-        return math.degrees(2 * math.atan(extent_mm / (2 * f35)))
-    focal_mm = _ratio(ifd.get(_TAG_FOCAL_LENGTH))
-    tag = _TAG_FOCAL_PLANE_Y_RES if transposed else _TAG_FOCAL_PLANE_X_RES
-    resolution = _ratio(ifd.get(tag))
-    if focal_mm is None or resolution is None:
-        return None
-    unit_mm = _UNIT_MM.get(int(ifd.get(_TAG_FOCAL_PLANE_UNIT, 2) or 2))
-    if unit_mm is None:
-        return None
-    extent_mm = up_w / resolution * unit_mm
-    return math.degrees(2 * math.atan(extent_mm / (2 * focal_mm)))
-
 
 
 def decode_image(
@@ -696,7 +380,7 @@ def decode_image(
                     img.load()
                     rgb = _to_rgb(img)
             elif header.png is not None and header.png.strip_decodable:
-                rgb = _decode_png_strips(header.png, _reduction_factor(*img.size, *want))
+                rgb = decode_png_strips(header.png, _reduction_factor(*img.size, *want))
             elif fmt == "WEBP":
                 rgb = _decode_webp(data, img, _reduction_factor(*img.size, *want))
             if rgb is None:
