@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO / ".." / "shared" / "data"
 CACHE = REPO / "bench" / "results" / "cache" / "index_scale"
 sys.path.insert(0, str(REPO))
@@ -91,8 +91,14 @@ def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
     """The real panoramas and queries, from the cache when there (else ~10 min here)."""
     path = cache / f"real_{REAL_VERSION}_q{n_per_pano}.pkl"
     if path.is_file():
-        with open(path, "rb") as fh:
-            return pickle.load(fh)
+        try:
+            with open(path, "rb") as fh:
+                return pickle.load(fh)
+        except (ModuleNotFoundError, AttributeError) as exc:
+            # A pickle names the modules of its classes: one written before a class moved
+            # (this module, the vision core's features) cannot be read back. Extract again.
+            print(f"  {path}: written by an older layout of the code ({exc}); extracting again",
+                  flush=True)
     import cv2
 
     from app.core.config import Settings
@@ -144,7 +150,7 @@ def extract(n_per_pano: int = 4, cache: Path = CACHE) -> RealData:
     with open(path, "wb") as fh:
         pickle.dump(data, fh)
     (cache / "README.txt").write_text(json.dumps({
-        "what": "bench/index_scale_data.py: real window + query descriptors, default model",
+        "what": "bench/index_scale/data.py: real window + query descriptors, default model",
         "fingerprint_hash": model.fingerprint_hash, "n_panoramas": len(records),
         "n_queries": len(queries)}, indent=1))
     return data
@@ -207,8 +213,9 @@ class SyntheticPanoramas:
 
 
 if __name__ == "__main__":
-    # Through the module, so the cache pickles `index_scale_data.RealData`, not `__main__.`.
-    import index_scale_data
+    # Through the package, so the cache pickles `index_scale.data.RealData`, not `__main__.`.
+    sys.path.insert(0, str(REPO / "bench"))
+    from index_scale import data as data_module
 
-    data = index_scale_data.extract()
+    data = data_module.extract()
     print(len(data.names), "panoramas", data.windows.shape, len(data.queries), "queries")
