@@ -10,6 +10,7 @@ PostgreSQL answers, those cases are skipped with the reason shown. Helpers live 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 
 import pytest
@@ -23,7 +24,34 @@ from tests.support import (
     postgres_schema_url,
     postgres_unreachable_reason,
 )
+from tests.support.fixtures import live_server  # noqa: F401  (a fixture, for every test)
 from tests.support.images import encode, textured_rgb
+from tests.support.milvus import release_milvus_lite_servers
+
+
+@pytest.fixture(autouse=True)
+def _root_logger_restored() -> Iterator[None]:
+    """A test that configures logging (`app.cli.main`, `workers.cli.main`: `configure_logging`
+    adds a handler on the root logger) leaves the root logger as it found it. The handler it
+    added writes to that test's captured stderr, closed when the test ends: anything logged
+    later (milvus-lite's exit hook, for one) would print a "Logging error" traceback."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for handler in root.handlers[:]:
+        # pytest's own capture handlers come and go with each phase of a test: not ours.
+        if handler not in handlers and not type(handler).__module__.startswith("_pytest"):
+            root.removeHandler(handler)
+            handler.close()
+    root.setLevel(level)
+
+
+@pytest.fixture(autouse=True)
+def _milvus_lite_released() -> Iterator[None]:
+    """The milvus-lite servers a test started are stopped at its end, not at the interpreter's
+    exit (`tests.support.milvus.release_milvus_lite_servers`)."""
+    yield
+    release_milvus_lite_servers()
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])

@@ -13,7 +13,7 @@ import pytest
 from app.cli import build_parser, main
 from app.cli_ingest import default_state_path
 from app.vision.projection import render_perspective
-from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
+from tests.support.fixtures import _fresh_engines  # noqa: F401  (autouse fixture)
 from tests.support.images import encode, synthetic_panorama
 
 PANO_H = 256
@@ -120,10 +120,23 @@ def test_ingest_wait_polls_one_listing_per_poll_with_progress(live_server, tmp_p
                                                               monkeypatch):
     import httpx
 
+    import app.client
+
     monkeypatch.chdir(tmp_path)
     api = live_server(with_worker=True, pano_height_px=PANO_H)
     data = tmp_path / "set"
     _write_dataset(data, n=3, broken=False)
+    wait_until_settled = app.client.wait_until_settled
+    progress_calls = []  # `wait_until_settled` reports progress once after each poll
+
+    def counting_wait(*args, on_progress, **kwargs):
+        def progress(outcomes):
+            progress_calls.append(len(outcomes))
+            on_progress(outcomes)
+
+        return wait_until_settled(*args, on_progress=progress, **kwargs)
+
+    monkeypatch.setattr(app.client, "wait_until_settled", counting_wait)
     assert main(["ingest", str(data), "--api", api, "--wait", "--poll", "0.2"]) == 0
     err = capsys.readouterr().err
     assert "wait: 3 ready, 0 failed" in err
@@ -131,7 +144,8 @@ def test_ingest_wait_polls_one_listing_per_poll_with_progress(live_server, tmp_p
     metrics = httpx.get(f"{api}/metrics").text
     assert _requests_total(metrics, "GET", "/panoramas/{panorama_id}") == 0  # none per panorama
     polls = _requests_total(metrics, "GET", "/panoramas")
-    assert 1 <= polls <= 200  # one request per poll, whatever the number of panoramas
+    assert progress_calls and progress_calls[-1] == 3
+    assert polls == len(progress_calls)  # one request per poll, whatever the number of panoramas
 
 
 def test_ingest_stops_at_the_first_refused_key(live_server, tmp_path, capsys, monkeypatch):

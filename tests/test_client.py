@@ -4,7 +4,7 @@ ready, failed or gone; against a real server on 127.0.0.1."""
 from __future__ import annotations
 
 from app.client import PanoramaOutcome, connect, error_detail, upload_panorama, wait_until_settled
-from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
+from tests.support.fixtures import _fresh_engines  # noqa: F401  (autouse fixture)
 from tests.support.images import encode, synthetic_panorama
 
 

@@ -1,6 +1,7 @@
 """Fixtures of the API tests: an app on a temporary data directory with the `tiny-test`
-backbone and small panoramas, a TestClient, an in-process worker step and a live server.
-Helpers (settings, synthetic images, `upload`) live in `tests/support/`."""
+backbone and small panoramas, a TestClient, an in-process worker step. The live server and
+the engines' disposal are `tests.support.fixtures`'; helpers (settings, synthetic images,
+`upload`) live in `tests/support/`."""
 
 from __future__ import annotations
 
@@ -12,20 +13,12 @@ from fastapi.testclient import TestClient
 
 from app.core.config import Settings
 from tests.support import make_api_settings, open_client, run_worker_until_idle
-from tests.support.processes import ThreadedServer
+from tests.support.fixtures import _fresh_engines  # noqa: F401  (autouse fixture)
 
 
 @pytest.fixture
 def settings(tmp_path: Path, db_url: str | None) -> Settings:
     return make_api_settings(tmp_path / "data", database_url=db_url)
-
-
-@pytest.fixture(autouse=True)
-def _fresh_engines():
-    yield
-    from app.core.db import dispose_engines
-
-    dispose_engines()
 
 
 @pytest.fixture
@@ -65,21 +58,3 @@ def process_queue(client: TestClient) -> Callable[[], int]:
         return n
 
     return run
-
-
-@pytest.fixture
-def live_server(tmp_path: Path) -> Iterator[Callable[..., str]]:
-    """``live_server(with_worker=False, **setting_overrides)`` -> base URL of a real uvicorn
-    server on 127.0.0.1 (a free port), in a thread, stopped at teardown."""
-    from app.main import create_app
-
-    servers: list[ThreadedServer] = []
-
-    def start(with_worker: bool = False, **overrides) -> str:
-        app = create_app(make_api_settings(tmp_path / "data", **overrides), with_worker=with_worker)
-        servers.append(ThreadedServer(app))
-        return servers[-1].base_url
-
-    yield start
-    for server in servers:
-        server.stop()

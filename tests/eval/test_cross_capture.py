@@ -18,7 +18,7 @@ from app.eval.dataset import CROSS_CAPTURE_LABEL, load_dataset
 from app.eval.make_queries import QueryRenderConfig
 from app.eval.run import run_evaluation
 from app.exceptions import InvalidInputError
-from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
+from tests.support.fixtures import _fresh_engines  # noqa: F401  (autouse fixture)
 
 # Members of one series ~50 m apart (0.00045° of latitude), series and distractors >= 10 km.
 MEMBERS = [  # file, lat, lon, series, member, kind

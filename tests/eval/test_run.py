@@ -15,7 +15,7 @@ from app.eval.cli import main as eval_main
 from app.eval.make_queries import QueryRenderConfig, make_queries
 from app.eval.run import run_evaluation
 from app.services.model import VisionModel
-from tests.api.conftest import _fresh_engines, live_server  # noqa: F401  (fixtures)
+from tests.support.fixtures import _fresh_engines  # noqa: F401  (autouse fixture)
 
 
 def _pano(seed: int, height: int = 128) -> np.ndarray:

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from tests.support import open_client, settings_kwargs
+from tests.support.fixtures import _fresh_engines  # noqa: F401  (autouse fixture)
 
 
 @pytest.fixture
@@ -31,17 +32,6 @@ def make_settings(data_dir: Path) -> Callable[..., object]:
 @pytest.fixture
 def settings(make_settings):
     return make_settings()
-
-
-@pytest.fixture(autouse=True)
-def _fresh_engines():
-    """Engines are cached per URL per process: dispose them so tmp databases close."""
-    yield
-    try:
-        from app.core.db import dispose_engines
-    except ImportError:  # pragma: no cover - storage not there yet
-        return
-    dispose_engines()
 
 
 @pytest.fixture

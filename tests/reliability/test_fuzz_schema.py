@@ -80,13 +80,14 @@ def test_decoder_refuses_damaged_images_only_with_domain_errors(data: bytes) -> 
 @hsettings(max_examples=100, deadline=None, derandomize=True)
 @given(data=st.binary(min_size=0, max_size=512))
 def test_decoder_refuses_random_bytes(data: bytes) -> None:
+    """Bytes that are no image are refused, with a domain error and a message; one that
+    decodes, or another exception, fails the test."""
     from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
     from app.vision.imageio import decode_image
 
-    try:
+    with pytest.raises((UnsupportedMediaError, PayloadTooLargeError)) as refused:
         decode_image(data, max_pixels=1_000_000)
-    except (UnsupportedMediaError, PayloadTooLargeError):
-        pass
+    assert refused.value.message
 
 
 # --- schemathesis: the whole API from its OpenAPI schema ----------------------------------------

@@ -12,7 +12,7 @@ from app.services.model import VisionModel
 from app.vision.localize import rank_candidates
 from app.vision.panorama import extract_panorama
 from app.vision.ranking import Candidate, RankOptions
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 from tests.vision.test_backbones import cirtorch_checkpoint, torchvision_vgg16_state
 
 
@@ -69,7 +69,7 @@ def test_the_cnn_dtype_is_not_in_the_fingerprint_and_auto_follows_the_cpu(monkey
 def test_rank_is_rank_candidates_with_the_models_parts():
     model = VisionModel.from_settings(Settings(_env_file=None, backbone="tiny-test",
                                                pano_height_px=128))
-    images = [synthetic_panorama(seed, height=128) for seed in range(2)]
+    images = [synthetic_panorama(seed, height_px=128) for seed in range(2)]
     cands = []
     for key, image in enumerate(images):
         f = extract_panorama(image, model.backbone, model.pooling, model.pano_config,

@@ -1,6 +1,6 @@
 """Synthetic images for the tests: panoramas, photos, and odd or malicious uploads.
 
-Small on purpose (panoramas 256 x 128): the tests are about the service, not about the model.
+Small on purpose (panoramas 256 x 128 unless a test asks for more): the tests are about the service, not about the model.
 """
 
 from __future__ import annotations
@@ -17,21 +17,35 @@ from tests.support import PANO_HEIGHT_PX
 
 
 def synthetic_panorama(seed: int, height_px: int = PANO_HEIGHT_PX) -> np.ndarray:
-    """A 2:1 colour panorama of random filled circles and rectangles on a plain background
-    (H x 2H x 3 uint8), different per seed: structure at the scale the CNN cells see."""
+    """A 2:1 colour panorama (``H x 2H x 3`` uint8), different per seed: smooth colour blobs at
+    two scales plus random filled circles, rectangles and lines, continuous across the seam
+    (drawn on three copies side by side, the middle one kept). Structure at every scale: the
+    CNN's cells see the blobs and shapes, SIFT the shapes' corners."""
     rng = np.random.default_rng(seed)
-    w = 2 * height_px
-    img = np.empty((height_px, w, 3), np.uint8)
-    img[:] = rng.integers(0, 256, 3)
-    for _ in range(60):
-        colour = tuple(int(v) for v in rng.integers(0, 256, 3))
-        x, y = int(rng.integers(0, w)), int(rng.integers(0, height_px))
-        r = int(rng.integers(height_px // 32, height_px // 6))
-        if rng.random() < 0.5:
-            cv2.circle(img, (x, y), r, colour, -1)
-        else:
-            cv2.rectangle(img, (x - r, y - r), (x + r, y + int(r * rng.uniform(0.3, 2))), colour, -1)
-    return img
+    width = 2 * height_px
+    out = np.zeros((height_px, width, 3), np.float32)
+    for cells, weight in ((8, 0.6), (32, 0.4)):
+        small = rng.uniform(0, 255, (cells // 2, cells, 3)).astype(np.float32)
+        tiled = np.concatenate([small] * 3, axis=1)  # interpolate circularly, keep the middle
+        big = cv2.resize(tiled, (3 * width, height_px), interpolation=cv2.INTER_CUBIC)
+        out += weight * big[:, width : 2 * width]
+    canvas = np.clip(out, 0, 255).astype(np.uint8)
+    canvas = np.concatenate([canvas] * 3, axis=1).copy()  # draw on 3 copies, keep the middle
+    for _ in range(140):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, width)), int(rng.integers(height_px // 8, height_px * 7 // 8))
+        size = int(rng.integers(height_px // 40, height_px // 8))
+        kind = rng.integers(0, 3)
+        dx, dy = (int(v) for v in rng.integers(-2 * size, 2 * size, 2))
+        for shift in (0, width, 2 * width):
+            cx = x + shift
+            if kind == 0:
+                cv2.circle(canvas, (cx, y), size, colour, -1, cv2.LINE_AA)
+            elif kind == 1:
+                cv2.rectangle(canvas, (cx - size, y - size // 2), (cx + size, y + size), colour, -1)
+            else:
+                cv2.line(canvas, (cx, y), (cx + dx, y + dy), colour, max(2, size // 4), cv2.LINE_AA)
+    return np.ascontiguousarray(canvas[:, width : 2 * width])
 
 
 def textured_rgb(width: int, height: int, seed: int = 0) -> np.ndarray:

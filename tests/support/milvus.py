@@ -55,3 +55,15 @@ def milvus_server(base_dir: Path) -> Iterator[int]:
         yield server.listen_port
     finally:
         server.stop()  # SIGTERM, SIGKILL after 1 s
+
+
+def release_milvus_lite_servers() -> None:
+    """Stop every milvus-lite server of this process (one per ``.db`` file: gRPC threads and
+    the open file). milvus-lite keeps them until the interpreter exits and then stops them
+    from an ``atexit`` hook that logs each stop; a test releases the ones it started instead.
+    Nothing to do, and nothing imported, where milvus-lite was never used."""
+    import sys
+
+    manager = sys.modules.get("milvus_lite.server_manager")
+    if manager is not None:
+        manager.server_manager_instance.release_all()

@@ -4,7 +4,7 @@ after refinement, a query centred on the seam found with its heading, and FOV 60
 queries found at their scale.
 
 The synthetic panoramas are smooth random colour blobs plus random shapes (seeded, continuous
-across the seam). FOV 60 and 120 are also checked on real panoramas
+across the seam: `tests.support.images.synthetic_panorama`). FOV 60 and 120 are also checked on real panoramas
 (``../shared/data/cc0-panoramas``, skipped when absent).
 """
 
@@ -14,7 +14,6 @@ import csv
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 import torch
 
@@ -29,6 +28,7 @@ from app.vision.projection import render_perspective
 from app.vision.query import describe_query
 from app.vision.ranking import Candidate, RankOptions
 from app.vision.windows import WindowConfig
+from tests.support.images import synthetic_panorama
 
 DATA_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cc0-panoramas"
 #: The service's defaults: panorama size and ranking (spatial re-scoring on, no rendering).
@@ -36,35 +36,6 @@ DEFAULTS = Settings(_env_file=None)
 PANO_HEIGHT_PX = DEFAULTS.pano_height_px
 PANO_WIDTH_PX = 2 * PANO_HEIGHT_PX
 DEFAULT_OPTIONS = rank_options_from_settings(DEFAULTS)
-
-
-def synthetic_panorama(seed: int, height: int = 512) -> np.ndarray:
-    """Smooth colour blobs at two scales plus random filled shapes; continuous across the seam."""
-    rng = np.random.default_rng(seed)
-    width = 2 * height
-    out = np.zeros((height, width, 3), np.float32)
-    for cells, weight in ((8, 0.6), (32, 0.4)):
-        small = rng.uniform(0, 255, (cells // 2, cells, 3)).astype(np.float32)
-        tiled = np.concatenate([small] * 3, axis=1)  # interpolate circularly, keep the middle
-        big = cv2.resize(tiled, (3 * width, height), interpolation=cv2.INTER_CUBIC)
-        out += weight * big[:, width : 2 * width]
-    canvas = np.clip(out, 0, 255).astype(np.uint8)
-    canvas = np.concatenate([canvas] * 3, axis=1).copy()  # draw on 3 copies, keep the middle
-    for _ in range(140):
-        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
-        x, y = int(rng.integers(0, width)), int(rng.integers(height // 8, height * 7 // 8))
-        size = int(rng.integers(height // 40, height // 8))
-        kind = rng.integers(0, 3)
-        dx, dy = (int(v) for v in rng.integers(-2 * size, 2 * size, 2))
-        for shift in (0, width, 2 * width):
-            cx = x + shift
-            if kind == 0:
-                cv2.circle(canvas, (cx, y), size, colour, -1, cv2.LINE_AA)
-            elif kind == 1:
-                cv2.rectangle(canvas, (cx - size, y - size // 2), (cx + size, y + size), colour, -1)
-            else:
-                cv2.line(canvas, (cx, y), (cx + dx, y + dy), colour, max(2, size // 4), cv2.LINE_AA)
-    return np.ascontiguousarray(canvas[:, width : 2 * width])
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from app.vision.geometry import (
 from app.vision.local_detection import extract_panorama_local, extract_query_local
 from app.vision.projection import render_perspective
 from tests.support.images import SPOILS, spoiled
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 
 
 def textured_panorama(seed: int, height: int = 576) -> np.ndarray:

@@ -26,7 +26,7 @@ from app.vision.local_features import (
     rootsift,
 )
 from app.vision.projection import render_perspective
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 
 WIDTH = 1152  # the default detection width: no resize in most tests
 

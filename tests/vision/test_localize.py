@@ -19,7 +19,7 @@ from app.vision.verify import cosine_to, describe_views, render_views
 from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowConfig, WindowSet
 from tests.support.images import SPOILS, spoiled
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 
 WIDTH = 512
 
@@ -27,7 +27,7 @@ WIDTH = 512
 @pytest.fixture(scope="module")
 def db():
     backbone, pooling = create_backbone("tiny-test"), create_pooling("gem")
-    images = [synthetic_panorama(seed, height=256) for seed in range(3)]
+    images = [synthetic_panorama(seed, height_px=256) for seed in range(3)]
     cands = []
     for key, image in enumerate(images):
         f = extract_panorama(image, backbone, pooling, PanoramaConfig(height_px=256), WindowConfig())

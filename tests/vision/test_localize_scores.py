@@ -17,7 +17,7 @@ from app.vision.projection import render_perspective
 from app.vision.query import describe_query
 from app.vision.ranking import Candidate, RankOptions
 from app.vision.windows import WindowConfig
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 
 WIDTH = 512
 LAT0, LON0 = 47.0, 8.0
@@ -122,7 +122,7 @@ def test_the_radius_follows_the_database_spacing():
 @pytest.fixture(scope="module")
 def db():
     backbone, pooling = create_backbone("tiny-test"), create_pooling("gem")
-    images = [synthetic_panorama(seed, height=256) for seed in range(5)]
+    images = [synthetic_panorama(seed, height_px=256) for seed in range(5)]
     cands = []
     for key, image in enumerate(images):
         f = extract_panorama(image, backbone, pooling, PanoramaConfig(height_px=256), WindowConfig())

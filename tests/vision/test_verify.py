@@ -12,12 +12,12 @@ from app.vision.pooling import create_pooling
 from app.vision.projection import render_perspective
 from app.vision.query import describe_query
 from app.vision.verify import cosine_to, describe_views, render_views
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 
 
 @pytest.fixture(scope="module")
 def setup():
-    return create_backbone("tiny-test"), create_pooling("gem"), synthetic_panorama(0, height=256)
+    return create_backbone("tiny-test"), create_pooling("gem"), synthetic_panorama(0, height_px=256)
 
 
 def _scores(query, pano, yaws_deg, backbone, pooling, width_px=512):
