@@ -16,7 +16,7 @@ TORCH_REQ := $(shell sed -n 's/^ *"\(torch==[^"]*\)".*/\1/p' pyproject.toml)
 # TORCH_INDEX_TIMEOUT_S when packets are dropped; a big download is not cut (a read timeout).
 TORCH_INDEX_TIMEOUT_S ?= 15
 
-.PHONY: install install-test torch run test browser-deps clean
+.PHONY: install install-test torch run test lint browser-deps clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -49,9 +49,14 @@ browser-deps:
 	  else echo "chromium not installed and apt-get unavailable: browser tests will be skipped"; fi; \
 	fi
 
-## Install everything (package, test extras, Chromium) and run the whole test suite.
+## Install everything (package, test extras, Chromium), lint, and run the whole test suite.
 test: install-test browser-deps
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+
+## The lint of `make test` alone (ruff, [tool.ruff] in pyproject.toml); installs nothing.
+lint:
+	$(BIN)/ruff check .
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -50,8 +50,7 @@ def descriptor_agreement(panorama_dir: Path, limit: int) -> dict:
     import cv2
 
     from app.services.model import VisionModel
-    from app.storage.quantize import (dequantize_band, dequantize_windows, quantize_band,
-                                      quantize_windows)
+    from app.storage.quantize import dequantize_band, dequantize_windows, quantize_band, quantize_windows
 
     models = {d: VisionModel.from_settings(Settings(_env_file=None, cnn_dtype=d)) for d in DTYPES}
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (

@@ -164,8 +164,9 @@ def run_config(paths: list[Path], n_workers: int, n_threads: int, local: bool, e
         for p in procs:
             p.join()
         wall_s = max(o["end"] for o in outs) - t0
-        from app.core.db import get_engine
         from sqlalchemy import text
+
+        from app.core.db import get_engine
 
         with get_engine(settings).connect() as conn:
             ready = conn.execute(text("SELECT count(*) FROM panoramas WHERE status = 'ready'")).scalar()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import numpy as np
 
@@ -51,14 +52,14 @@ def main() -> None:
         pool = create_pooling(name)
         line = [f"{name:5s}"]
         for width in (4, 16, 28):
-            ms = _median_ms(lambda: pool.pool_windows(band, width, 1, True), args.repeats)
+            ms = _median_ms(partial(pool.pool_windows, band, width, 1, True), args.repeats)
             line.append(f"w={width:2d}: {ms:6.2f} ms")
-        naive_ms = _median_ms(lambda: _naive(pool, band, 16), max(3, args.repeats // 5))
+        naive_ms = _median_ms(partial(_naive, pool, band, 16), max(3, args.repeats // 5))
         line.append(f"| naive loop w=16: {naive_ms:7.2f} ms")
         config = WindowConfig(fovs_deg=(60, 90, 120))
         map_h = args.rows * 16 // 10
         top = (map_h - args.rows) // 2
-        ms = _median_ms(lambda: compute_windows(band, top, map_h, pool, config), args.repeats)
+        ms = _median_ms(partial(compute_windows, band, top, map_h, pool, config), args.repeats)
         n = len(compute_windows(band, top, map_h, pool, config))
         line.append(f"| compute_windows 3 FOVs ({n} windows): {ms:6.2f} ms")
         print("  ".join(line))

@@ -222,7 +222,7 @@ def _pano_topn(scores: np.ndarray, ids: np.ndarray, windows_per_pano: int, n: in
     out = []
     for row_s, row_i in zip(scores, ids):
         seen = []
-        for s, i in zip(row_s, row_i):
+        for _score, i in zip(row_s, row_i):
             if i < 0:
                 continue
             p = int(i) // windows_per_pano

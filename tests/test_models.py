@@ -43,7 +43,7 @@ def test_defaults_timestamps_are_utc_aware_and_sha_is_unique(db_engine):
         assert row.captured_at == dt.date(2021, 5, 3)
         assert row.created_at.tzinfo is not None
         assert row.created_at.utcoffset() == dt.timedelta(0)
-        assert abs(row.created_at - dt.datetime.now(dt.timezone.utc)) < dt.timedelta(minutes=1)
+        assert abs(row.created_at - dt.datetime.now(dt.UTC)) < dt.timedelta(minutes=1)
         first_updated = row.updated_at
         row.status = PanoramaStatus.READY.value
     with session_scope(db_engine) as session:

@@ -124,3 +124,50 @@ def test_setuptools_reads_pyproject_without_a_license_warning():
         dist = apply_configuration(Distribution(), REPO / "pyproject.toml")
     assert [str(w.message) for w in caught if "license" in str(w.message).lower()] == []
     assert dist.metadata.license_expression == "Apache-2.0"
+
+
+FAKE_TOOL = """#!/bin/sh
+echo "$(basename "$0") $*" >> "{log}"
+exit {rc}
+"""
+
+
+@pytest.mark.parametrize("ruff_rc", [1, 0])
+def test_make_test_lints_first_and_a_violation_stops_the_build(tmp_path, ruff_rc):
+    """`make test` (what `.ci/run` runs) runs `ruff check .` before pytest; ruff's failure
+    fails the build and the tests do not run. (Fake ruff, python and pip; Chromium's step
+    skipped with ``-o browser-deps``.)"""
+    venv_bin = tmp_path / "venv" / "bin"
+    venv_bin.mkdir(parents=True)
+    log = tmp_path / "calls.txt"
+    for tool, rc in (("ruff", ruff_rc), ("python", 0), ("pip", 0)):
+        (venv_bin / tool).write_text(FAKE_TOOL.format(log=log, rc=rc))
+        (venv_bin / tool).chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if k not in ("TORCH_INDEX", "MAKEFLAGS")}
+    proc = subprocess.run(["make", "-s", "-C", str(REPO), "test", f"VENV={tmp_path / 'venv'}",
+                           "TORCH_INDEX=", "-o", "browser-deps"],
+                          env=env, capture_output=True, text=True, timeout=60)
+    calls = log.read_text().splitlines()
+    assert calls[0] == "pip install -e .[test]"
+    assert calls[1] == "ruff check ."
+    if ruff_rc:
+        assert proc.returncode != 0 and calls[2:] == []
+    else:
+        assert proc.returncode == 0, proc.stderr
+        assert calls[2:] == ["python -m pytest"]
+
+
+def test_the_ruff_rules_of_pyproject_find_each_kind_of_violation(tmp_path):
+    """The lint `make test` runs, with the project's configuration, on a planted file: an
+    unused import (pyflakes), unsorted imports (isort), a mutable default (bugbear), an old
+    spelling of a type (pyupgrade)."""
+    planted = tmp_path / "planted.py"
+    planted.write_text("import sys\nimport os\nfrom typing import List\n\n\n"
+                       "def f(x: List[int] = []) -> None:\n    print(os.sep, x)\n")
+    proc = subprocess.run([sys.executable, "-m", "ruff", "check", "--config",
+                           str(REPO / "pyproject.toml"), "--output-format", "concise",
+                           "--no-cache", str(planted)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    codes = set(re.findall(r"\d+:\d+: ([A-Z]+\d+)", proc.stdout))
+    assert {"F401", "I001", "B006", "UP006"} <= codes, proc.stdout

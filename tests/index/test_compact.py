@@ -256,7 +256,7 @@ def test_compact_with_whitening_scores_as_the_exact_whitened_index(db_settings, 
     exact = PanoramaIndex(settings.model_copy(update={"index_mode": "exact"}), FP)
     exact.rebuild(db_engine)
     assert index.is_compact and index.whitening is not None and index.dim == 8
-    for source, q in window_queries(settings, ids, 10, seed=21, noise=0.02):
+    for _source, q in window_queries(settings, ids, 10, seed=21, noise=0.02):
         got, expected = index.search(q, 2), exact.search(q, 2)
         assert got[0][0] == expected[0][0]
         assert abs(got[0][1] - expected[0][1]) < SCORE_ATOL

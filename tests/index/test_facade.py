@@ -12,7 +12,14 @@ from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.storage import DescriptorStore
 from tests.index.support import (
-    DIM, FOVS, FP, N_WINDOWS, assert_same, brute_force, make_ready, queries,
+    DIM,
+    FOVS,
+    FP,
+    N_WINDOWS,
+    assert_same,
+    brute_force,
+    make_ready,
+    queries,
 )
 
 

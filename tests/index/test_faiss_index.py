@@ -10,7 +10,16 @@ from app.index import PanoramaIndex
 from app.index.faiss_exact import WindowIndex
 from app.storage import DescriptorStore
 from tests.index.support import (
-    DIM, FOVS, FP, N_WINDOWS, SCORE_ATOL, assert_same, brute_force, fov_features, make_ready, queries,
+    DIM,
+    FOVS,
+    FP,
+    N_WINDOWS,
+    SCORE_ATOL,
+    assert_same,
+    brute_force,
+    fov_features,
+    make_ready,
+    queries,
 )
 from tests.test_storage import fake_features
 

@@ -20,7 +20,7 @@ from app.exceptions import ConfigurationError, IndexBackendUnavailableError  # n
 from app.index import PanoramaIndex  # noqa: E402
 from app.index.backend_choice import choose_backends  # noqa: E402
 from app.index.milvus_client import MilvusCollection, supports_group_by  # noqa: E402
-from tests.index.support import FP, FOVS, make_ready, milvus_lite_kind, milvus_lite_settings  # noqa: E402
+from tests.index.support import FOVS, FP, make_ready, milvus_lite_kind, milvus_lite_settings  # noqa: E402
 from tests.index.test_backend_contract import FOV_DEG, N_WINDOWS, assert_exact_hits, query_from, unit  # noqa: E402
 
 

@@ -9,8 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.index.window_segments import (FLOAT16, INT8, SegmentWriter, open_segment,
-                                       remove_unlisted_segments)
+from app.index.window_segments import FLOAT16, INT8, SegmentWriter, open_segment, remove_unlisted_segments
 from app.index.window_store import RowScorer, WindowStore
 from app.storage.quantize import dequantize_windows, quantize_windows
 from tests.index.support import DIM, FOVS

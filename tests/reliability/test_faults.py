@@ -188,7 +188,7 @@ def test_snapshot_writer_killed_at_random_moments(make_settings, data_dir, tmp_p
     env = settings_env(data_dir)
     rng = random.Random(1234)
     outcomes = []
-    for attempt in range(5):
+    for _ in range(5):
         proc = subprocess.Popen([sys.executable, "-c", _SNAPSHOT_LOOP, str(ids[7])],
                                 cwd=data_dir.parent, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT)

@@ -8,10 +8,11 @@ the API would turn into a 500.
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 from PIL import Image
 
 from tests.support.images import encode, image_in_mode, textured_rgb

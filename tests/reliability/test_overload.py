@@ -37,7 +37,7 @@ class _BusyModel:
         self.thread.start()
         assert started.wait(10)
 
-    def __enter__(self) -> "_BusyModel":
+    def __enter__(self) -> _BusyModel:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -266,7 +266,7 @@ def multipart_body(fields: dict[str, str], file_field: str, filename: str, data:
         )
     parts.append(
         (f'--{boundary}\r\nContent-Disposition: form-data; name="{file_field}"; '
-         f'filename="{filename}"\r\nContent-Type: {content_type}\r\n\r\n').encode("utf-8")
+         f'filename="{filename}"\r\nContent-Type: {content_type}\r\n\r\n').encode()
     )
     parts.append(data)
     parts.append(f"\r\n--{boundary}--\r\n".encode())

@@ -10,8 +10,8 @@ import pytest
 
 from app.vision.geometry import (
     MODELS,
-    VerifyConfig,
     Verification,
+    VerifyConfig,
     decisive,
     gate,
     gated_order,
@@ -22,8 +22,7 @@ from app.vision.geometry import (
 )
 from app.vision.local_detection import extract_panorama_local, extract_query_local
 from app.vision.projection import render_perspective
-from tests.support.images import SPOILS, spoiled
-from tests.support.images import synthetic_panorama
+from tests.support.images import SPOILS, spoiled, synthetic_panorama
 
 
 def textured_panorama(seed: int, height: int = 576) -> np.ndarray:

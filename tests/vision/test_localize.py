@@ -18,8 +18,7 @@ from app.vision.ranking import Candidate, RankOptions
 from app.vision.verify import cosine_to, describe_views, render_views
 from app.vision.whitening import PCAWhitening
 from app.vision.windows import WindowConfig, WindowSet
-from tests.support.images import SPOILS, spoiled
-from tests.support.images import synthetic_panorama
+from tests.support.images import SPOILS, spoiled, synthetic_panorama
 
 WIDTH = 512
 

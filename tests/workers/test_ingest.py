@@ -16,8 +16,8 @@ import pytest
 from sqlalchemy import update
 
 from app.core.db import make_engine, session_scope
-from app.index.maintenance import reindex
 from app.index import PanoramaIndex
+from app.index.maintenance import reindex
 from app.models import Panorama, PanoramaStatus, utcnow
 from app.services.model import VisionModel
 from app.storage import DescriptorStore, ImageStore
@@ -401,9 +401,10 @@ def test_panorama_deleted_during_extraction_leaves_no_descriptor_file(
 ):
     """The API's DELETE lands while the CNN runs: it removes the files it sees (none yet),
     the worker then writes the descriptors, and its final update matches no row."""
+    from sqlalchemy.orm import Session
+
     from app.services import panoramas
     from app.storage import ImageStore
-    from sqlalchemy.orm import Session
 
     pid, other = queue_panorama(11), queue_panorama(12)
     index = PanoramaIndex(db_settings, model.fingerprint_hash)
