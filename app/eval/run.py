@@ -222,7 +222,9 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
             extract_s += local.seconds_per_pano
         rankers: dict[frozenset[int], Ranker] = {}
 
-        def ranker_for(exclude: frozenset[int]) -> Ranker:
+        # This row's values bound as defaults: the function cannot see a later row's.
+        def ranker_for(exclude: frozenset[int], spec=spec, sets=sets, sliding=sliding,
+                       verifies=verifies, rankers=rankers) -> Ranker:
             # Whitening is learned from the database, so a left-out panorama must not shape
             # it: one whitening (and ranker) per distinct left-out set. Without whitening one
             # ranker serves every query (its exclusions are applied at ranking).
