@@ -55,7 +55,9 @@ _NOT_PURE = ("fastapi", "starlette", "uvicorn", "sqlalchemy", "alembic", "faiss"
 FORBIDDEN: dict[str, tuple[str, ...]] = {
     "vision core": _NOT_PURE,  # pure: arrays in, arrays out
     "common": _NOT_PURE,
-    "core helpers": ("app.vision",),  # only the settings read the vision core
+    # Of app.core, only the settings read the vision core.
+    "core helpers": ("app.vision",),
+    "database": ("app.vision",),
     "services": ("fastapi", "starlette"),  # no HTTP in the services
     "index": ("fastapi", "starlette"),
 }
