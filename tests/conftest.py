@@ -49,7 +49,8 @@ def _root_logger_restored() -> Iterator[None]:
 @pytest.fixture(autouse=True)
 def _milvus_lite_released() -> Iterator[None]:
     """The milvus-lite servers a test started are stopped at its end, not at the interpreter's
-    exit (`tests.support.milvus.release_milvus_lite_servers`)."""
+    exit (`tests.support.milvus.release_milvus_lite_servers`: all of them, so no fixture may
+    keep a milvus-lite file open beyond one test)."""
     yield
     release_milvus_lite_servers()
 
