@@ -199,9 +199,10 @@ def main() -> None:
                   f"statuses {codes}")
             Path(f"/proc/{server.proc.pid}/clear_refs").write_text("5")
             cold = ids[3:]
-            jobs = [lambda c, p=cold[i % len(cold)]: c.get(f"/panoramas/{p}/view",
-                                                           params={"width": 2048})
-                    for i in range(args.concurrent)]
+            def view_job(pid):
+                return lambda c: c.get(f"/panoramas/{pid}/view", params={"width": 2048})
+
+            jobs = [view_job(cold[i % len(cold)]) for i in range(args.concurrent)]
             small_query = kinds["JPEG 6000x6000"]
             jobs.append(lambda c: c.post("/query", files={"image": ("q", *small_query)},
                                          data={"fov_deg": "60"}))

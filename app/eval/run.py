@@ -11,7 +11,7 @@ import json
 import logging
 import time
 from dataclasses import dataclass, replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -153,7 +153,7 @@ def run_evaluation(
         "n_queries_with_exclusions": sum(1 for e in excluded if e),
         "backbone": model_name, "threshold_m": threshold_m,
         "threshold_source": threshold_source, "api_url": api_url,
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "wall_s": wall_s,
+        "date": datetime.now(UTC).isoformat(timespec="seconds"), "wall_s": wall_s,
         "settings": json.loads(settings.model_dump_json(exclude={"api_key", "query_api_key",
                                                                  "database_url"})),
     }
@@ -243,7 +243,9 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
         rankers: dict[frozenset[int], Ranker] = {}
         pairs = learned_pairs(ds, sets, settings) if spec.learned else None
 
-        def ranker_for(exclude: frozenset[int]) -> Ranker:
+        # This row's values bound as defaults: the function cannot see a later row's.
+        def ranker_for(exclude: frozenset[int], spec=spec, sets=sets, sliding=sliding,
+                       verifies=verifies, rankers=rankers, pairs=pairs) -> Ranker:
             # Whitening is learned from the database, so a left-out panorama must not shape
             # it: one whitening (and ranker) per distinct left-out set. Without whitening one
             # ranker serves every query (its exclusions are applied at ranking).

@@ -24,6 +24,7 @@ import torch
 
 from app.core.config import Settings
 from app.vision.backbones import Backbone, create_backbone
+from app.vision.learned_whitening import LearnedWhitening
 from app.vision.local.detection import (
     extract_panorama_local,
     extract_query_local,
@@ -31,7 +32,6 @@ from app.vision.local.detection import (
 )
 from app.vision.local.features import LocalFeatureConfig, PanoramaLocalFeatures, QueryLocalFeatures
 from app.vision.local.verify_config import VerifyConfig
-from app.vision.ranking.confidence import Calibration
 from app.vision.panorama import (
     ASPECT_TOLERANCE,
     PanoramaConfig,
@@ -42,8 +42,8 @@ from app.vision.panorama import (
 from app.vision.pooling import Pooling, create_pooling
 from app.vision.query import QueryFeatures, describe_query, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, RankOptions
+from app.vision.ranking.confidence import Calibration
 from app.vision.ranking.localize import rank_candidates
-from app.vision.learned_whitening import LearnedWhitening
 from app.vision.windows import WindowConfig
 
 logger = logging.getLogger(__name__)
@@ -131,7 +131,7 @@ class VisionModel:
     )
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> "VisionModel":
+    def from_settings(cls, settings: Settings) -> VisionModel:
         executor = ThreadPoolExecutor(1, thread_name_prefix="panoloc-torch")
         backbone = executor.submit(
             create_backbone, settings.backbone, backbone_conf_from_settings(settings),

@@ -48,10 +48,10 @@ from app.services.model import VisionModel
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
 from app.vision.imageio import ImageInfo, check_pixels, decode_image, probe_image
+from app.vision.learned_whitening import LearnedWhitening
 from app.vision.query import choose_fov, query_size_px
 from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
 from app.vision.ranking.confidence import Calibration
-from app.vision.learned_whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
 

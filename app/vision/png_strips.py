@@ -15,7 +15,6 @@ import cv2
 import numpy as np
 from PIL import Image
 
-
 #: Background that transparent pixels are composited on (RGB).
 ALPHA_BACKGROUND = (255, 255, 255)
 

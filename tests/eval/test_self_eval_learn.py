@@ -18,13 +18,12 @@ from app.eval.self_eval.learn import BackgroundLearner, due, learn, mine_databas
 from app.eval.self_eval.run import SelfEvalConfig
 from app.models import Panorama
 from app.services.learned_state import LearnedHolder, LearnedStore
-from tests.eval.test_self_eval_run import world  # noqa: F401 - the shared fixture
 
 CONFIG = SelfEvalConfig(max_panoramas=4, crops_per_size=1, seed=0, widths_px=(250,))
 
 
 @pytest.fixture
-def fresh(world):  # noqa: F811
+def fresh(world):
     """The shared database's data dir with no learned state and no self-evaluation state."""
     data_dir = world[0].data_dir
     for sub in ("learned", "stats"):
@@ -38,7 +37,7 @@ def _settings(world, **values):
     return world[0].model_copy(update=values)
 
 
-def test_pairs_come_from_neighbours_in_the_search_space(world):  # noqa: F811
+def test_pairs_come_from_neighbours_in_the_search_space(world):
     settings, engine, _, index, ids = world
     pairs = mine_database_pairs(settings.model_copy(update={"learned_radius_m": 15.0}),
                                 engine, index)
@@ -48,7 +47,7 @@ def test_pairs_come_from_neighbours_in_the_search_space(world):  # noqa: F811
     assert pairs.diffs.shape == (pairs.n_pairs, pairs.sample.shape[1]) and pairs.n_pairs > 0
 
 
-def test_too_few_pairs_keeps_todays_ranking(world, fresh):  # noqa: F811
+def test_too_few_pairs_keeps_todays_ranking(world, fresh):
     settings = _settings(world, learned_min_pairs=10_000_000)
     _, engine, model, index, _ = world
     outcome = learn(settings, engine, model, index, CONFIG)
@@ -60,7 +59,7 @@ def test_too_few_pairs_keeps_todays_ranking(world, fresh):  # noqa: F811
 
 
 @pytest.mark.parametrize("wins", [True, False])
-def test_the_decision_is_what_the_state_records(world, fresh, monkeypatch, wins):  # noqa: F811
+def test_the_decision_is_what_the_state_records(world, fresh, monkeypatch, wins):
     settings = _settings(world, learned_min_pairs=1)
     _, engine, model, index, _ = world
     real_decide = learn_mod.run_self_eval.__globals__["decide"]
@@ -102,7 +101,7 @@ def test_the_decision_is_what_the_state_records(world, fresh, monkeypatch, wins)
     assert (fresh / "stats" / "accuracy.json").is_file()
 
 
-def test_background_learner_learns_when_due_and_settled(world, fresh, monkeypatch):  # noqa: F811
+def test_background_learner_learns_when_due_and_settled(world, fresh, monkeypatch):
     settings = _settings(world, learned_min_pairs=10_000_000, learned_refit_share=0.5)
     _, engine, model, index, ids = world
     store = LearnedStore(fresh)
@@ -132,7 +131,7 @@ def test_background_learner_learns_when_due_and_settled(world, fresh, monkeypatc
     assert learner.step() is False and len(calls) == 1
 
 
-def test_learn_calibrates_the_confidence_on_the_database(world, fresh):  # noqa: F811
+def test_learn_calibrates_the_confidence_on_the_database(world, fresh):
     """The same run refits the confidence (absent-place crops: held-out panoramas without a
     neighbour); the holder serves it and /readyz names it."""
     settings = _settings(world, learned_min_pairs=10_000_000)

@@ -8,10 +8,11 @@ the API would turn into a 500.
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 from PIL import Image
 
 from tests.support.images import encode, image_in_mode, textured_rgb
@@ -80,13 +81,14 @@ def test_decoder_refuses_damaged_images_only_with_domain_errors(data: bytes) -> 
 @hsettings(max_examples=100, deadline=None, derandomize=True)
 @given(data=st.binary(min_size=0, max_size=512))
 def test_decoder_refuses_random_bytes(data: bytes) -> None:
+    """Bytes that are no image are refused, with a domain error and a message; one that
+    decodes, or another exception, fails the test."""
     from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
     from app.vision.imageio import decode_image
 
-    try:
+    with pytest.raises((UnsupportedMediaError, PayloadTooLargeError)) as refused:
         decode_image(data, max_pixels=1_000_000)
-    except (UnsupportedMediaError, PayloadTooLargeError):
-        pass
+    assert refused.value.message
 
 
 # --- schemathesis: the whole API from its OpenAPI schema ----------------------------------------

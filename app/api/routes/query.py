@@ -10,8 +10,8 @@ from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
-    MetricsDep,
     LearnedDep,
+    MetricsDep,
     ModelDep,
     QueryGateDep,
     QueryKeyDep,

@@ -46,9 +46,9 @@ from app.models import Panorama, PanoramaStatus
 from app.services.learned import PairSet, PanoramaPosition, mine_pairs
 from app.services.learned_state import LearnedState, LearnedStore
 from app.services.model import VisionModel
+from app.vision.learned_whitening import LearnedWhitening
 from app.vision.ranking.confidence import DEFAULT_CALIBRATION, Calibration, calibration_to_dict
 from app.vision.ranking.confidence_fit import refit
-from app.vision.learned_whitening import LearnedWhitening
 
 logger = logging.getLogger(__name__)
 

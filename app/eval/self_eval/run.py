@@ -43,9 +43,9 @@ from app.eval.self_eval.decision import decide
 from app.eval.self_eval.outcomes import CropOutcome, summarize
 from app.eval.self_eval.report import SelfEvalReport
 from app.eval.self_eval.sampling import (
-    HeldOut,
     ABSENT_PLACE,
     KINDS,
+    HeldOut,
     PanoramaPoint,
     Truth,
     auto_radius_m,

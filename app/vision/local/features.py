@@ -113,7 +113,7 @@ class PanoramaLocalFeatures:
         }
 
     @classmethod
-    def from_arrays(cls, arrays) -> "PanoramaLocalFeatures":
+    def from_arrays(cls, arrays) -> PanoramaLocalFeatures:
         """Inverse of :meth:`to_arrays` (any mapping holding ``ARRAY_KEYS``, e.g. an NpzFile)."""
         missing = [k for k in ARRAY_KEYS if k not in arrays]
         if missing:

@@ -12,11 +12,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.vision import heading
-from app.vision.ranking.confidence import DEFAULT_CALIBRATION, Calibration
 from app.vision.heading import HeadingEstimate
 from app.vision.local.features import PanoramaLocalFeatures
 from app.vision.local.verify_config import VerifyConfig
 from app.vision.query import QueryFeatures
+from app.vision.ranking.confidence import DEFAULT_CALIBRATION, Calibration
 from app.vision.windows import WindowSet
 
 

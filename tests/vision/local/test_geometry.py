@@ -21,8 +21,7 @@ from app.vision.local.geometry import (
 )
 from app.vision.local.verify_config import MODELS, VerifyConfig
 from app.vision.projection import render_perspective
-from tests.support.images import SPOILS, spoiled
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import SPOILS, spoiled, synthetic_panorama
 
 
 def textured_panorama(seed: int, height: int = 576) -> np.ndarray:

@@ -13,10 +13,10 @@ import cv2
 import numpy as np
 import pytest
 
-from app.vision.ranking.confidence import DEFAULT_CALIBRATION
-from app.vision.ranking.localize import rank_candidates
 from app.vision.projection import render_perspective
 from app.vision.query import describe_query
+from app.vision.ranking.confidence import DEFAULT_CALIBRATION
+from app.vision.ranking.localize import rank_candidates
 from tests.vision.test_acceptance import (  # noqa: F401  (the model fixture)
     DATA_DIR,
     DEFAULT_OPTIONS,

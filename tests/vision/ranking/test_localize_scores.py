@@ -17,7 +17,7 @@ from app.vision.ranking.candidates import Candidate, RankOptions
 from app.vision.ranking.fusion import fusion_gains, fusion_radius_from_positions, neighbour_radius_m
 from app.vision.ranking.localize import final_order, fusion_stage, rank_candidates, score_windows
 from app.vision.windows import WindowConfig
-from tests.vision.test_acceptance import synthetic_panorama
+from tests.support.images import synthetic_panorama
 
 WIDTH = 512
 LAT0, LON0 = 47.0, 8.0
@@ -129,7 +129,7 @@ def test_the_radius_from_positions_is_twice_their_median_spacing():
 @pytest.fixture(scope="module")
 def db():
     backbone, pooling = create_backbone("tiny-test"), create_pooling("gem")
-    images = [synthetic_panorama(seed, height=256) for seed in range(5)]
+    images = [synthetic_panorama(seed, height_px=256) for seed in range(5)]
     cands = []
     for key, image in enumerate(images):
         f = extract_panorama(image, backbone, pooling, PanoramaConfig(height_px=256), WindowConfig())
