@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.vision.pooling import l2_normalize
+from app.vision.whitening import CentredProjection
 from app.vision.windows import WindowSet
 
 
@@ -68,7 +68,7 @@ class FitStatistics:
 NORM_CACHE_ITEMS = 20_000
 
 
-class LearnedWhitening:
+class LearnedWhitening(CentredProjection):
     """Learned discriminative whitening (Radenović et al., TPAMI 2018, "Lw"): the pair
     differences of MATCHING descriptors (two captures of one place) are whitened away, then
     the descriptors are rotated onto their principal directions in that space.
@@ -98,10 +98,6 @@ class LearnedWhitening:
         self._offset32 = (self.mean @ self._matrix).astype(np.float32)  # (dim,)
         self._norms: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._norms_lock = threading.Lock()
-
-    @property
-    def input_dim(self) -> int:
-        return len(self.mean)
 
     @property
     def dim(self) -> int:
@@ -162,17 +158,6 @@ class LearnedWhitening:
         prov = {"n_pairs": int(stats.n_pairs), "shrinkage": float(shrinkage), "dim": int(out_dim)}
         prov.update(provenance or {})
         return cls(mean, rot.T @ inv_sqrt, prov)
-
-    def project(self, X: np.ndarray) -> np.ndarray:
-        """Centred and projected, NOT normalised: ``(N, dim)``."""
-        X = np.asarray(X, dtype=np.float64)
-        if X.shape[-1] != self.input_dim:
-            raise ValueError(f"descriptors have {X.shape[-1]} dims, whitening expects {self.input_dim}")
-        return (X - self.mean) @ self._matrix
-
-    def apply(self, X: np.ndarray) -> np.ndarray:
-        """``(N, D)`` or ``(D,)`` -> L2-normalised ``(N, dim)`` or ``(dim,)`` float32."""
-        return l2_normalize(self.project(X), axis=-1).astype(np.float32)
 
     def window_scores(self, query: np.ndarray, windows: np.ndarray, key: Any = None
                       ) -> np.ndarray:

@@ -23,7 +23,30 @@ _KEYS = ("mean", "components", "eigenvalues", "whiten", "eps")
 DEFAULT_DIM = 256
 
 
-class PCAWhitening:
+class CentredProjection:
+    """A descriptor map ``x -> (x - mean) @ _matrix`` (``mean (D,)``, ``_matrix (D, dim)``),
+    what `PCAWhitening` and `app.vision.learned_whitening.LearnedWhitening` both are."""
+
+    mean: np.ndarray
+    _matrix: np.ndarray
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.mean)
+
+    def project(self, X: np.ndarray) -> np.ndarray:
+        """Centred and projected (whitened, where the map whitens), NOT normalised: ``(N, dim)``."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.shape[-1] != self.input_dim:
+            raise ValueError(f"descriptors have {X.shape[-1]} dims, whitening expects {self.input_dim}")
+        return (X - self.mean) @ self._matrix
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """``(N, D)`` or ``(D,)`` -> L2-normalised ``(N, dim)`` or ``(dim,)`` float32."""
+        return l2_normalize(self.project(X), axis=-1).astype(np.float32)
+
+
+class PCAWhitening(CentredProjection):
     """A fitted PCA(-whitening): ``mean (D,)``, ``components (dim, D)`` with orthonormal
     rows (largest variance first), ``eigenvalues (dim,)`` (their variances)."""
 
@@ -50,10 +73,6 @@ class PCAWhitening:
             raise ValueError(f"eps must be >= 0, got {eps!r}")
         scale = 1.0 / np.sqrt(np.maximum(self.eigenvalues, 0.0) + self.eps) if self.whiten else np.ones(dim)
         self._matrix = (self.components * scale[:, None]).T  # D x dim
-
-    @property
-    def input_dim(self) -> int:
-        return len(self.mean)
 
     @property
     def dim(self) -> int:
@@ -95,17 +114,6 @@ class PCAWhitening:
         signs = np.sign(components[rows, np.argmax(np.abs(components), axis=1)])
         components = components * np.where(signs == 0, 1.0, signs)[:, None]
         return cls(mean, components, np.maximum(eigval, 0.0), whiten=whiten, eps=eps)
-
-    def project(self, X: np.ndarray) -> np.ndarray:
-        """Centred, projected and (if ``whiten``) whitened, NOT normalised: ``(N, dim)``."""
-        X = np.asarray(X, dtype=np.float64)
-        if X.shape[-1] != self.input_dim:
-            raise ValueError(f"descriptors have {X.shape[-1]} dims, whitening expects {self.input_dim}")
-        return (X - self.mean) @ self._matrix
-
-    def apply(self, X: np.ndarray) -> np.ndarray:
-        """``(N, D)`` or ``(D,)`` -> L2-normalised ``(N, dim)`` or ``(dim,)`` float32."""
-        return l2_normalize(self.project(X), axis=-1).astype(np.float32)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {

@@ -16,11 +16,11 @@ from app.eval.self_eval.sampling import (
     CROSS_POSITION,
     CROSS_TIME,
     SAME_CAPTURE,
-    PanoramaPoint,
     auto_radius_m,
     neighbours_within,
     sample_held_out,
 )
+from app.services.learned import PanoramaPosition
 from tests.support import REPO_ROOT
 
 SHARED = REPO_ROOT.parent / "shared" / "data"
@@ -35,16 +35,16 @@ def _north(lat: float, metres: float) -> float:
     return lat + math.degrees(metres / EARTH_RADIUS_M)
 
 
-def _points() -> list[PanoramaPoint]:
+def _points() -> list[PanoramaPosition]:
     lat, lon = 47.0, 8.0
     return [
-        PanoramaPoint(1, lat, lon, D1),
-        PanoramaPoint(2, lat, _east(lat, lon, 10), D2),          # another date, 10 m
-        PanoramaPoint(3, _north(lat, 5), lon, D1),               # same date, 5 m
-        PanoramaPoint(4, lat, _east(lat, lon, 1), D2),           # another date, 1 m: merged
-        PanoramaPoint(5, 48.0, 9.0, None),                       # no date
-        PanoramaPoint(6, _north(48.0, 8), 9.0, D1),              # its neighbour, 8 m
-        PanoramaPoint(7, 49.0, 10.0, D1),                        # alone
+        PanoramaPosition(1, lat, lon, D1),
+        PanoramaPosition(2, lat, _east(lat, lon, 10), D2),          # another date, 10 m
+        PanoramaPosition(3, _north(lat, 5), lon, D1),               # same date, 5 m
+        PanoramaPosition(4, lat, _east(lat, lon, 1), D2),           # another date, 1 m: merged
+        PanoramaPosition(5, 48.0, 9.0, None),                       # no date
+        PanoramaPosition(6, _north(48.0, 8), 9.0, D1),              # its neighbour, 8 m
+        PanoramaPosition(7, 49.0, 10.0, D1),                        # alone
     ]
 
 
@@ -93,9 +93,9 @@ def test_auto_radius_floor_on_a_dense_street():
     assert auto_radius_m([47.0], [8.0]) == AUTO_RADIUS_MIN_M
 
 
-def _manifest_points(path: Path, start_id: int, dated: bool) -> list[PanoramaPoint]:
+def _manifest_points(path: Path, start_id: int, dated: bool) -> list[PanoramaPosition]:
     rows = list(csv.DictReader(path.open(encoding="utf-8")))
-    return [PanoramaPoint(start_id + i, float(r["lat"]), float(r["lon"]),
+    return [PanoramaPosition(start_id + i, float(r["lat"]), float(r["lon"]),
                           dt.date.fromisoformat(r["captured_at"][:10]) if dated else None)
             for i, r in enumerate(rows)]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.api.deps import AnyKeyDep, LearnedDep, SettingsDep
-from app.schemas import AccuracyReportPublic, ErrorPublic
+from app.schemas import AccuracyReportPublic, ErrorPublic, LearnedWhiteningPublic
 from app.services.accuracy import latest_accuracy
 
 router = APIRouter(prefix="/stats", tags=["stats"])
@@ -24,4 +24,5 @@ router = APIRouter(prefix="/stats", tags=["stats"])
 def get_accuracy(settings: SettingsDep, learned: LearnedDep) -> AccuracyReportPublic:
     # A plain def (the thread pool): it reads a file.
     report = latest_accuracy(settings)
-    return report.model_copy(update={"learned_whitening": learned.status()})
+    return report.model_copy(
+        update={"learned_whitening": LearnedWhiteningPublic(**learned.status())})

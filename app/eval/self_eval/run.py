@@ -46,7 +46,6 @@ from app.eval.self_eval.sampling import (
     ABSENT_PLACE,
     KINDS,
     HeldOut,
-    PanoramaPoint,
     Truth,
     auto_radius_m,
     sample_absent,
@@ -62,6 +61,7 @@ from app.eval.self_eval.variants import (
 from app.exceptions import PanolocError
 from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
+from app.services.learned import PanoramaPosition
 from app.services.model import VisionModel
 from app.services.search import group_positions
 from app.services.views import PanoramaCache
@@ -193,7 +193,7 @@ class SelfEvaluation:
             self.options = service_rank_options(model, session)
         context = VariantContext(model, index, self.options, settings, engine)
         self.variants = list(variants) if variants is not None else make_variants(variant_names, context)
-        points = [PanoramaPoint(p.id, p.lat, p.lon, p.captured_at) for p in self.rows.values()]
+        points = [PanoramaPosition(p.id, p.lat, p.lon, p.captured_at) for p in self.rows.values()]
         if config.neighbour_radius_m > 0:
             self.radius_m, self.radius_source = config.neighbour_radius_m, "setting"
         else:

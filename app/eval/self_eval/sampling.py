@@ -25,7 +25,6 @@ from the ranking, never candidates):
 
 from __future__ import annotations
 
-import datetime as dt
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -33,6 +32,7 @@ import numpy as np
 
 from app.common.geo import median_nearest_neighbour_m
 from app.common.geo import neighbours_within as geo_neighbours_within
+from app.services.learned import PanoramaPosition
 
 SAME_CAPTURE, CROSS_TIME, CROSS_POSITION = "same-capture", "cross-time", "cross-position"
 #: A held-out panorama WITHOUT a neighbour, left out: a photo of a place the database does not
@@ -53,16 +53,6 @@ AUTO_RADIUS_MIN_M = 15.0
 #: ... nor above this (metres: the cross-capture benchmark's "same place"; two captures
 #: farther apart rarely share a view).
 AUTO_RADIUS_MAX_M = 100.0
-
-
-@dataclass(frozen=True)
-class PanoramaPoint:
-    """What the sampling needs of a ready panorama."""
-
-    id: int
-    lat: float
-    lon: float
-    captured_at: dt.date | None = None
 
 
 @dataclass(frozen=True)
@@ -100,7 +90,7 @@ def auto_radius_m(lat: Sequence[float], lon: Sequence[float]) -> float:
     return float(np.clip(AUTO_RADIUS_SHARE * spacing_m, AUTO_RADIUS_MIN_M, AUTO_RADIUS_MAX_M))
 
 
-def neighbours_within(points: Sequence[PanoramaPoint], radius_m: float
+def neighbours_within(points: Sequence[PanoramaPosition], radius_m: float
                       ) -> dict[int, list[tuple[int, float]]]:
     """Each panorama's neighbours ``(id, distance_m)`` within ``radius_m``, nearest first
     (`app.common.geo.neighbours_within`)."""
@@ -109,8 +99,8 @@ def neighbours_within(points: Sequence[PanoramaPoint], radius_m: float
             for i, p in enumerate(points)}
 
 
-def truths_for(point: PanoramaPoint, neighbours: Iterable[tuple[int, float]],
-               by_id: dict[int, PanoramaPoint], merge_m: float) -> dict[str, Truth]:
+def truths_for(point: PanoramaPosition, neighbours: Iterable[tuple[int, float]],
+               by_id: dict[int, PanoramaPosition], merge_m: float) -> dict[str, Truth]:
     """The kinds ``point`` takes part in and their truth (the rules: the module docstring)."""
     neighbours = list(neighbours)
     merged = frozenset(n for n, d in neighbours if d < merge_m)
@@ -129,7 +119,7 @@ def truths_for(point: PanoramaPoint, neighbours: Iterable[tuple[int, float]],
     return truths
 
 
-def sample_held_out(points: Sequence[PanoramaPoint], max_panoramas: int, seed: int,
+def sample_held_out(points: Sequence[PanoramaPosition], max_panoramas: int, seed: int,
                     radius_m: float, merge_m: float) -> tuple[list[HeldOut], int]:
     """-> (the held-out panoramas, at most ``max_panoramas``, in sample order; how many
     panoramas had a neighbour). ``points``: every panorama that may be a candidate."""
@@ -145,7 +135,7 @@ def sample_held_out(points: Sequence[PanoramaPoint], max_panoramas: int, seed: i
     return sample, len(eligible)
 
 
-def sample_absent(points: Sequence[PanoramaPoint], max_panoramas: int, seed: int,
+def sample_absent(points: Sequence[PanoramaPosition], max_panoramas: int, seed: int,
                   radius_m: float) -> list[HeldOut]:
     """Up to ``ABSENT_SHARE x max_panoramas`` panoramas with NO neighbour within ``radius_m``
     (seeded), each to be left out: `ABSENT_PLACE`."""
