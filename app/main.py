@@ -38,6 +38,7 @@ from app.api.docs import install_redoc
 from app.api.errors import install_exception_handlers
 from app.api.middleware import install_middleware
 from app.api.routes import api_router
+from app.api.state import AppState
 from app.core.config import Settings, get_settings
 from app.core.db import make_engine, ping, run_migrations
 from app.index import PanoramaIndex
@@ -61,7 +62,7 @@ STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 
 def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
-    state = app.state
+    state: AppState = app.state
     if settings.api_key is None:
         logger.warning("PANOLOC_API_KEY is not set: anyone who can reach this service can "
                        "upload and delete panoramas, and any web page its users open can "
@@ -129,13 +130,13 @@ def _startup(app: FastAPI, settings: Settings, with_worker: bool) -> None:
 
 
 def _shutdown(app: FastAPI) -> None:
-    state = app.state
+    state: AppState = app.state
     if state.worker_stop is not None:
         state.worker_stop.set()
         state.worker_thread.join(timeout=60)
     if state.refresher is not None:
         state.refresher.stop()
-    if getattr(state, "learner", None) is not None:
+    if state.learner is not None:
         state.learner.stop()
     if state.reconciler is not None:
         state.reconciler.stop()
@@ -182,15 +183,11 @@ def create_app(settings: Settings | None = None, *, with_worker: bool = False) -
         redoc_url=None,  # app.api.docs: its script without the CDN logo
     )
     install_redoc(app)
-    app.state.settings = settings
-    app.state.metrics = Metrics()
-    app.state.memory_budget = MemoryBudget(settings.memory_budget_mb * MIB)
-    app.state.query_gate = QueryGate(settings.max_pending_queries, app.state.memory_budget)
+    budget = MemoryBudget(settings.memory_budget_mb * MIB)
+    # The parts the lifespan loads are None until then (the dependencies answer 503 meanwhile).
+    app.state = AppState(settings, Metrics(), budget,
+                         QueryGate(settings.max_pending_queries, budget))
     app.state.metrics.bind_query_gate(app.state.query_gate)
-    # Loaded by the lifespan; None until then (the dependencies answer 503 meanwhile).
-    for name in ("engine", "model", "index", "image_store", "descriptor_store", "view_cache",
-                 "view_slots", "refresher", "reconciler", "readiness", "worker", "worker_stop"):
-        setattr(app.state, name, None)
 
     install_exception_handlers(app)
     app.include_router(api_router)

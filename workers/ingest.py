@@ -39,6 +39,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine
 
@@ -63,6 +64,10 @@ from workers.extraction import (
     describe_claimed,
     local_features_pool,
 )
+
+if TYPE_CHECKING:  # types only: the model loads torch, lazily (`Worker.model`)
+    from app.services.metrics import IngestMetrics
+    from app.services.model import VisionModel
 
 logger = logging.getLogger(__name__)
 
@@ -93,7 +98,7 @@ class Worker:
     panoramas."""
 
     def __init__(self, settings: Settings, worker_id: str | None = None, engine: Engine | None = None,
-                 model=None, metrics=None):
+                 model: VisionModel | None = None, metrics: IngestMetrics | None = None):
         self.settings = settings
         #: `app.services.metrics.IngestMetrics` to record each job in, or None.
         self.metrics = metrics

@@ -27,30 +27,35 @@ crop would change what the photo shows, and so the answer, without the caller kn
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.common.geo import EARTH_RADIUS_M, haversine_m
+from app.common.geo import haversine_m
 from app.core.config import Settings
-from app.exceptions import InvalidInputError, PayloadTooLargeError, StorageError
+from app.exceptions import StorageError
 from app.index import PanoramaIndex
-from app.models import Panorama, PanoramaStatus
+from app.models import Panorama
 from app.schemas import QueryResponsePublic, QueryResultPublic, QueryTimingsPublic
-from app.services.admission import MIB, QueryGate
+from app.services.admission import QueryGate
 from app.services.model import VisionModel
+from app.services.positions import GpsPrior, Position, group_positions, ids_within
+from app.services.query_checks import (
+    check_decode_bytes,
+    check_query_shape,
+    query_work_bytes,
+    reserve,
+)
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache, view_url
-from app.vision.imageio import ImageInfo, check_pixels, decode_image, probe_image
+from app.vision.imageio import check_pixels, decode_image, probe_image
 from app.vision.learned_whitening import LearnedWhitening
-from app.vision.query import choose_fov, query_size_px
-from app.vision.ranking.candidates import Candidate, RankedCandidate, candidate_from
+from app.vision.query import choose_fov
+from app.vision.ranking.candidates import Candidate, candidate_from
 from app.vision.ranking.confidence import Calibration
 
 logger = logging.getLogger(__name__)
@@ -61,92 +66,6 @@ BACKGROUND_NOTE = ("the best match scores no higher than photos of places this d
 
 #: How many times the candidate list is widened when grouping merged too many of them.
 MAX_WIDENINGS = 3
-
-
-@dataclass(frozen=True)
-class GpsPrior:
-    lat: float
-    lon: float
-    radius_m: float
-
-
-def ids_within(session: Session, prior: GpsPrior) -> set[int]:
-    """Ready panoramas within ``prior.radius_m`` of the prior (bounding box in SQL, then
-    haversine)."""
-    dlat = math.degrees(prior.radius_m / EARTH_RADIUS_M)
-    query = select(Panorama.id, Panorama.lat, Panorama.lon).where(
-        Panorama.status == PanoramaStatus.READY.value,
-        Panorama.lat >= prior.lat - dlat,
-        Panorama.lat <= prior.lat + dlat,
-    )
-    cos_lat = math.cos(math.radians(prior.lat))
-    if cos_lat > 1e-6:
-        dlon = math.degrees(prior.radius_m / (EARTH_RADIUS_M * cos_lat))
-        if dlon < 180:
-            lo, hi = prior.lon - dlon, prior.lon + dlon
-            # A box crossing the antimeridian is left unrestricted in longitude (rare; the
-            # haversine below is exact anyway).
-            if lo >= -180 and hi <= 180:
-                query = query.where(Panorama.lon >= lo, Panorama.lon <= hi)
-    rows = session.execute(query).all()
-    lats = np.array([lat for _, lat, _ in rows], dtype=float)
-    lons = np.array([lon for _, _, lon in rows], dtype=float)
-    inside = haversine_m(prior.lat, prior.lon, lats, lons) <= prior.radius_m
-    return {int(pid) for (pid, _, _), keep in zip(rows, inside) if keep}
-
-
-def check_query_shape(settings: Settings, width: int, height: int, fov_deg: float | None = None,
-                      pano_width_px: int = 0, stride: int = 1) -> None:
-    """422 for a photo (``width x height`` as displayed) whose aspect passes
-    ``max_query_aspect``, or, given its ``fov_deg``, whose size at the panoramas' scale
-    (`app.vision.query.query_size_px`) passes ``max_query_resized_pixels``."""
-    long_side, short_side = max(width, height), max(1, min(width, height))
-    if long_side / short_side > settings.max_query_aspect:
-        raise InvalidInputError(
-            f"the photo is {width}x{height} pixels, an aspect ratio of "
-            f"{long_side / short_side:.1f}:1; at most {settings.max_query_aspect:g}:1 is "
-            "accepted (setting PANOLOC_MAX_QUERY_ASPECT): crop it to the part that matters",
-            field="image",
-        )
-    if fov_deg is None:
-        return
-    resized_w, resized_h = query_size_px(fov_deg, width, height, pano_width_px, stride)
-    if resized_w * resized_h > settings.max_query_resized_pixels:
-        raise InvalidInputError(
-            f"at the panoramas' scale this {width}x{height} photo with a {fov_deg:g}° FOV "
-            f"would be {resized_w}x{resized_h} = {resized_w * resized_h} pixels, more than "
-            f"{settings.max_query_resized_pixels} (setting PANOLOC_MAX_QUERY_RESIZED_PIXELS); "
-            "crop it, or give a smaller fov_deg if the photo's is smaller",
-            field="image",
-        )
-
-
-@dataclass
-class _Position:
-    best: RankedCandidate
-    panorama: Panorama
-    members: list[int]
-
-
-def group_positions(ranked: list[RankedCandidate], rows: dict[int, Panorama], merge_m: float) -> list[_Position]:
-    """Best-first ranked panoramas -> best-first positions: a panorama within ``merge_m`` of
-    an earlier (better) position's best panorama joins it."""
-    positions: list[_Position] = []
-    lats: list[float] = []  # of each position's best panorama
-    lons: list[float] = []
-    for result in ranked:
-        row = rows.get(int(result.key))
-        if row is None:  # deleted while we searched
-            continue
-        distances_m = haversine_m(row.lat, row.lon, np.array(lats), np.array(lons))
-        near = np.flatnonzero(distances_m < merge_m)
-        if len(near):
-            positions[near[0]].members.append(row.id)
-        else:
-            positions.append(_Position(best=result, panorama=row, members=[row.id]))
-            lats.append(row.lat)
-            lons.append(row.lon)
-    return positions
 
 
 class StageTimes:
@@ -224,33 +143,6 @@ def locate(
                            learned_whitening=learned_whitening, calibration=calibration)
 
 
-def check_decode_bytes(settings: Settings, info: ImageInfo, decode_bytes: int) -> None:
-    """413 for a photo whose decode would hold more than ``max_query_decode_mb`` (only formats
-    that cannot be decoded at reduced scale get near it: WebP, interlaced or 16-bit RGB PNG)."""
-    limit_bytes = settings.max_query_decode_mb * MIB
-    if decode_bytes > limit_bytes:
-        raise PayloadTooLargeError(
-            f"decoding this {info.width}x{info.height} {info.format} photo would take about "
-            f"{math.ceil(decode_bytes / MIB)} MB, more than {settings.max_query_decode_mb} MB "
-            "(setting PANOLOC_MAX_QUERY_DECODE_MB): a WebP (or an interlaced or 16-bit RGB "
-            "PNG) is decoded at full size; send it as a JPEG or an 8-bit PNG, or smaller",
-            limit=limit_bytes, actual=decode_bytes,
-        )
-
-
-#: Bytes per pixel of the decoded photo that a query holds beyond the decode: the RGB
-#: resized for the CNN and the local features, their float tensors (4 bytes a channel).
-QUERY_WORK_BYTES_PER_PX = 3 * (1 + 4) + 4
-
-
-def query_work_bytes(decode_size: tuple[int, int]) -> int:
-    return decode_size[0] * decode_size[1] * QUERY_WORK_BYTES_PER_PX
-
-
-def reserve(gate: QueryGate | None, nbytes: int) -> AbstractContextManager[None]:
-    return gate.reserve(nbytes) if gate is not None else nullcontext()
-
-
 def _rank_query(
     session: Session,
     settings: Settings,
@@ -277,7 +169,7 @@ def _rank_query(
                  if model.rank_options.geometric_verification else None)
 
     allowed = ids_within(session, prior) if prior is not None else None
-    positions: list[_Position] = []
+    positions: list[Position] = []
     if index.n_panoramas and (allowed is None or allowed):
         n_candidates = max(top_n * 3, model.rank_options.rerank_k)
         # The ranking scores only the windows of this FOV (when known): search only those.
@@ -366,7 +258,7 @@ def _image_loader(cache: PanoramaCache, row: Panorama,
     return (lambda: cache.get(image_path, pano_width_px)) if has_image else None
 
 
-def _result(position: _Position, prior: GpsPrior | None, query_fov_deg: float) -> QueryResultPublic:
+def _result(position: Position, prior: GpsPrior | None, query_fov_deg: float) -> QueryResultPublic:
     best, row = position.best, position.panorama
     heading = float(best.heading_deg)
     fov = float(best.fov_deg)

@@ -25,6 +25,7 @@ from app.api.forms import PLAIN_DECIMAL, PLAIN_INTEGER, SingleFieldsDep
 from app.exceptions import InvalidInputError
 from app.schemas import ErrorPublic, QueryResponsePublic, ValidationErrorPublic
 from app.services import search, uploads
+from app.services.positions import GpsPrior
 
 
 class QueryRoute(APIRoute):
@@ -115,7 +116,7 @@ async def query(
             "the GPS prior needs all three of lat, lon and radius_m (or none of them)",
             field="radius_m",
         )
-    prior = search.GpsPrior(lat, lon, radius_m) if all(prior_given) else None
+    prior = GpsPrior(lat, lon, radius_m) if all(prior_given) else None
     # In memory, never on disk: a full or read-only data directory must not fail queries.
     photo = await uploads.read_in_memory(image.read, settings)
     answer = await run_in_threadpool(

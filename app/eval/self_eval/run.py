@@ -63,7 +63,7 @@ from app.index import PanoramaIndex
 from app.models import Panorama, PanoramaStatus
 from app.services.learned import PanoramaPosition
 from app.services.model import VisionModel
-from app.services.search import group_positions
+from app.services.positions import group_positions
 from app.services.views import PanoramaCache
 from app.storage import ImageStore
 from app.vision.imageio import decode_image

@@ -27,7 +27,8 @@ from app.eval.self_eval.sampling import HeldOut
 from app.index import PanoramaIndex
 from app.models import Panorama
 from app.services.model import VisionModel
-from app.services.search import MAX_WIDENINGS, _candidates, group_positions
+from app.services.positions import group_positions
+from app.services.search import MAX_WIDENINGS, _candidates
 from app.services.spacing import fusion_radius_m
 from app.services.views import PanoramaCache
 from app.vision.query import QueryFeatures
