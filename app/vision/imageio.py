@@ -297,7 +297,7 @@ def _to_rgb(img: Image.Image, grey_scale: float | None = None) -> np.ndarray:
     if has_alpha:
         rgba = img.convert("RGBA")
         background = Image.new("RGBA", rgba.size, (*ALPHA_BACKGROUND, 255))
-        img = Image.alphacomposite_on_background(background, rgba)
+        img = Image.alpha_composite(background, rgba)
     rgb = np.asarray(img if img.mode == "RGB" else img.convert("RGB"), dtype=np.uint8)
     return np.ascontiguousarray(rgb)
 

@@ -458,3 +458,17 @@ def test_the_webp_estimate_knows_lossy_opaque_from_alpha_and_lossless():
     big = {name: info.__class__(**{**info.__dict__, "width": 6000, "height": 6000}).decode_bytes(
         (750, 750)) for name, info in (("lossy", lossy), ("alpha", alpha))}
     assert big["lossy"] < 150 << 20 < big["alpha"]  # PANOLOC_MAX_QUERY_DECODE_MB's default
+
+
+def test_a_16_bit_rgba_png_decoded_by_pil_is_composited_on_the_background():
+    """16-bit RGBA is not strip-decodable: PIL decodes it, and its alpha is composited on
+    `ALPHA_BACKGROUND` (a transparent pixel comes out white, an opaque one its colour)."""
+    rows = np.zeros((4, 8 * 8), np.uint8)  # 8 px x 4 rows, 8 bytes a pixel (RGBA, 16 bit)
+    px = rows.reshape(4, 8, 4, 2)
+    px[:, :, 0, :] = 200  # R = 0xC8C8 -> 200
+    px[:, :4, 3, :] = 255  # the left half opaque, the right half transparent
+    data = _png_filtered(rows, 8, color_type=6, bit_depth=16)
+    rgb = decode_image(data, BIG).rgb
+    assert rgb.shape == (4, 8, 3)
+    assert (rgb[:, :4] == (200, 0, 0)).all()
+    assert (rgb[:, 4:] == ALPHA_BACKGROUND).all()
