@@ -226,7 +226,7 @@ def decode_png_strips(png: PngHeader, factor: int) -> np.ndarray:
     (`_PngRows`) and wrapped, behind the previous strip's last row (unfiltered, filter
     type 0), into a small PNG of the 8-bit colour type with the same filter unit
     (`_PNG_PROXY_TYPE`), which PIL unfilters; its bytes are the original rows, turned into
-    8-bit RGB (`_png_pixels`), composited and reduced (`_Reducer`) before the next strip."""
+    8-bit RGB (`_png_pixels`), composited and reduced (`Reducer`) before the next strip."""
     proxy_type = _PNG_PROXY_TYPE[png.filter_bytes_per_px]
     proxy_width = png.row_bytes // _PNG_CHANNELS[proxy_type]
     rows_in = _PngRows(png)
