@@ -27,24 +27,26 @@ import logging
 import warnings
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
-import simplejpeg
 from PIL import Image, UnidentifiedImageError
 
 from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
 from app.vision.exif import exif_fov_deg, header_exif
 from app.vision.exif import orientation as exif_orientation
 from app.vision.png_strips import (
-    ALPHA_BACKGROUND,
     STRIP_BYTES_PER_PX,
     STRIP_PIXELS,
     PngHeader,
-    Reducer,
-    composite_on_background,
     decode_png_strips,
     read_png_header,
-    strip_rows,
+)
+from app.vision.reduced_decode import (
+    decode_jpeg_reduced,
+    decode_pil_strips,
+    decode_webp,
+    jpeg_scaled_size,
+    reduction_factor,
+    to_rgb,
 )
 
 logger = logging.getLogger(__name__)
@@ -113,14 +115,14 @@ class ImageInfo:
         """``(width, height)`` as stored of what `decode_image` returns for ``min_size_px``."""
         want_w, want_h = self.stored_want(min_size_px)
         if self.format == "JPEG" and self.mode in ("RGB", "L"):
-            return _jpeg_scaled_size(self.width, self.height, want_w, want_h)
+            return jpeg_scaled_size(self.width, self.height, want_w, want_h)
         if self.format == "JPEG":  # PIL's draft: 1/2, 1/4, 1/8
             scale = 1
             while scale < 8 and -(-self.width // (2 * scale)) >= want_w and \
                     -(-self.height // (2 * scale)) >= want_h:
                 scale *= 2
             return -(-self.width // scale), -(-self.height // scale)
-        factor = _reduction_factor(self.width, self.height, want_w, want_h)
+        factor = reduction_factor(self.width, self.height, want_w, want_h)
         return -(-self.width // factor), -(-self.height // factor)
 
     def decode_bytes(self, min_size_px: tuple[int, int] | None = None) -> int:
@@ -247,108 +249,6 @@ def _upright(rgb: np.ndarray, orientation: int) -> np.ndarray:
     return np.ascontiguousarray(turn(rgb)) if turn else rgb
 
 
-def _jpeg_scaled_size(width: int, height: int, want_w: int, want_h: int) -> tuple[int, int]:
-    """libjpeg-turbo's output size at the smallest scaling m/8 (sides rounded up) that keeps
-    both sides at least ``want``."""
-    for m in range(1, 9):
-        w, h = -(-width * m // 8), -(-height * m // 8)
-        if w >= want_w and h >= want_h:
-            return w, h
-    return width, height
-
-
-def _reduction_factor(width: int, height: int, want_w: int, want_h: int) -> int:
-    """The largest integer ``f`` with ``ceil(width / f) >= want_w`` and the same for the
-    height: the strip decoders average ``f x f`` blocks."""
-    return max(1, min(width // max(1, want_w), height // max(1, want_h)))
-
-
-def _decode_jpeg_reduced(data: bytes, img: Image.Image, want: tuple[int, int]) -> np.ndarray | None:
-    """A YCbCr or grey JPEG decoded by libjpeg-turbo (``simplejpeg``) at the smallest of its
-    scalings m/8 whose stored size is at least ``want`` ``(width, height)`` (8/8: the full
-    size, into the output array and nothing else); None where PIL should decode it instead
-    (CMYK, or anything libjpeg-turbo refuses: PIL then decodes it or says why not). PIL's
-    own reductions are 1/2, 1/4 and 1/8 only: a 4096 x 2048 panorama that the CNN needs at
-    1536 x 768 was decoded at 2048 x 1024 and resized (INTER_AREA); at 3/8 it is decoded at
-    1536 x 768 directly: decode and resize 57-61 -> 32-37 ms CPU in the workers (README,
-    Speed)."""
-    if img.mode not in ("RGB", "L"):
-        return None
-    try:
-        return simplejpeg.decode_jpeg(data, "RGB", min_width=want[0], min_height=want[1])
-    except ValueError as exc:
-        logger.debug("libjpeg-turbo did not decode the JPEG (%s): PIL decodes it", exc)
-        return None
-
-
-def _to_rgb(img: Image.Image, grey_scale: float | None = None) -> np.ndarray:
-    """Any PIL mode -> ``H x W x 3`` uint8 RGB. ``grey_scale`` divides 32-bit integer or
-    float grey (decided once for the whole image, not per strip)."""
-    mode = img.mode
-    if mode.startswith("I;16") or mode in ("I", "F"):
-        # PIL's convert() would CLIP 16-bit values to 255 instead of scaling them.
-        arr = np.asarray(img).astype(np.float64)
-        arr = arr / (257.0 if mode.startswith("I;16") else (grey_scale or 1.0))
-        grey = np.clip(np.rint(arr), 0, 255).astype(np.uint8)
-        return np.repeat(grey[:, :, None], 3, axis=2)
-    has_alpha = mode in ("RGBA", "LA", "PA", "RGBa", "La") or (
-        mode in ("P", "L", "RGB") and "transparency" in img.info
-    )
-    if has_alpha:
-        rgba = img.convert("RGBA")
-        background = Image.new("RGBA", rgba.size, (*ALPHA_BACKGROUND, 255))
-        img = Image.alpha_composite(background, rgba)
-    rgb = np.asarray(img if img.mode == "RGB" else img.convert("RGB"), dtype=np.uint8)
-    return np.ascontiguousarray(rgb)
-
-
-def _decode_pil_strips(img: Image.Image, factor: int) -> np.ndarray:
-    """PIL decodes at full size (the one full-size buffer); its rows are then converted to
-    RGB and reduced a strip at a time, so no full-size converted copy is made."""
-    img.load()
-    grey_scale = None
-    if img.mode in ("I", "F"):  # 0..65535 or 0..1 -> 0..255, from the whole image's maximum
-        top = float(img.getextrema()[1])
-        grey_scale = (257.0 if top > 255 else 1.0) if img.mode == "I" else (
-            1 / 255.0 if top <= 1.0 else 1.0)
-    width, height = img.size
-    reducer = Reducer(width, height, factor)
-    step = strip_rows(width, factor)
-    for top_row in range(0, height, step):
-        strip = img.crop((0, top_row, width, min(height, top_row + step)))
-        reducer.add(_to_rgb(strip, grey_scale))
-    return reducer.out
-
-
-#: OpenCV's reduced decodes (full-size decode inside, the reduced copy out).
-_CV_REDUCED_COLOR = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                     8: cv2.IMREAD_REDUCED_COLOR_8}
-
-
-def _decode_webp(data: bytes, img: Image.Image, factor: int) -> np.ndarray | None:
-    """A WebP through OpenCV's libwebp: into one full-size 8-bit buffer (BGR, or BGRA with
-    alpha), about half of what PIL's decoder holds (measured: +247 vs +555 MB for 6000 x
-    6000 RGBA); opaque ones reduced by OpenCV by the largest power of two in ``factor``
-    first. libwebp can scale while decoding, but neither binding lets us ask for it. None:
-    OpenCV could not decode it (PIL then decodes it or says why not)."""
-    encoded = np.frombuffer(data, np.uint8)
-    power = max((p for p in _CV_REDUCED_COLOR if p <= factor), default=1)
-    with_alpha = img.mode not in ("RGB", "L")
-    flag = cv2.IMREAD_UNCHANGED if with_alpha or power == 1 else _CV_REDUCED_COLOR[power]
-    bgr = cv2.imdecode(encoded, flag)
-    if bgr is None or bgr.ndim != 3 or bgr.dtype != np.uint8:
-        return None
-    factor = factor if flag == cv2.IMREAD_UNCHANGED else max(1, factor // power)
-    height, width = bgr.shape[:2]
-    reducer = Reducer(width, height, factor)
-    step = strip_rows(width, factor)
-    for top_row in range(0, height, step):
-        strip = bgr[top_row:top_row + step]
-        rgb = np.ascontiguousarray(strip[:, :, 2::-1])
-        reducer.add(composite_on_background(rgb, strip[:, :, 3] if strip.shape[2] == 4 else None))
-    return reducer.out
-
-
 def decode_image(
     data: bytes, max_pixels: int, limit_setting: str = "PANOLOC_MAX_QUERY_PIXELS",
     min_size_px: tuple[int, int] | None = None,
@@ -360,8 +260,8 @@ def decode_image(
     height)``, as displayed: what the caller needs at least (None: the full size). The image
     is decoded at reduced scale from the start (`ImageInfo.decoded_size`): a JPEG at the
     smallest of libjpeg-turbo's scalings 1/8, 2/8, ..., 8/8 (sides rounded up) that keeps
-    both sides at least that (`_decode_jpeg_reduced`); a PNG or WebP averaged over the
-    largest ``f x f`` blocks that keep them (`_reduction_factor`), strip by strip. The pixel
+    both sides at least that (`decode_jpeg_reduced`); a PNG or WebP averaged over the
+    largest ``f x f`` blocks that keep them (`reduction_factor`), strip by strip. The pixel
     limit and the EXIF FOV are judged on the full size.
     """
     header = _read_header(data)
@@ -374,17 +274,17 @@ def decode_image(
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             rgb = None
             if fmt == "JPEG":
-                rgb = _decode_jpeg_reduced(data, img, want)
+                rgb = decode_jpeg_reduced(data, img, want)
                 if rgb is None:  # PIL's reductions (1/2, 1/4, 1/8), picked from the stored size
                     img.draft(None, want)
                     img.load()
-                    rgb = _to_rgb(img)
+                    rgb = to_rgb(img)
             elif header.png is not None and header.png.strip_decodable:
-                rgb = decode_png_strips(header.png, _reduction_factor(*img.size, *want))
+                rgb = decode_png_strips(header.png, reduction_factor(*img.size, *want))
             elif fmt == "WEBP":
-                rgb = _decode_webp(data, img, _reduction_factor(*img.size, *want))
+                rgb = decode_webp(data, img, reduction_factor(*img.size, *want))
             if rgb is None:
-                rgb = _decode_pil_strips(img, _reduction_factor(*img.size, *want))
+                rgb = decode_pil_strips(img, reduction_factor(*img.size, *want))
     except (OSError, SyntaxError, ValueError, EOFError) as exc:
         raise UnsupportedMediaError(f"the {fmt} image could not be decoded: {exc}") from exc
     rgb = _upright(rgb, orientation)

@@ -13,12 +13,8 @@ import pytest
 from PIL import Image
 
 from app.exceptions import PayloadTooLargeError, UnsupportedMediaError
-from app.vision.imageio import (
-    ALPHA_BACKGROUND,
-    decode_image,
-    encode_jpeg,
-    probe_image,
-)
+from app.vision.imageio import decode_image, encode_jpeg, probe_image
+from app.vision.png_strips import ALPHA_BACKGROUND
 
 BIG = 10**9
 
@@ -339,8 +335,9 @@ def _pil_reference(data: bytes) -> np.ndarray:
 ])
 def test_a_png_decoded_in_strips_equals_the_whole_image_decode(monkeypatch, color_type, bit_depth):
     import app.vision.imageio as imageio
+    import app.vision.png_strips as png_strips
 
-    monkeypatch.setattr(imageio, "STRIP_PIXELS", 37 * 3)  # 1 row a strip... several filters each
+    monkeypatch.setattr(png_strips, "STRIP_PIXELS", 37 * 3)  # 1 row a strip... several filters each
     rng = np.random.default_rng(color_type * 100 + bit_depth)
     width, height = 37, 23
     channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}[color_type]
@@ -360,14 +357,14 @@ def test_a_png_decoded_in_strips_equals_the_whole_image_decode(monkeypatch, colo
 
 
 def test_a_reduced_png_is_the_area_average_of_the_full_one_whatever_the_strips(monkeypatch):
-    import app.vision.imageio as imageio
+    import app.vision.png_strips as png_strips
 
     rgba = np.random.default_rng(3).integers(0, 256, (96, 160, 4), dtype=np.uint8)
     data = _save(Image.fromarray(rgba, "RGBA"), "PNG")
     full = decode_image(data, BIG).rgb
     expected = cv2.resize(full, (40, 24), interpolation=cv2.INTER_AREA)  # 4 x 4 blocks
     for strip_px in (160 * 4, 160 * 12, 1 << 18):
-        monkeypatch.setattr(imageio, "STRIP_PIXELS", strip_px)
+        monkeypatch.setattr(png_strips, "STRIP_PIXELS", strip_px)
         reduced = decode_image(data, BIG, min_size_px=(40, 24)).rgb
         np.testing.assert_array_equal(reduced, expected)
 
