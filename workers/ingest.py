@@ -45,14 +45,6 @@ from sqlalchemy import Engine
 
 from app.core.config import Settings
 from app.core.db import get_engine, is_storage_failure
-from app.core.files import is_transient_os_error
-from app.exceptions import (
-    InvalidInputError,
-    PanolocError,
-    PayloadTooLargeError,
-    StorageError,
-    UnsupportedMediaError,
-)
 from app.jobs import JobQueue, default_worker_id
 from app.models import PanoramaStatus
 from app.storage import DescriptorStore, ImageStore
@@ -64,34 +56,13 @@ from workers.extraction import (
     describe_claimed,
     local_features_pool,
 )
+from workers.failures import PERMANENT_ERRORS, describe_failure, is_transient
 
 if TYPE_CHECKING:  # types only: the model loads torch, lazily (`Worker.model`)
     from app.services.metrics import IngestMetrics
     from app.services.model import VisionModel
 
 logger = logging.getLogger(__name__)
-
-#: Errors that another attempt cannot fix (a `StorageError` only when not ``transient``).
-PERMANENT_ERRORS = (UnsupportedMediaError, PayloadTooLargeError, InvalidInputError, StorageError)
-
-
-def is_transient(exc: BaseException) -> bool:
-    """A failure of the storage (files or database), not of the panorama (see the module
-    docstring)."""
-    if isinstance(exc, StorageError):
-        return exc.transient
-    return is_transient_os_error(exc) or is_storage_failure(exc)
-
-
-def describe_failure(exc: BaseException) -> str:
-    """An error in words for the panorama's ``error`` and the log (a database error by its
-    driver's message, without SQLAlchemy's statement and parameters)."""
-    if isinstance(exc, PanolocError):
-        return exc.message
-    if is_storage_failure(exc):
-        return f"the database refused the write: {getattr(exc, 'orig', None) or exc}"
-    return f"{type(exc).__name__}: {exc}"
-
 
 class Worker:
     """One ingestion worker. ``run_once`` claims and processes at most `batch_size`
