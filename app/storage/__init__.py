@@ -7,7 +7,8 @@ Callers import the stores from here (``from app.storage import DescriptorStore``
 them the data directory, not the settings: ``DescriptorStore(settings.data_dir)``.
 """
 
-from app.storage.descriptors import DescriptorCache, DescriptorStore, StoredDescriptors
+from app.storage.descriptor_cache import DescriptorCache
+from app.storage.descriptors import DescriptorStore, StoredDescriptors
 from app.storage.images import ImageStore
 
 __all__ = ["DescriptorCache", "DescriptorStore", "ImageStore", "StoredDescriptors"]

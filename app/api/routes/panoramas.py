@@ -1,5 +1,5 @@
-"""``/panoramas``: upload, status, list, change metadata, retry, delete, rendered views.
-Thin: validate, call one service function, return a schema."""
+"""``/panoramas``: upload, status, list, change metadata, retry, delete (the rendered views:
+`app.api.routes.views`). Thin: validate, call one service function, return a schema."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ from fastapi import (
     APIRouter,
     File,
     Form,
-    Header,
     Path,
     Query,
     Request,
@@ -26,12 +25,10 @@ from app.api.deps import (
     DescriptorStoreDep,
     ImageStoreDep,
     IndexDep,
-    MemoryBudgetDep,
     ReadKeyDep,
     SessionDep,
     SettingsDep,
     ViewCacheDep,
-    ViewSlotsDep,
     WriteKeyDep,
 )
 from app.api.forms import PLAIN_DECIMAL, PLAIN_INTEGER, SingleFieldsDep
@@ -57,7 +54,7 @@ _ERRORS = {
     403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
 }
 #: The reads' key errors (only where PANOLOC_READ_API_KEY is set; else reads are public).
-_READ_ERRORS = {
+READ_ERRORS = {
     401: {"model": ErrorPublic,
           "description": "X-API-Key missing (PANOLOC_READ_API_KEY is set; unset: reads are public)"},
     403: {"model": ErrorPublic, "description": "X-API-Key wrong"},
@@ -73,9 +70,6 @@ PanoramaId = Annotated[
 OFFSET_MAX = PANORAMA_ID_MAX
 #: The largest page of GET /panoramas (and the most ids it filters on at once).
 LIST_MAX = 500
-#: Views: a client (or proxy) must revalidate with the ETag before reusing one; "private":
-#: not kept by shared caches, since reads may need a key.
-VIEW_CACHE_CONTROL = "private, no-cache"
 
 
 def panorama_public(panorama) -> PanoramaPublic:
@@ -175,7 +169,7 @@ async def upload_panorama(
 
 
 @router.get("", response_model=PanoramaListPublic, summary="List panoramas (newest first)",
-            dependencies=[ReadKeyDep], responses=_READ_ERRORS)
+            dependencies=[ReadKeyDep], responses=READ_ERRORS)
 def list_panoramas(
     session: SessionDep,
     status_filter: Annotated[
@@ -202,7 +196,7 @@ def list_panoramas(
     response_model=PanoramaPublic,
     summary="A panorama and its processing status",
     dependencies=[ReadKeyDep],
-    responses={**_READ_ERRORS, 404: {"model": ErrorPublic, "description": "No such panorama"}},
+    responses={**READ_ERRORS, 404: {"model": ErrorPublic, "description": "No such panorama"}},
 )
 def get_panorama(session: SessionDep, panorama_id: PanoramaId) -> PanoramaPublic:
     return panorama_public(panoramas.get_panorama(session, panorama_id))
@@ -281,63 +275,3 @@ def delete_panorama(
     if refresher is not None:  # the index changed: snapshot it soon
         refresher.mark_dirty()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
-
-
-@router.get(
-    "/{panorama_id}/view",
-    response_class=Response,
-    summary="A perspective JPEG view rendered from the panorama",
-    dependencies=[ReadKeyDep],
-    responses={
-        200: {"content": {"image/jpeg": {}},
-              "description": "JPEG, 4:3, with an ETag (`Cache-Control: private, no-cache`)"},
-        304: {"description": "If-None-Match names the current ETag: not rendered again"},
-        **_READ_ERRORS,
-        404: {"model": ErrorPublic, "description": "No such panorama"},
-        422: {"model": ValidationErrorPublic,
-              "description": "Bad parameter, or wider than PANOLOC_MAX_VIEW_WIDTH_PX"},
-        503: {"model": ErrorPublic,
-              "description": "The memory budget is taken by requests in flight "
-                             "(PANOLOC_MEMORY_BUDGET_MB), or too many views waited to be "
-                             "rendered: retry after Retry-After seconds",
-              "headers": {"Retry-After": {"description": "Seconds to wait",
-                                          "schema": {"type": "integer"}}}},
-    },
-)
-def get_view(
-    settings: SettingsDep,
-    session: SessionDep,
-    cache: ViewCacheDep,
-    budget: MemoryBudgetDep,
-    slots: ViewSlotsDep,
-    panorama_id: PanoramaId,
-    heading_deg: Annotated[
-        float, Query(allow_inf_nan=False, description="Compass heading to look at"),
-        PLAIN_DECIMAL,
-    ] = 0.0,
-    fov_deg: Annotated[
-        float, Query(ge=10, le=170, description="Horizontal FOV"), PLAIN_DECIMAL
-    ] = 90.0,
-    pitch_deg: Annotated[
-        float, Query(ge=-90, le=90, description="Up is positive"), PLAIN_DECIMAL
-    ] = 0.0,
-    width: Annotated[
-        int,
-        Query(ge=16, description="Width in pixels (4:3), at most PANOLOC_MAX_VIEW_WIDTH_PX "
-                                 "(default 2048)"),
-        PLAIN_INTEGER,
-    ] = 640,
-    if_none_match: Annotated[str | None, Header(include_in_schema=False)] = None,
-) -> Response:
-    """Rendered from the panorama downscaled to what the view needs; the same URL shows a
-    new image after a PATCH of `heading_deg`, so the answer is revalidated (ETag, `private,
-    no-cache`) rather than cached for a fixed time."""
-    view = views.render_view(
-        session, cache, panorama_id, heading_deg=heading_deg, fov_deg=fov_deg,
-        pitch_deg=pitch_deg, width_px=width, max_width_px=settings.max_view_width_px,
-        budget=budget, slots=slots, if_none_match=if_none_match,
-    )
-    headers = {"Cache-Control": VIEW_CACHE_CONTROL, "ETag": view.etag}
-    if view.jpeg is None:
-        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
-    return Response(view.jpeg, media_type="image/jpeg", headers=headers)
