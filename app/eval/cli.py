@@ -107,20 +107,10 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
         "prints R@1/R@5 per kind, width and variant and writes <data_dir>/stats/accuracy.json. "
         "Resumable; one thread, low priority.",
     )
-    se.add_argument("--max-panoramas", type=int, default=None,
-                    help="held-out panoramas (default PANOLOC_SELF_EVAL_MAX_PANORAMAS)")
-    se.add_argument("--crops-per-size", type=int, default=None,
-                    help="crops per panorama and width (default PANOLOC_SELF_EVAL_CROPS_PER_SIZE)")
-    se.add_argument("--seed", type=int, default=None, help="default PANOLOC_SELF_EVAL_SEED")
-    se.add_argument("--radius-m", type=float, default=None,
-                    help="neighbour radius in metres, 0 = auto (default "
-                    "PANOLOC_SELF_EVAL_NEIGHBOUR_RADIUS_M)")
+    _add_self_eval_arguments(se)
     se.add_argument("--variants", nargs="+", default=["default"], metavar="NAME",
                     help="ranking variants, the first the baseline (default: default, the "
                     "service's ranking)")
-    se.add_argument("--nice", type=int, default=10,
-                    help="lower this process's priority by this much (default 10)")
-    se.add_argument("--no-progress", action="store_true")
     se.set_defaults(eval_command="self")
 
     ln = subparsers.add_parser(
@@ -134,10 +124,23 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
         "numbers and date in <data_dir>/learned/state.json; a running service picks it up "
         "within PANOLOC_LEARNED_CHECK_S).",
     )
-    for action in se._actions:
-        if action.dest not in ("help", "variants"):
-            ln._add_action(action)
+    _add_self_eval_arguments(ln)
     ln.set_defaults(eval_command="learn")
+
+
+def _add_self_eval_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options `self` and `learn` share (the self-evaluation's sample, crops, priority)."""
+    parser.add_argument("--max-panoramas", type=int, default=None,
+                    help="held-out panoramas (default PANOLOC_SELF_EVAL_MAX_PANORAMAS)")
+    parser.add_argument("--crops-per-size", type=int, default=None,
+                    help="crops per panorama and width (default PANOLOC_SELF_EVAL_CROPS_PER_SIZE)")
+    parser.add_argument("--seed", type=int, default=None, help="default PANOLOC_SELF_EVAL_SEED")
+    parser.add_argument("--radius-m", type=float, default=None,
+                    help="neighbour radius in metres, 0 = auto (default "
+                    "PANOLOC_SELF_EVAL_NEIGHBOUR_RADIUS_M)")
+    parser.add_argument("--nice", type=int, default=10,
+                    help="lower this process's priority by this much (default 10)")
+    parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:

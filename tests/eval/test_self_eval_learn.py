@@ -148,3 +148,30 @@ def test_learn_calibrates_the_confidence_on_the_database(world, fresh):
     assert calibration is not None and "self-evaluation" in calibration.source
     assert calibration.background.n == len(absent)
     assert holder.status()["confidence_calibration"] == calibration.source
+
+
+def test_panoloc_eval_learn_fits_decides_and_says_so(world, fresh, monkeypatch, capsys):
+    from app.cli import main
+    from app.core.config import get_settings
+    from app.eval.self_eval import cli as self_cli
+    from tests.support import PANO_HEIGHT_PX
+
+    monkeypatch.setenv("PANOLOC_DATA_DIR", str(fresh))
+    monkeypatch.setenv("PANOLOC_BACKBONE", "tiny-test")
+    monkeypatch.setenv("PANOLOC_PANO_HEIGHT_PX", str(PANO_HEIGHT_PX))
+    monkeypatch.setenv("PANOLOC_SELF_EVAL_NEIGHBOUR_RADIUS_M", "30")
+    monkeypatch.setenv("PANOLOC_LEARNED_MIN_PAIRS", "1")
+    monkeypatch.setattr(self_cli, "limit_cpu", lambda nice: None)  # not this test process
+    get_settings.cache_clear()
+    try:
+        assert main(["eval", "learn", "--crops-per-size", "1", "--max-panoramas", "3",
+                     "--no-progress"]) == 0
+        out = capsys.readouterr().out
+        assert main(["eval", "learn", "--crops-per-size", "0", "--no-progress"]) == 2
+        assert "crops_per_size must be in [1, 50], got 0" in capsys.readouterr().err
+    finally:
+        get_settings.cache_clear()
+    state = LearnedStore(fresh).state()
+    assert state.latest_fit is not None and state.decision["reason"]
+    assert f"decision (learned against default): {state.decision['reason']}" in out
+    assert "in use: " in out and str(fresh / "learned" / "state.json") in out
