@@ -26,7 +26,7 @@ import threading
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
 from app.common.clock import utc_now_iso
@@ -38,6 +38,7 @@ from app.eval.self_eval.variants import (
     RankingVariant,
     VariantContext,
     register_variant,
+    service_rank_options,
     service_variant,
 )
 from app.exceptions import StorageError
@@ -152,8 +153,6 @@ def learn(settings: Settings, engine: Engine, model: VisionModel, index: Panoram
                              calibration=calibration_to_dict(calibration))
         return LearnOutcome(state, report, n_pairs)
     with Session(engine) as session:
-        from app.eval.self_eval.variants import service_rank_options
-
         options = service_rank_options(model, session)
     context = VariantContext(model, index, options, settings, engine)
     variants = [service_variant(context), learned_variant(model, options, pairs, settings, fit)]
@@ -224,8 +223,6 @@ class BackgroundLearner:
         self._thread.stop()
 
     def _settled(self) -> bool:
-        from sqlalchemy import func
-
         with Session(self.engine) as session:
             busy = session.scalar(select(func.count(Panorama.id)).where(Panorama.status.in_(
                 [PanoramaStatus.QUEUED.value, PanoramaStatus.PROCESSING.value])))
