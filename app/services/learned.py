@@ -1,17 +1,16 @@
-"""The database's learned whitening (issue 19): pairs mined from neighbouring captures, the
-fit, its files, and the switch that only the self-evaluation's evidence turns on.
+"""The database's learned whitening (issue 19): the pairs mined from neighbouring captures and
+the fit of them (its files and the switch that only the self-evaluation's evidence turns on:
+`app.services.learned_state`).
 
-What is learned: `app.vision.whitening.LearnedWhitening` ("Lw") from window pairs of two
+What is learned: `app.vision.learned_whitening.LearnedWhitening` ("Lw") from window pairs of two
 NEIGHBOURING ready panoramas (GPS within ``learned_radius_m``; with ``learned_pairs =
 cross-date`` only two captures of other dates): per window FOV, the windows that are each
-other's nearest neighbours (`app.vision.whitening.matching_window_pairs`). At most
+other's nearest neighbours (`app.vision.learned_whitening.matching_window_pairs`). At most
 ``learned_max_panorama_pairs`` panorama pairs (a seeded sample, the nearest kept first) are
 read, so a fit costs bounded time at any database size; the mean and rotation are learned from
 the windows of the panoramas read plus up to ``SAMPLE_PANORAMAS`` others. The fit is in the
 index's search space (the windows the ranking compares), applied in the ranking's window
 stage with ``learned_weight`` (`app.vision.ranking.localize`); the index itself stays as it is.
-
-The fit's files and the switch that queries read: `app.services.learned_state`.
 """
 
 from __future__ import annotations

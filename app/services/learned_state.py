@@ -36,6 +36,7 @@ logger = logging.getLogger(__name__)
 #: so; ``on`` = the latest fit used whatever the decision (for experiments); ``off`` = never.
 MODES = ("auto", "on", "off")
 
+
 @dataclass(frozen=True)
 class LearnedState:
     """``state.json``: the fit in use (``active_fit``, None = today's ranking), the latest fit
