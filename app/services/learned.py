@@ -6,7 +6,7 @@ What is learned: `app.vision.learned_whitening.LearnedWhitening` ("Lw") from win
 NEIGHBOURING ready panoramas (GPS within ``learned_radius_m``; with ``learned_pairs =
 cross-date`` only two captures of other dates): per window FOV, the windows that are each
 other's nearest neighbours (`app.vision.learned_whitening.matching_window_pairs`). At most
-``learned_max_panorama_pairs`` panorama pairs (a seeded sample, the nearest kept first) are
+``learned_max_panorama_pairs`` panorama pairs (a seeded uniform sample, read nearest first) are
 read, so a fit costs bounded time at any database size; the mean and rotation are learned from
 the windows of the panoramas read plus up to ``SAMPLE_PANORAMAS`` others. The fit is in the
 index's search space (the windows the ranking compares), applied in the ranking's window
