@@ -17,6 +17,9 @@ from pathlib import Path
 
 from app.cli_ingest import add_parser as add_ingest_parser
 
+#: ``OPENBLAS_NUM_THREADS`` of ``panoloc serve`` unless the environment sets it (see `main`).
+SERVE_BLAS_THREADS = "1"
+
 logger = logging.getLogger(__name__)
 
 FALLBACK_API = "http://127.0.0.1:8000"
@@ -206,6 +209,14 @@ def main(argv: list[str] | None = None) -> int:
         return _refusing_bad_settings(lambda: worker_main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "serve":
+        # Before numpy loads (nothing here has imported it yet): numpy's OpenBLAS threads
+        # spin-wait between the ranking's small products and take the cores from the CNN and
+        # the local features. Measured 2026-12-24 (bench/query_at_scale.py, 10k panoramas, 2
+        # cores): one thread cut the server's CPU per query 158 -> 112 ms at the same p50
+        # (75.5 -> 74.8 ms), and with the learned whitening in place 220 -> 116 ms (p50 115.6
+        # -> 76.7 ms). A value the environment already sets is kept.
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", SERVE_BLAS_THREADS)
     if args.command not in ("serve", "worker", "reindex"):
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     return _refusing_bad_settings(lambda: args.func(args))

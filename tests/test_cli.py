@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -303,3 +304,18 @@ print(sorted(m for m in ("torch", "cv2", "faiss") if m in sys.modules))
                          timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+
+
+def test_serve_runs_numpy_blas_on_one_thread_unless_the_environment_says(monkeypatch):
+    """``panoloc serve`` sets ``OPENBLAS_NUM_THREADS`` before numpy loads (its spinning BLAS
+    threads took the cores from the CNN); a value the environment sets is kept."""
+    from app import cli
+
+    seen = []
+    monkeypatch.setattr(cli, "cmd_serve",
+                        lambda args: seen.append(os.environ.get("OPENBLAS_NUM_THREADS")))
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    assert cli.main(["serve"]) == 0
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    assert cli.main(["serve"]) == 0
+    assert seen == [cli.SERVE_BLAS_THREADS, "3"]
