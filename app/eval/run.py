@@ -259,9 +259,7 @@ def _evaluate_direct(ds, settings, keys, threshold_m, progress, pano_latlon, que
                             [s.descriptors for i, s in enumerate(sets) if i not in key]),
                             settings.whitening_dim)
                     whitening = whitenings[wkey]
-                learned = None if pairs is None else pairs.fit(
-                    settings.learned_shrinkage, settings.learned_dim or None,
-                    settings.learned_min_pairs, without=key)
+                learned = None if pairs is None else pairs.fit_for(settings, without=key)
                 rankers[key] = Ranker(model, spec, sets, sliding, images, headings, whitening,
                                         local=local if verifies else None,
                                         pano_latlon=pano_latlon, learned_whitening=learned)

@@ -25,6 +25,7 @@ import numpy as np
 
 from app.common.clock import utc_now_iso
 from app.common.geo import neighbours_within
+from app.core.config import Settings
 from app.vision.learned_whitening import FitStatistics, LearnedWhitening, matching_window_pairs
 from app.vision.windows import WindowSet
 
@@ -94,6 +95,12 @@ class PairSet:
     @property
     def panoramas(self) -> set[int]:
         return {int(x) for x in np.concatenate([self.owner_a, self.owner_b])}
+
+    def fit_for(self, settings: Settings, without: frozenset[int] = frozenset()
+                ) -> LearnedWhitening | None:
+        """`fit` with the ``learned_*`` settings (shrinkage, dimensions, minimum pairs)."""
+        return self.fit(settings.learned_shrinkage, settings.learned_dim or None,
+                        settings.learned_min_pairs, without)
 
     def fit(self, shrinkage: float, dim: int | None, min_pairs: int,
             without: frozenset[int] = frozenset()) -> LearnedWhitening | None:

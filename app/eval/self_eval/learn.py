@@ -86,18 +86,16 @@ def learned_variant(model: VisionModel, options, pairs: PairSet, settings: Setti
                     fit: LearnedWhitening) -> RankingVariant:
     """The service's ranking with ``fit`` blended in; for a held-out panorama, with the fit
     re-made without it (None when too few pairs are left: then the service's ranking)."""
-    shrinkage, dim, min_pairs = settings.learned_shrinkage, settings.learned_dim or None, \
-        settings.learned_min_pairs
-
     def ranking(lw: LearnedWhitening | None):
         return lambda query, candidates: model.rank(query, candidates, options,
                                                     learned_whitening=lw)
 
     def leave_out(held: HeldOut):
-        return ranking(pairs.fit(shrinkage, dim, min_pairs, frozenset({held.panorama_id})))
+        return ranking(pairs.fit_for(settings, frozenset({held.panorama_id})))
 
     blob = repr((pairs.n_pairs, pairs.n_panorama_pairs, sorted(pairs.panoramas),
-                 float(np.sum(pairs.diffs, dtype=np.float64)), shrinkage, dim, min_pairs,
+                 float(np.sum(pairs.diffs, dtype=np.float64)), settings.learned_shrinkage,
+                 settings.learned_dim, settings.learned_min_pairs,
                  options.learned_weight)).encode()
     return RankingVariant(LEARNED_VARIANT, ranking(fit), leave_out,
                           fingerprint=hashlib.sha256(blob).hexdigest()[:12])
@@ -107,9 +105,7 @@ def _learned_factory(context: VariantContext) -> RankingVariant:
     """``panoloc eval self --variants default learned``: a fit of the database as it is."""
     settings = context.settings
     pairs = mine_database_pairs(settings, context.engine, context.index)
-    fit = None if pairs is None else pairs.fit(settings.learned_shrinkage,
-                                               settings.learned_dim or None,
-                                               settings.learned_min_pairs)
+    fit = None if pairs is None else pairs.fit_for(settings)
     if fit is None:
         raise ValueError("too few neighbour pairs for a learned whitening "
                          f"(PANOLOC_LEARNED_MIN_PAIRS={settings.learned_min_pairs}, "
@@ -137,9 +133,7 @@ def learn(settings: Settings, engine: Engine, model: VisionModel, index: Panoram
     n_ready = index.n_panoramas
     pairs = mine_database_pairs(settings, engine, index)
     n_pairs = 0 if pairs is None else pairs.n_pairs
-    fit = None if pairs is None else pairs.fit(settings.learned_shrinkage,
-                                               settings.learned_dim or None,
-                                               settings.learned_min_pairs)
+    fit = None if pairs is None else pairs.fit_for(settings)
     if fit is None:
         reason = (f"{n_pairs} matching window pairs of neighbouring panoramas (within "
                   f"{settings.learned_radius_m:g} m, {settings.learned_pairs}), fewer than "
